@@ -1,0 +1,46 @@
+"""Decentralized MPC (seed 003's baseline): each drone solves its local NLP once per step against its
+neighbours' shifted previous plans, with no negotiation. Its joint solution is also NBS-DMPC's
+disagreement point."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from nbsdmpc.fleet import Fleet, LocalSettings
+from nbsdmpc.planning import StepInfo
+from nbsdmpc.reference import Reference
+from nbsdmpc.scenario import Scenario
+
+
+class DecentralizedMPC:
+    name = "decentral"
+
+    def __init__(self, **overrides):
+        self.overrides = overrides
+        self.fleet: Fleet | None = None
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        table = {**scenario.planner_settings(self.name), **self.overrides}
+        settings, _ = LocalSettings.from_table(table, f"{scenario.source}: planner.{self.name}")
+        self.close()
+        self.fleet = Fleet(scenario, reference, settings)
+        self.sigma_inv = np.full(scenario.n_agents, 1.0 / settings.sigma)
+
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        fleet = self.fleet
+        start = time.perf_counter()
+        predictions = fleet.shifted_predictions(states)
+        neighbors = fleet.neighbors(predictions[:, 0], predictions)
+        problems = fleet.problems(k, states, u_prev, predictions, neighbors, self.sigma_inv, new_step=True)
+        solutions = fleet.solve(problems)
+        inputs, failures = fleet.accept(states, solutions)
+        elapsed = time.perf_counter() - start
+        solve_s = np.array([s.solve_time_s for s in solutions])
+        return inputs, StepInfo(elapsed, solve_s, failures, fleet.plan_positions.copy())
+
+    def close(self) -> None:
+        if self.fleet is not None:
+            self.fleet.close()
+            self.fleet = None

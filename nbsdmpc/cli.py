@@ -1,0 +1,136 @@
+"""The `nbsdmpc` command (DESIGN section 4.1). Exit codes: 0 ok, 1 finished but failed its check,
+2 bad input (one line on stderr, no traceback)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from .errors import InputError
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+DEFAULT_PLANNER = "decentral"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2, instead of usage + message
+        raise InputError(f"{self.prog}: {message}")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="nbsdmpc", description="Formation changes of drone swarms with NBS-DMPC.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    run = sub.add_parser("run", help="run one planner on one scenario and write a checked run directory")
+    run.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
+    run.add_argument("--planner", default=DEFAULT_PLANNER, help=f"planner name (default {DEFAULT_PLANNER})")
+    run.add_argument("--out", type=Path, help="run directory (default runs/<scenario>-<planner>)")
+    run.add_argument("--seed", type=_seed, help="override the scenario's seed")
+    run.add_argument("--agents", type=_positive_int, help="override the number of drones")
+    run.add_argument("--steps", type=_positive_int, help="simulate only this many control steps")
+    run.add_argument("--workers", type=int, help="worker processes for local solves (0 = one per core, 1 = serial)")
+
+    check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
+    check.add_argument("run_dir", type=Path)
+
+    sub.add_parser("scenarios", help="list the built-in scenarios")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return {"run": cmd_run, "check": cmd_check, "scenarios": cmd_scenarios}[args.command](args)
+    except InputError as exc:
+        print(f"nbsdmpc: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def cmd_run(args) -> int:
+    from . import rundir, scenario
+    from .planning import make_planner
+    from .simulate import simulate
+
+    sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
+    options = {} if args.workers is None else {"workers": args.workers}
+    if args.workers is not None and args.workers < 0:
+        raise InputError(f"--workers: expected an integer >= 0, got {args.workers}")
+    planner = make_planner(args.planner, **options)
+    out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        result = simulate(sc, planner, n_steps=args.steps)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    values, report = rundir.write(result, out)
+    _print_metrics(values, out)
+    if not result.complete:
+        print(f"interrupted after {values['steps']} steps; {out} holds them", file=sys.stderr)
+    for violation in report.violations[:5]:
+        print(f"  {violation.describe()}")
+    return EXIT_OK if values["success"] else EXIT_FAILED
+
+
+def cmd_check(args) -> int:
+    from .safety import check_run
+
+    if not (args.run_dir / "trajectory.csv").is_file() or not (args.run_dir / "run.json").is_file():
+        raise InputError(f"{args.run_dir}: not a run directory; expected run.json and trajectory.csv in it")
+    report = check_run(args.run_dir)
+    print(f"min separation {report.min_separation_m:.4g} m (ellipsoidal), "
+          f"collision rate {report.collision_rate_pct:.3g} %, {len(report.violations)} violation(s)")
+    if report.ok:
+        print("ok: no collision, obstacle, workspace or limit violation in continuous time")
+        return EXIT_OK
+    worst = report.worst()
+    print(f"worst: {worst.describe()}")
+    for violation in report.violations[:20]:
+        print(f"  {violation.describe()}")
+    return EXIT_FAILED
+
+
+def cmd_scenarios(args) -> int:
+    from .scenario import builtin_names, load
+
+    for name in builtin_names():
+        sc = load(name)
+        print(f"{name:24s} {sc.model_name:18s} N={sc.n_agents:<5d} {sc.description}")
+    return EXIT_OK
+
+
+def _print_metrics(values: dict, out: Path) -> None:
+    print(f"wrote {out}/ (run.json, trajectory.csv, metrics.json, safety.json)")
+    for key, value in values.items():
+        print(f"  {key:32s} {value}")
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

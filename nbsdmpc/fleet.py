@@ -1,0 +1,237 @@
+"""The fleet of local MPCs shared by decentralized MPC and NBS-DMPC.
+
+It owns each drone's plan, picks each drone's neighbours (communication range d_com, KD-tree, then
+the `max_neighbors` whose predicted paths come closest), builds the local problems, runs them on an
+executor and applies the documented fallback when a solve fails:
+
+    fallback: fly the drone's previous plan shifted by one step (its next planned input); once that
+    plan is used up, brake within the limits (`Model.brake`). Every fallback is counted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .errors import InputError, did_you_mean
+from .ocp import LocalProblem, LocalSolution, OCPShape
+from .parallel import SolverSpec, make_executor
+from .reference import Reference
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class LocalSettings:
+    """Settings of the local MPC, read from the scenario's [planner.NAME] table."""
+
+    sigma: float = 0.01  # sigma: the penalty weight is 1/sigma (seed 003)
+    d_com: float = 60.0  # m, communication range: only drones this close are neighbours
+    max_neighbors: int = 8  # neighbours with a collision term in each local NLP
+    margin: float = 0.2  # the penalty acts below d_safe (1 + margin)
+    keep_connected: bool = False  # penalize leaving d_com of the neighbours (seed 003 formation integrity)
+    right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
+    max_iter: int = 200  # Ipopt iterations per local solve
+    tol: float = 1e-6  # Ipopt tolerance
+    workers: int = 0  # worker processes; 0 = one per core, 1 = serial in this process
+
+    @classmethod
+    def from_table(cls, table: dict, where: str, extra: dict | None = None) -> tuple["LocalSettings", dict]:
+        """Validate a [planner.NAME] table; `extra` holds planner-specific keys and their defaults."""
+        extra = dict(extra or {})
+        known = {**{f: getattr(cls, f) for f in cls.__dataclass_fields__}, **extra}
+        values = {}
+        for key, value in table.items():
+            if key not in known:
+                raise InputError(f"{where}.{key}: unknown key{did_you_mean(key, known)}; "
+                                 f"expected one of {', '.join(known)}")
+            values[key] = _typed(value, known[key], f"{where}.{key}")
+        own = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
+        settings = cls(**own)
+        settings.check(where)
+        return settings, {**extra, **{k: v for k, v in values.items() if k in extra}}
+
+    def check(self, where: str) -> None:
+        positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
+        for key, value in positive.items():
+            if not value > 0:
+                raise InputError(f"{where}.{key}: expected a number > 0, got {value:g}")
+        for key in ("margin", "right_hand_bias"):
+            if getattr(self, key) < 0:
+                raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
+        if self.max_neighbors < 0 or self.max_iter < 1 or self.workers < 0:
+            raise InputError(f"{where}: expected max_neighbors >= 0, max_iter >= 1, workers >= 0")
+
+
+def _typed(value, default, key: str):
+    """Check a planner setting against the type of its default."""
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise InputError(f"{key}: expected true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"{key}: expected an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise InputError(f"{key}: expected a finite number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise InputError(f"{key}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+class Fleet:
+    """Plans, neighbours, problems and fallbacks of all drones of one run."""
+
+    def __init__(self, scenario: Scenario, reference: Reference, settings: LocalSettings):
+        self.scenario, self.reference, self.settings = scenario, reference, settings
+        self.model = scenario.make_model()
+        self.H = scenario.horizon
+        self.n = scenario.n_agents
+        self.M = min(settings.max_neighbors, self.n - 1)
+        self.O = len(scenario.obstacles)
+        shape = OCPShape(
+            horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
+            d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
+            workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
+            max_iter=settings.max_iter, tol=settings.tol,
+        )
+        spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
+        self.executor = make_executor(spec, settings.workers, self.n)
+        self.altitude = scenario.starts[:, 2].copy()
+        self.plan_inputs: np.ndarray | None = None  # (N, H, nu) last accepted plans
+        self.plan_positions: np.ndarray | None = None  # (N, H+1, 3)
+        self.plan_used = np.zeros(self.n, int)  # steps each plan has been flown without a new solve
+
+    def close(self) -> None:
+        self.executor.close()
+
+    # ---- predictions and neighbours
+    def shifted_predictions(self, states: np.ndarray) -> np.ndarray:
+        """(N, H+1, 3) everyone's last plan moved to this step (times k..k+H), extrapolated at the end."""
+        positions = self.model.positions(states, self.altitude)
+        if self.plan_positions is None:
+            return np.repeat(positions[:, None, :], self.H + 1, axis=1)
+        old = self.plan_positions
+        tail = 2 * old[:, -1:] - old[:, -2:-1] if self.H >= 1 else old[:, -1:]
+        shifted = np.concatenate([old[:, 1:], tail], axis=1)
+        shifted[:, 0] = positions
+        return shifted
+
+    def neighbors(self, positions: np.ndarray, predictions: np.ndarray) -> list[np.ndarray]:
+        """For each drone the (up to M) neighbours within d_com whose predicted paths come closest."""
+        if self.M == 0:
+            return [np.zeros(0, int) for _ in range(self.n)]
+        tree = cKDTree(positions)
+        scale = np.array([1.0, 1.0, 1.0 / self.scenario.downwash])
+        result = []
+        for i, candidates in enumerate(tree.query_ball_point(positions, self.settings.d_com)):
+            cand = np.array([j for j in candidates if j != i], int)
+            if len(cand) > self.M:
+                gap = np.linalg.norm((predictions[cand] - predictions[i]) * scale, axis=2).min(axis=1)
+                cand = cand[np.argsort(gap, kind="stable")[: self.M]]
+            result.append(np.sort(cand))
+        return result
+
+    def _biased(self, own: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """Right-hand rule: shift each neighbour's predicted position to this drone's left, horizontally.
+
+        Two drones flying head-on are a symmetric saddle of the penalized cost where both stop; with
+        every drone seeing the others slightly to its left, all pass on the right (the shift is covered
+        by the planning margin)."""
+        bias = self.settings.right_hand_bias * self.scenario.d_safe
+        if bias == 0 or len(others) == 0:
+            return others
+        rel = others[..., :2] - own[None, :, :2]
+        norm = np.linalg.norm(rel, axis=-1, keepdims=True)
+        left = np.stack([-rel[..., 1], rel[..., 0]], axis=-1) / np.maximum(norm, 1e-9)
+        out = others.copy()
+        out[..., :2] += bias * left
+        return out
+
+    def obstacle_tracks(self, k: int) -> np.ndarray:
+        """(O, H, 3) obstacle centres at times k+1..k+H."""
+        times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
+        return np.array([o.center + np.outer(times, o.velocity) for o in self.scenario.obstacles]).reshape(
+            self.O, self.H, 3)
+
+    # ---- problems and solutions
+    def problems(self, k: int, states: np.ndarray, u_prev: np.ndarray, predictions: np.ndarray,
+                 neighbors: list[np.ndarray], sigma_inv: np.ndarray, new_step: bool,
+                 agents: np.ndarray | None = None) -> list[LocalProblem]:
+        """The local problems of `agents` (default all) against the given neighbour predictions."""
+        times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
+        refs = self.reference.positions(times)  # (H, N, 3)
+        obstacles = self.obstacle_tracks(k)
+        radius = np.array([o.radius for o in self.scenario.obstacles])
+        cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
+        agents = np.arange(self.n) if agents is None else agents
+        out = []
+        for i in agents:
+            nbr = np.zeros((self.M, self.H, 3))
+            mask = np.zeros(self.M)
+            ids = neighbors[i]
+            nbr[: len(ids)] = self._biased(predictions[i, 1:], predictions[ids, 1:])
+            mask[: len(ids)] = 1.0
+            out.append(LocalProblem(
+                agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
+                p_ref=refs[:, i], neighbors=nbr, neighbor_mask=mask,
+                connect_mask=mask if self.settings.keep_connected else np.zeros(self.M),
+                obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
+                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), new_step=new_step,
+            ))
+        return out
+
+    def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
+        return self.executor.solve(problems)
+
+    def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int]:
+        """Adopt the solutions as the new plans (fallback for failed ones); inputs to apply and failures."""
+        nu = self.model.nu
+        inputs = np.zeros((self.n, nu))
+        new_inputs = np.zeros((self.n, self.H, nu))
+        new_positions = np.zeros((self.n, self.H + 1, 3))
+        failures = 0
+        for sol in solutions:
+            i = sol.agent
+            if sol.success:
+                new_inputs[i], new_positions[i] = sol.inputs, sol.positions
+                self.plan_used[i] = 0
+            else:
+                failures += 1
+                new_inputs[i], new_positions[i] = self._fallback_plan(i, states[i])
+            inputs[i] = new_inputs[i, 0]
+        self.plan_inputs, self.plan_positions = new_inputs, new_positions
+        return inputs, failures
+
+    def _fallback_plan(self, i: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The previous plan shifted one step, or braking once it is used up (module docstring)."""
+        self.plan_used[i] += 1
+        nu = self.model.nu
+        if self.plan_inputs is not None and self.plan_used[i] < self.H:
+            rest = self.plan_inputs[i, 1:]
+            inputs = np.vstack([rest, rest[-1:]]) if len(rest) else self.plan_inputs[i]
+        else:
+            last = self.plan_inputs[i, 0] if self.plan_inputs is not None else self.model.rest_inputs(1)[0]
+            inputs = np.zeros((self.H, nu))
+            x, u = state[None], last[None]
+            for h in range(self.H):
+                u = self.model.brake(x, u)
+                inputs[h] = u[0]
+                x = self.model.step(x, u)
+        return inputs, self.rollout(i, state, inputs)
+
+    def rollout(self, i: int, state: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+        """(H+1, 3) positions of drone i flying `inputs` from `state`."""
+        x = state[None]
+        out = [x]
+        for u in inputs:
+            x = self.model.step(x, u[None])
+            out.append(x)
+        return self.model.positions(np.vstack(out), np.full(len(out), self.altitude[i]))

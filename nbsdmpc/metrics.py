@@ -1,0 +1,111 @@
+"""Metrics of a run (DESIGN section 4.2). Safety figures come from the continuous-time checker.
+
+Energy model (multirotor, momentum theory plus parasitic drag), per drone and sample k:
+    thrust  T_k = m (a_k + g e_z) + drag |v_k| v_k            (N; a_k from the sampled velocities)
+    power   P_k = P_hover (|T_k| / (m g))^(3/2) + drag |v_k|^3   (W)
+    energy  = sum_k P_k dt over the run, summed over the fleet, in kJ.
+m = energy.mass, P_hover = energy.hover_power, drag = energy.drag from the scenario. The unicycle flies
+level, so its a_k is horizontal. Tracking error is the mean over drones and samples of the distance to the
+reference slot. A drone has arrived when it is within goal_tolerance of its reference; the mission time is
+the first time after the last keyframe's arrival from which every drone stays arrived to the end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .safety import SafetyReport
+from .simulate import Result
+
+GRAVITY = 9.81
+
+
+def energy_per_drone_j(result: Result) -> np.ndarray:
+    """(N,) energy each drone used over the run (J), by the power model above."""
+    e = result.scenario.energy
+    v = result.velocities
+    if len(v) < 2:
+        return np.zeros(v.shape[1])
+    dt = result.scenario.dt
+    a = np.diff(v, axis=0) / dt  # (K, N, 3)
+    vk = v[:-1]
+    speed = np.linalg.norm(vk, axis=2, keepdims=True)
+    thrust = e.mass * (a + np.array([0.0, 0.0, GRAVITY])) + e.drag * speed * vk
+    power = e.hover_power * (np.linalg.norm(thrust, axis=2) / (e.mass * GRAVITY)) ** 1.5 + e.drag * speed[..., 0] ** 3
+    return power.sum(axis=0) * dt
+
+
+def tracking_errors(result: Result) -> np.ndarray:
+    """(K+1, N) distance of every drone to its reference at every sample."""
+    return np.linalg.norm(result.positions - result.references, axis=2)
+
+
+def mission_time(result: Result) -> float | None:
+    """First time >= the last arrival from which all drones stay within goal_tolerance; None if never."""
+    arrived = tracking_errors(result).max(axis=1) <= result.scenario.goal_tolerance
+    eligible = result.t >= result.reference.final_arrival - 1e-9
+    ok = arrived & eligible
+    if not ok[-1]:
+        return None
+    failing = np.flatnonzero(~ok)
+    first = failing[-1] + 1 if len(failing) else 0
+    return float(result.t[first])
+
+
+def path_lengths(result: Result) -> np.ndarray:
+    """(N,) flown path length of each drone: sum of sample-to-sample chords (O(dt^2) short of the arc)."""
+    return np.linalg.norm(np.diff(result.positions, axis=0), axis=2).sum(axis=0)
+
+
+def compute(result: Result, safety: SafetyReport) -> dict:
+    """The metrics.json object of a run."""
+    s = result.scenario
+    infos = result.infos
+    step_times = np.array([i.compute_time_s for i in infos]) if infos else np.zeros(0)
+    agent_ms = np.concatenate([i.agent_solve_s for i in infos]) * 1e3 if infos else np.zeros(0)
+    errors = tracking_errors(result)
+    t_mission = mission_time(result)
+    energy = energy_per_drone_j(result)
+    failures = int(sum(i.solver_failures for i in infos)) + result.invalid_inputs
+    iterations = np.array([i.iterations for i in infos]) if infos else np.zeros(0)
+    r = np.array(s.r)
+    effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt if len(result.inputs) else np.zeros(s.n_agents)
+    metrics = {
+        "energy_kj": float(energy.sum() / 1e3),
+        "tracking_error_m": float(errors.mean()),
+        "collision_rate_pct": float(safety.collision_rate_pct),
+        "min_separation_m": _finite(safety.min_separation_m),
+        "compute_time_per_step_s": _mean(step_times),
+        "compute_time_per_agent_ms": _mean(agent_ms),
+        "path_length_m": float(path_lengths(result).mean()),
+        "mission_time_s": t_mission,
+        "success": bool(result.complete and safety.ok and t_mission is not None),
+        "solver_failures": failures,
+        "n_agents": s.n_agents,
+        "steps": int(len(result.t) - 1),
+        "complete": bool(result.complete),
+        "collision_pairs": int(safety.n_collision_pairs),
+        "min_obstacle_clearance_m": _finite(safety.min_obstacle_clearance_m),
+        "safety_violations": len(safety.violations),
+        "final_tracking_error_max_m": float(errors[-1].max()),
+        "energy_per_drone_kj_mean": float(energy.mean() / 1e3),
+        "control_effort_mean": float(effort.mean()),
+        "compute_time_per_step_p95_s": _pct(step_times, 95),
+        "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
+    }
+    if iterations.size and iterations.max() > 1:
+        metrics["bargaining_iterations_mean"] = float(iterations.mean())
+    return metrics
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(x.mean()) if x.size else 0.0
+
+
+def _pct(x: np.ndarray, q: float) -> float:
+    return float(np.percentile(x, q)) if x.size else 0.0
+
+
+def _finite(x: float) -> float | None:
+    """JSON has no inf: None stands for 'no pair / no obstacle'."""
+    return float(x) if np.isfinite(x) else None

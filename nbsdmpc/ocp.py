@@ -1,0 +1,255 @@
+"""The local finite-horizon OCP of one drone, built once per shape and solved warm many times.
+
+Multiple shooting over H steps (decision variables X_0..X_H, U_0..U_{H-1}); everything that changes
+between solves is a parameter: the state, the last input, the reference, the neighbours' predicted
+positions, the obstacles and the penalty weight 1/sigma. Costs (seed 003, DESIGN section 3):
+
+    J   = sum_{h=1..H} q ||p_ref(h) - p(h)||^2 + sum_{h=0..H-1} ||u(h)||_R^2
+    P   = sum of max(0, g_c)^2 over collision (ellipsoidal, Theta = diag(1, 1, c)), obstacle,
+          workspace and (optionally) communication-range constraints g_c <= 0
+    Jhat = J + P / sigma
+
+The h = 0 tracking term of the seed is a constant (the current position) and is left out. Collision
+and obstacle terms use an inflated radius d_safe (1 + margin) so the exterior penalty pushes drones
+apart before the true limit is reached.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from .models import Model
+
+SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+
+
+@dataclass(frozen=True)
+class OCPShape:
+    """Everything fixed when the NLP is built; one solver per distinct shape."""
+
+    horizon: int
+    max_neighbors: int
+    max_obstacles: int
+    q: float
+    r: tuple[float, ...]
+    d_safe: float
+    downwash: float
+    margin: float
+    d_com: float
+    workspace_min: tuple[float, float, float]
+    workspace_max: tuple[float, float, float]
+    max_iter: int = 200
+    tol: float = 1e-6
+
+
+@dataclass(frozen=True)
+class LocalProblem:
+    """The data of one agent's solve. Arrays are horizon-aligned: row h-1 is time k+h, h = 1..H."""
+
+    agent: int
+    x0: np.ndarray  # (nx,)
+    u_prev: np.ndarray  # (nu,) input applied in the previous control step
+    altitude: float
+    p_ref: np.ndarray  # (H, 3)
+    neighbors: np.ndarray  # (M, H, 3) predicted positions, unused rows anywhere
+    neighbor_mask: np.ndarray  # (M,) 1 = active collision term
+    connect_mask: np.ndarray  # (M,) 1 = keep within d_com of this neighbour
+    obstacles: np.ndarray  # (O, H, 3) obstacle centres over the horizon
+    obstacle_radius: np.ndarray  # (O,)
+    obstacle_cylinder: np.ndarray  # (O,) 1 = vertical cylinder (horizontal distance), 0 = sphere
+    obstacle_mask: np.ndarray  # (O,)
+    sigma_inv: float  # penalty weight 1/sigma
+    new_step: bool = True  # True: shift the warm start by one control step; False: same step again
+
+
+@dataclass(frozen=True)
+class LocalSolution:
+    agent: int
+    success: bool
+    status: str
+    states: np.ndarray  # (H+1, nx) planned states, row 0 = x0
+    inputs: np.ndarray  # (H, nu)
+    positions: np.ndarray  # (H+1, 3)
+    J: float  # tracking + effort cost
+    P: float  # penalty
+    Jhat: float  # J + sigma_inv P
+    solve_time_s: float
+    iterations: int
+
+
+class LocalOCP:
+    """The NLP of one agent for a given model and shape, with per-agent warm starts."""
+
+    def __init__(self, model: Model, shape: OCPShape):
+        self.model, self.shape = model, shape
+        self._build()
+        self._warm: dict[int, dict[str, np.ndarray]] = {}
+
+    # ---- construction ----
+    def _build(self) -> None:
+        m, s = self.model, self.shape
+        H, M, O, nx, nu = s.horizon, s.max_neighbors, s.max_obstacles, m.nx, m.nu
+        X = ca.SX.sym("X", nx, H + 1)
+        U = ca.SX.sym("U", nu, H)
+        par = _Params(nx, nu, H, M, O)
+        p = par.symbols
+
+        theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
+        d_plan = s.d_safe * (1.0 + s.margin)
+        lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
+        R = ca.DM(s.r)
+
+        J, P = 0, 0
+        g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
+        du = m.du_max
+        rate_rows = np.isfinite(du)
+        for h in range(H):
+            g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]))
+            lbg.append(np.zeros(nx))
+            ubg.append(np.zeros(nx))
+            prev = p["u_prev"] if h == 0 else U[:, h - 1]
+            if rate_rows.any():
+                rows = np.flatnonzero(rate_rows).tolist()
+                g.append((U[:, h] - prev)[rows])
+                lbg.append(-du[rate_rows])
+                ubg.append(du[rate_rows])
+            for expr, low, high in m.sym_path_constraints(X[:, h], U[:, h]):
+                g.append(expr)
+                lbg.append(np.atleast_1d(low))
+                ubg.append(np.atleast_1d(high))
+            J += ca.sumsqr(ca.sqrt(R) * U[:, h])
+
+            pos = m.sym_position(X[:, h + 1], p["altitude"])
+            J += s.q * ca.sumsqr(p["p_ref"][:, h] - pos)
+            for j in range(M):
+                rel = theta_inv * (pos - p["nbr"][j][:, h])
+                dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
+                P += p["nbr_mask"][j] * ca.fmax(0, d_plan - dist) ** 2
+                gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
+                P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
+            for o in range(O):
+                rel = pos - p["obs"][o][:, h]
+                flat = ca.vertcat(rel[0], rel[1], (1 - p["obs_cyl"][o]) * rel[2])
+                clearance = ca.sqrt(ca.sumsqr(flat) + 1e-9) - p["obs_r"][o]
+                P += p["obs_mask"][o] * ca.fmax(0, s.margin * s.d_safe - clearance) ** 2
+            P += ca.sumsqr(ca.fmax(0, lo - pos)) + ca.sumsqr(ca.fmax(0, pos - hi))
+
+        w = ca.vertcat(ca.vec(X), ca.vec(U))
+        pvec = par.vector
+        nlp = {"x": w, "p": pvec, "f": J + p["sigma_inv"] * P, "g": ca.vertcat(*g)}
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": s.max_iter,
+            "ipopt.tol": s.tol,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_strategy": "adaptive",
+        }
+        self.solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
+        self.costs = ca.Function("costs", [w, pvec], [J, P])
+        self.params = par
+        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
+        xlb, xub = m.x_bounds
+        ulb, uub = m.u_bounds
+        self.lbw = np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)])
+        self.ubw = np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)])
+        self.nw = w.shape[0]
+
+    # ---- solving ----
+    def solve(self, prob: LocalProblem) -> LocalSolution:
+        """Solve one agent's NLP, warm-started from its last solution (shifted when `new_step`)."""
+        H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
+        pvec = self.params.pack(prob)
+        warm = self._initial_guess(prob)
+        start = time.perf_counter()
+        sol = self.solver(
+            x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=pvec,
+            lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+        )
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        success = bool(stats.get("success", False)) or status in SUCCESS_STATUSES
+        success = success and bool(np.all(np.isfinite(w)))
+        states = w[: nx * (H + 1)].reshape(H + 1, nx)
+        inputs = w[nx * (H + 1):].reshape(H, nu)
+        J, P = (float(v) for v in self.costs(w, pvec))
+        if success:
+            self._warm[prob.agent] = {
+                "x": w, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()
+            }
+        else:
+            self._warm.pop(prob.agent, None)
+        positions = self.model.positions(states, np.full(H + 1, prob.altitude))
+        return LocalSolution(
+            agent=prob.agent, success=success, status=status, states=states, inputs=inputs,
+            positions=positions, J=J, P=P, Jhat=J + prob.sigma_inv * P, solve_time_s=elapsed,
+            iterations=int(stats.get("iter_count", -1)),
+        )
+
+    def _initial_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
+        """Last solution (shifted by one step for a new control step), else rest at x0."""
+        H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
+        ng = len(self.lbg)
+        last = self._warm.get(prob.agent)
+        if last is None:
+            X = np.tile(prob.x0, H + 1)
+            U = np.tile(np.clip(prob.u_prev, *self.model.u_bounds), H)
+            return {"x": np.concatenate([X, U]), "lam_x": np.zeros(self.nw), "lam_g": np.zeros(ng)}
+        if not prob.new_step:
+            return last
+        return {"x": _shift(last["x"], nx, nu, H, prob.x0), "lam_x": _shift_duals(last["lam_x"], nx, nu, H),
+                "lam_g": np.zeros(ng) if len(last["lam_g"]) != ng else last["lam_g"]}
+
+
+def _shift(w: np.ndarray, nx: int, nu: int, H: int, x0: np.ndarray) -> np.ndarray:
+    """Shift a multiple-shooting guess one step forward, repeating the last state and input."""
+    X = w[: nx * (H + 1)].reshape(H + 1, nx)
+    U = w[nx * (H + 1):].reshape(H, nu)
+    X = np.vstack([X[1:], X[-1:]])
+    X[0] = x0
+    U = np.vstack([U[1:], U[-1:]])
+    return np.concatenate([X.ravel(), U.ravel()])
+
+
+def _shift_duals(lam: np.ndarray, nx: int, nu: int, H: int) -> np.ndarray:
+    X = lam[: nx * (H + 1)].reshape(H + 1, nx)
+    U = lam[nx * (H + 1):].reshape(H, nu)
+    return np.concatenate([np.vstack([X[1:], X[-1:]]).ravel(), np.vstack([U[1:], U[-1:]]).ravel()])
+
+
+class _Params:
+    """Layout of the parameter vector p: named symbolic slices and the matching numeric packing."""
+
+    def __init__(self, nx: int, nu: int, H: int, M: int, O: int):
+        self.H, self.M, self.O = H, M, O
+        self.sizes = {
+            "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
+            "conn_mask": M, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
+        }
+        self.vector = ca.SX.sym("p", sum(self.sizes.values()))
+        self.symbols: dict = {}
+        offset = 0
+        for name, size in self.sizes.items():
+            self.symbols[name] = self.vector[offset:offset + size]
+            offset += size
+        sym = self.symbols
+        sym["p_ref"] = ca.reshape(sym["p_ref"], 3, H)
+        sym["nbr"] = [ca.reshape(sym["nbr"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
+        sym["obs"] = [ca.reshape(sym["obs"][3 * H * o:3 * H * (o + 1)], 3, H) for o in range(O)]
+
+    def pack(self, prob: LocalProblem) -> np.ndarray:
+        """The numeric p for one problem (column-major 3 x H blocks to match ca.reshape)."""
+        return np.concatenate([
+            prob.x0, prob.u_prev, [prob.altitude], prob.p_ref.ravel(),
+            np.asarray(prob.neighbors, float).reshape(self.M, self.H, 3).ravel(),
+            prob.neighbor_mask, prob.connect_mask,
+            np.asarray(prob.obstacles, float).reshape(self.O, self.H, 3).ravel(),
+            prob.obstacle_radius, prob.obstacle_cylinder, prob.obstacle_mask, [prob.sigma_inv],
+        ])

@@ -1,0 +1,60 @@
+"""The Planner protocol every planner implements, its per-step report, and the registry by name.
+
+Planners are found through the entry-point group `nbsdmpc.planners`, so a third party adds one by
+declaring an entry point; the core never imports `baselines`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+from typing import TYPE_CHECKING, Protocol
+
+import numpy as np
+
+from .errors import InputError, did_you_mean
+
+if TYPE_CHECKING:
+    from .reference import Reference
+    from .scenario import Scenario
+
+ENTRY_POINT_GROUP = "nbsdmpc.planners"
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What a planner reports for one control step."""
+
+    compute_time_s: float  # wall time of the whole fleet's planning in this step
+    agent_solve_s: np.ndarray  # (N,) time each agent's local solves took in this step
+    solver_failures: int  # agents whose solve failed and that flew the fallback
+    predictions: np.ndarray  # (N, H+1, 3) the plans' positions from this step on
+    iterations: int = 1  # bargaining iterations (1 for non-iterative planners)
+    log: tuple[dict, ...] = field(default=())  # per-iteration, per-agent rows (bargaining.csv)
+
+
+class Planner(Protocol):
+    name: str
+
+    def reset(self, scenario: "Scenario", reference: "Reference", rng: np.random.Generator) -> None:
+        """Prepare for a new run (build solvers once here)."""
+
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        """Inputs (N, nu) for control step k from the states (N, nx) and the inputs applied at k - 1."""
+
+    def close(self) -> None:
+        """Release worker processes."""
+
+
+def planner_names() -> list[str]:
+    return sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
+
+
+def make_planner(name: str, **options) -> Planner:
+    """The planner registered as `name`; InputError with a did-you-mean for unknown names."""
+    found = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
+    if not found:
+        names = planner_names()
+        raise InputError(f"--planner: unknown planner \"{name}\"{did_you_mean(name, names)}; "
+                         f"expected one of {', '.join(names) or '(none installed: pip install -e .)'}")
+    return found[0].load()(**options)

@@ -1,0 +1,93 @@
+"""The run directory of DESIGN section 4.2, written atomically (temp file + rename).
+
+trajectory.csv is written first, then checked by the independent checker from the file itself, so
+metrics.json reports exactly what `nbsdmpc check DIR` finds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, metrics, safety
+from .simulate import Result
+from .trajectory import Trajectory, write_csv
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write `text` to `path` through a temp file in the same directory and an atomic rename."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: Path, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+
+
+def versions() -> dict:
+    """Library and machine versions recorded with every result."""
+    import casadi
+    import scipy
+    return {"nbsdmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
+            "scipy": scipy.__version__, "casadi": casadi.__version__, "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()}
+
+
+def trajectory_of(result: Result) -> Trajectory:
+    model = result.scenario.make_model()
+    inputs = result.inputs
+    held = np.concatenate([inputs, inputs[-1:]]) if len(inputs) else model.rest_inputs(result.scenario.n_agents)[None]
+    extra = np.stack([model.extra(x, u) for x, u in zip(result.states, held)])
+    return Trajectory(t=result.t, positions=result.positions, velocities=result.velocities, extra=extra,
+                      extra_columns=model.extra_columns)
+
+
+def run_info(result: Result) -> dict:
+    """run.json without metrics: what ran, and what the checker needs to re-check the trajectory."""
+    s = result.scenario
+    return {
+        "scenario": s.name, "planner": result.planner, "model": s.model_name, "dt": s.dt,
+        "d_safe": s.d_safe, "downwash": s.downwash, "n_agents": s.n_agents, "seed": s.seed,
+        "versions": versions(), "horizon": s.horizon, "duration": s.duration, "source": s.source,
+        "complete": result.complete, "steps": int(len(result.t) - 1),
+        "workspace": {"min": s.workspace_min.tolist(), "max": s.workspace_max.tolist()},
+        "obstacles": [o.to_dict() for o in s.obstacles], "limits": dict(s.limits),
+        "goal_tolerance": s.goal_tolerance, "assignment": s.assignment,
+        "show_arrivals": list(result.reference.arrivals),
+        "planner_settings": s.planner_settings(result.planner),
+    }
+
+
+def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
+    """Write trajectory.csv, run.json and metrics.json (+ bargaining.csv when the planner logged one)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "trajectory.csv", trajectory_of(result))
+    info = run_info(result)
+    write_json(out / "run.json", {**info, "metrics": None})  # the checker reads it; metrics follow
+    report = safety.check_run(out)
+    values = metrics.compute(result, report)
+    write_json(out / "metrics.json", values)
+    write_json(out / "safety.json", report.to_dict())
+    write_json(out / "run.json", {**info, "metrics": values})
+    return values, report
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serializable: {type(obj).__name__}")

@@ -1,0 +1,86 @@
+"""Closed-loop receding-horizon simulation: plan, apply the first input to the plant, log, repeat.
+
+The plant is the model's exact discrete map. Inputs a planner returns are checked: non-finite inputs
+are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
+the input box. SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from . import reference as reference_mod
+from .planning import Planner, StepInfo
+from .reference import Reference
+from .scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Result:
+    """Everything a run produced. Row k of `inputs` was applied on [t_k, t_k+1)."""
+
+    scenario: Scenario
+    planner: str
+    reference: Reference
+    t: np.ndarray  # (K+1,)
+    states: np.ndarray  # (K+1, N, nx)
+    inputs: np.ndarray  # (K, N, nu)
+    positions: np.ndarray  # (K+1, N, 3)
+    velocities: np.ndarray  # (K+1, N, 3)
+    references: np.ndarray  # (K+1, N, 3)
+    infos: tuple[StepInfo, ...]
+    complete: bool  # False when interrupted before the scenario's duration
+    invalid_inputs: int  # planner outputs replaced because they were not finite
+
+
+def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = None,
+             n_steps: int | None = None) -> Result:
+    """Run `planner` in closed loop for the scenario's duration (or `n_steps`)."""
+    model = scenario.make_model()
+    reference = reference_mod.build(scenario)
+    n_steps = scenario.n_steps if n_steps is None else n_steps
+    first_targets = reference.positions(scenario.dt)[0]
+    x = model.initial_states(scenario.starts, first_targets + (first_targets == scenario.starts) * 1e-9)
+    u_prev = model.rest_inputs(scenario.n_agents)
+    lb, ub = model.u_bounds
+    states, inputs, infos, invalid = [x], [], [], 0
+    planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
+    show = sys.stderr.isatty() if progress is None else progress
+    complete = True
+    try:
+        for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
+                      unit="step", leave=False):
+            u, info = planner.step(k, x, u_prev)
+            bad = ~np.all(np.isfinite(u), axis=1)
+            if bad.any():
+                invalid += int(bad.sum())
+                u = np.where(bad[:, None], model.brake(x, u_prev), u)
+            u = np.clip(u, lb, ub)
+            x = model.step(x, u)
+            states.append(x)
+            inputs.append(u)
+            infos.append(info)
+            u_prev = u
+    except KeyboardInterrupt:
+        complete = False
+    finally:
+        planner.close()
+    return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid)
+
+
+def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid) -> Result:
+    states = np.asarray(states)
+    inputs = np.asarray(inputs).reshape(len(states) - 1, scenario.n_agents, model.nu)
+    altitude = scenario.starts[:, 2]
+    held = np.concatenate([inputs, inputs[-1:]]) if len(inputs) else model.rest_inputs(scenario.n_agents)[None]
+    t = np.arange(len(states)) * scenario.dt
+    return Result(
+        scenario=scenario, planner=name, reference=reference, t=t, states=states, inputs=inputs,
+        positions=np.stack([model.positions(s, altitude) for s in states]),
+        velocities=np.stack([model.velocities(s, u) for s, u in zip(states, held)]),
+        references=reference.positions(t), infos=tuple(infos), complete=complete, invalid_inputs=invalid,
+    )
