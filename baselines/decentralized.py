@@ -31,8 +31,7 @@ class DecentralizedMPC:
     def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
         fleet = self.fleet
         start = time.perf_counter()
-        predictions = fleet.shifted_predictions(states)
-        neighbors = fleet.neighbors(predictions[:, 0], predictions)
+        predictions, neighbors = fleet.begin_step(k, states)
         problems = fleet.problems(k, states, u_prev, predictions, neighbors, self.sigma_inv, new_step=True)
         solutions = fleet.solve(problems)
         inputs, failures = fleet.accept(states, solutions)

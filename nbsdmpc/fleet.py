@@ -108,6 +108,32 @@ class Fleet:
         self.plan_inputs: np.ndarray | None = None  # (N, H, nu) last accepted plans
         self.plan_positions: np.ndarray | None = None  # (N, H+1, 3)
         self.plan_used = np.zeros(self.n, int)  # steps each plan has been flown without a new solve
+        self.detour_until = np.full(self.n, -1)  # last step of each drone's detour (deadlock rule)
+        self.detour_point = np.zeros((self.n, 3))
+        self.detours = 0  # how many detours were started
+
+    def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Shifted predictions and neighbours for step k; starts detours for stuck drones."""
+        predictions = self.shifted_predictions(states)
+        self._update_detours(k, predictions)
+        return predictions, self.neighbors(predictions[:, 0], predictions)
+
+    def _update_detours(self, k: int, predictions: np.ndarray) -> None:
+        """The deadlock rule of the module docstring."""
+        if self.plan_positions is None:
+            return
+        d = self.scenario.d_safe
+        here = predictions[:, 0]
+        ahead = self.reference.positions((k + self.H) * self.scenario.dt)[0] - here
+        moving = np.linalg.norm(self.plan_positions[:, -1] - self.plan_positions[:, 0], axis=1)
+        stuck = (moving < d / 4) & (np.linalg.norm(ahead, axis=1) > d) & (self.detour_until < k)
+        for i in np.flatnonzero(stuck):
+            direction = ahead[i, :2] / np.linalg.norm(ahead[i, :2]) if np.linalg.norm(ahead[i, :2]) > 0 else [1, 0]
+            right = np.array([direction[1], -direction[0]])
+            self.detour_point[i] = here[i]
+            self.detour_point[i, :2] += 2 * d * (np.asarray(direction) + right) / np.sqrt(2)
+            self.detour_until[i] = k + self.H
+            self.detours += 1
 
     def close(self) -> None:
         self.executor.close()
@@ -168,6 +194,8 @@ class Fleet:
         """The local problems of `agents` (default all) against the given neighbour predictions."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
         refs = self.reference.positions(times)  # (H, N, 3)
+        detour = self.detour_until >= k
+        refs[:, detour] = self.detour_point[detour]
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
