@@ -96,7 +96,7 @@ class Fleet:
         self.n = scenario.n_agents
         self.M = min(settings.max_neighbors, self.n - 1)
         self.O = len(scenario.obstacles)
-        shape = OCPShape(
+        self.shape = shape = OCPShape(
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
@@ -126,7 +126,8 @@ class Fleet:
         here = predictions[:, 0]
         ahead = self.reference.positions((k + self.H) * self.scenario.dt)[0] - here
         moving = np.linalg.norm(self.plan_positions[:, -1] - self.plan_positions[:, 0], axis=1)
-        stuck = (moving < d / 4) & (np.linalg.norm(ahead, axis=1) > d) & (self.detour_until < k)
+        planned_for_reference = self.detour_until < k - 1  # the last plan aimed at the true reference
+        stuck = (moving < d / 4) & (np.linalg.norm(ahead, axis=1) > d) & planned_for_reference
         for i in np.flatnonzero(stuck):
             direction = ahead[i, :2] / np.linalg.norm(ahead[i, :2]) if np.linalg.norm(ahead[i, :2]) > 0 else [1, 0]
             right = np.array([direction[1], -direction[0]])

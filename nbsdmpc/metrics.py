@@ -93,7 +93,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "compute_time_per_step_p95_s": _pct(step_times, 95),
         "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
     }
-    if iterations.size and iterations.max() > 1:
+    if any(i.log is not None for i in infos):
         metrics["bargaining_iterations_mean"] = float(iterations.mean())
     return metrics
 

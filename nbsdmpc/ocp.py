@@ -17,7 +17,7 @@ apart before the true limit is reached.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import numpy as np
@@ -81,117 +81,177 @@ class LocalSolution:
     iterations: int
 
 
+@dataclass(frozen=True)
+class Formulation:
+    """The symbolic NLP of one agent: decision vector w, parameters p, costs J and P, constraints."""
+
+    w: ca.SX
+    p: ca.SX
+    J: ca.SX
+    P: ca.SX
+    g: ca.SX
+    lbg: np.ndarray
+    ubg: np.ndarray
+    lbw: np.ndarray
+    ubw: np.ndarray
+    params: "_Params"
+
+
+def formulate(model: Model, shape: OCPShape) -> Formulation:
+    """Build the multiple-shooting NLP of the module docstring."""
+    m, s = model, shape
+    H, M, O, nx, nu = s.horizon, s.max_neighbors, s.max_obstacles, m.nx, m.nu
+    X = ca.SX.sym("X", nx, H + 1)
+    U = ca.SX.sym("U", nu, H)
+    par = _Params(nx, nu, H, M, O)
+    p = par.symbols
+
+    theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
+    d_plan = s.d_safe * (1.0 + s.margin)
+    lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
+    R = ca.DM(s.r)
+
+    J, P = 0, 0
+    g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
+    du = m.du_max
+    rate_rows = np.flatnonzero(np.isfinite(du)).tolist()
+    for h in range(H):
+        g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]))
+        lbg.append(np.zeros(nx))
+        ubg.append(np.zeros(nx))
+        prev = p["u_prev"] if h == 0 else U[:, h - 1]
+        if rate_rows:
+            g.append((U[:, h] - prev)[rate_rows])
+            lbg.append(-du[rate_rows])
+            ubg.append(du[rate_rows])
+        for expr, low, high in m.sym_path_constraints(X[:, h], U[:, h]):
+            g.append(expr)
+            lbg.append(np.atleast_1d(low))
+            ubg.append(np.atleast_1d(high))
+        J += ca.sumsqr(ca.sqrt(R) * U[:, h])
+
+        pos = m.sym_position(X[:, h + 1], p["altitude"])
+        J += s.q * ca.sumsqr(p["p_ref"][:, h] - pos)
+        for j in range(M):
+            rel = theta_inv * (pos - p["nbr"][j][:, h])
+            dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
+            P += p["nbr_mask"][j] * ca.fmax(0, d_plan - dist) ** 2
+            gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
+            P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
+        for o in range(O):
+            rel = pos - p["obs"][o][:, h]
+            flat = ca.vertcat(rel[0], rel[1], (1 - p["obs_cyl"][o]) * rel[2])
+            clearance = ca.sqrt(ca.sumsqr(flat) + 1e-9) - p["obs_r"][o]
+            P += p["obs_mask"][o] * ca.fmax(0, s.margin * s.d_safe - clearance) ** 2
+        P += ca.sumsqr(ca.fmax(0, lo - pos)) + ca.sumsqr(ca.fmax(0, pos - hi))
+
+    xlb, xub = m.x_bounds
+    ulb, uub = m.u_bounds
+    return Formulation(
+        w=ca.vertcat(ca.vec(X), ca.vec(U)), p=par.vector, J=J, P=P, g=ca.vertcat(*g),
+        lbg=np.concatenate(lbg), ubg=np.concatenate(ubg),
+        lbw=np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)]),
+        ubw=np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)]), params=par,
+    )
+
+
+class LocalCosts:
+    """J and P of given plans against given problems, without solving (NBS disagreement, logs)."""
+
+    def __init__(self, model: Model, shape: OCPShape):
+        form = formulate(model, shape)
+        self.params = form.params
+        self.function = ca.Function("costs", [form.w, form.p], [form.J, form.P])
+
+    def __call__(self, prob: LocalProblem, states: np.ndarray, inputs: np.ndarray) -> tuple[float, float]:
+        w = np.concatenate([np.ravel(states), np.ravel(inputs)])
+        J, P = self.function(w, self.params.pack(prob))
+        return float(J), float(P)
+
+
 class LocalOCP:
     """The NLP of one agent for a given model and shape, with per-agent warm starts."""
 
     def __init__(self, model: Model, shape: OCPShape):
         self.model, self.shape = model, shape
-        self._build()
-        self._warm: dict[int, dict[str, np.ndarray]] = {}
-
-    # ---- construction ----
-    def _build(self) -> None:
-        m, s = self.model, self.shape
-        H, M, O, nx, nu = s.horizon, s.max_neighbors, s.max_obstacles, m.nx, m.nu
-        X = ca.SX.sym("X", nx, H + 1)
-        U = ca.SX.sym("U", nu, H)
-        par = _Params(nx, nu, H, M, O)
-        p = par.symbols
-
-        theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
-        d_plan = s.d_safe * (1.0 + s.margin)
-        lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
-        R = ca.DM(s.r)
-
-        J, P = 0, 0
-        g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
-        du = m.du_max
-        rate_rows = np.isfinite(du)
-        for h in range(H):
-            g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]))
-            lbg.append(np.zeros(nx))
-            ubg.append(np.zeros(nx))
-            prev = p["u_prev"] if h == 0 else U[:, h - 1]
-            if rate_rows.any():
-                rows = np.flatnonzero(rate_rows).tolist()
-                g.append((U[:, h] - prev)[rows])
-                lbg.append(-du[rate_rows])
-                ubg.append(du[rate_rows])
-            for expr, low, high in m.sym_path_constraints(X[:, h], U[:, h]):
-                g.append(expr)
-                lbg.append(np.atleast_1d(low))
-                ubg.append(np.atleast_1d(high))
-            J += ca.sumsqr(ca.sqrt(R) * U[:, h])
-
-            pos = m.sym_position(X[:, h + 1], p["altitude"])
-            J += s.q * ca.sumsqr(p["p_ref"][:, h] - pos)
-            for j in range(M):
-                rel = theta_inv * (pos - p["nbr"][j][:, h])
-                dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
-                P += p["nbr_mask"][j] * ca.fmax(0, d_plan - dist) ** 2
-                gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
-                P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
-            for o in range(O):
-                rel = pos - p["obs"][o][:, h]
-                flat = ca.vertcat(rel[0], rel[1], (1 - p["obs_cyl"][o]) * rel[2])
-                clearance = ca.sqrt(ca.sumsqr(flat) + 1e-9) - p["obs_r"][o]
-                P += p["obs_mask"][o] * ca.fmax(0, s.margin * s.d_safe - clearance) ** 2
-            P += ca.sumsqr(ca.fmax(0, lo - pos)) + ca.sumsqr(ca.fmax(0, pos - hi))
-
-        w = ca.vertcat(ca.vec(X), ca.vec(U))
-        pvec = par.vector
-        nlp = {"x": w, "p": pvec, "f": J + p["sigma_inv"] * P, "g": ca.vertcat(*g)}
+        form = formulate(model, shape)
+        nlp = {"x": form.w, "p": form.p, "f": form.J + form.params.symbols["sigma_inv"] * form.P, "g": form.g}
         opts = {
             "print_time": False,
             "ipopt.print_level": 0,
             "ipopt.sb": "yes",
-            "ipopt.max_iter": s.max_iter,
-            "ipopt.tol": s.tol,
+            "ipopt.max_iter": shape.max_iter,
+            "ipopt.tol": shape.tol,
             "ipopt.warm_start_init_point": "yes",
             "ipopt.mu_strategy": "adaptive",
         }
         self.solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
-        self.costs = ca.Function("costs", [w, pvec], [J, P])
-        self.params = par
-        self.lbg, self.ubg = np.concatenate(lbg), np.concatenate(ubg)
-        xlb, xub = m.x_bounds
-        ulb, uub = m.u_bounds
-        self.lbw = np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)])
-        self.ubw = np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)])
-        self.nw = w.shape[0]
+        self.costs = ca.Function("costs", [form.w, form.p], [form.J, form.P])
+        self.params = form.params
+        self.lbg, self.ubg, self.lbw, self.ubw = form.lbg, form.ubg, form.lbw, form.ubw
+        self.nw = form.w.shape[0]
+        self._warm: dict[int, dict[str, np.ndarray]] = {}
 
     # ---- solving ----
     def solve(self, prob: LocalProblem) -> LocalSolution:
-        """Solve one agent's NLP, warm-started from its last solution (shifted when `new_step`)."""
-        H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
+        """Solve one agent's NLP, warm-started from its last solution (shifted when `new_step`).
+
+        A plan that stalls (moves less than 5 % of the way to a reference more than d_safe / 2 away)
+        sits on a stationary point such as the unicycle's V = 0, where the heading has no gradient;
+        it is solved again from the model's pursuit guess and the lower Jhat is kept.
+        """
         pvec = self.params.pack(prob)
-        warm = self._initial_guess(prob)
+        best, warm = self._run(prob, pvec, self._initial_guess(prob))
+        if self._stalled(prob, best):
+            other, other_warm = self._run(prob, pvec, self._pursuit_guess(prob))
+            spent = best.solve_time_s + other.solve_time_s
+            if other.success and (not best.success or other.Jhat < best.Jhat):
+                best, warm = other, other_warm
+            best = replace(best, solve_time_s=spent)
+        if best.success:
+            self._warm[prob.agent] = warm
+        else:
+            self._warm.pop(prob.agent, None)
+        return best
+
+    def _run(self, prob: LocalProblem, pvec: np.ndarray,
+             guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
+        H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         start = time.perf_counter()
         sol = self.solver(
-            x0=warm["x"], lam_x0=warm["lam_x"], lam_g0=warm["lam_g"], p=pvec,
+            x0=guess["x"], lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=pvec,
             lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
         )
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
-        success = bool(stats.get("success", False)) or status in SUCCESS_STATUSES
-        success = success and bool(np.all(np.isfinite(w)))
+        success = (bool(stats.get("success", False)) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(w)))
         states = w[: nx * (H + 1)].reshape(H + 1, nx)
         inputs = w[nx * (H + 1):].reshape(H, nu)
         J, P = (float(v) for v in self.costs(w, pvec))
-        if success:
-            self._warm[prob.agent] = {
-                "x": w, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()
-            }
-        else:
-            self._warm.pop(prob.agent, None)
         positions = self.model.positions(states, np.full(H + 1, prob.altitude))
-        return LocalSolution(
+        solution = LocalSolution(
             agent=prob.agent, success=success, status=status, states=states, inputs=inputs,
             positions=positions, J=J, P=P, Jhat=J + prob.sigma_inv * P, solve_time_s=elapsed,
             iterations=int(stats.get("iter_count", -1)),
         )
+        warm = {"x": w, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()}
+        return solution, warm
+
+    def _stalled(self, prob: LocalProblem, sol: LocalSolution) -> bool:
+        gap = float(np.linalg.norm(prob.p_ref[-1] - sol.positions[0]))
+        moved = float(np.linalg.norm(sol.positions[-1] - sol.positions[0]))
+        return gap > self.shape.d_safe / 2 and moved < 0.05 * gap
+
+    def _pursuit_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
+        """States and inputs of the model's pursuit law, zero multipliers."""
+        inputs = self.model.pursuit(prob.x0, prob.u_prev, prob.p_ref)
+        states = [np.asarray(prob.x0, float)]
+        for u in inputs:
+            states.append(self.model.step(states[-1], u)[0])
+        w = np.concatenate([np.ravel(states), inputs.ravel()])
+        return {"x": w, "lam_x": np.zeros(self.nw), "lam_g": np.zeros(len(self.lbg))}
 
     def _initial_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
         """Last solution (shifted by one step for a new control step), else rest at x0."""

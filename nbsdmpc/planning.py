@@ -6,7 +6,7 @@ declaring an entry point; the core never imports `baselines`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Protocol
 
@@ -30,7 +30,7 @@ class StepInfo:
     solver_failures: int  # agents whose solve failed and that flew the fallback
     predictions: np.ndarray  # (N, H+1, 3) the plans' positions from this step on
     iterations: int = 1  # bargaining iterations (1 for non-iterative planners)
-    log: tuple[dict, ...] = field(default=())  # per-iteration, per-agent rows (bargaining.csv)
+    log: np.ndarray | None = None  # NBS: rows of bargaining.csv (columns nbsdmpc.bargaining.COLUMNS)
 
 
 class Planner(Protocol):

@@ -71,18 +71,30 @@ def run_info(result: Result) -> dict:
 
 
 def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
-    """Write trajectory.csv, run.json and metrics.json (+ bargaining.csv when the planner logged one)."""
+    """Write trajectory.csv, run.json, metrics.json, safety.json (+ bargaining.csv for NBS-DMPC)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "trajectory.csv", trajectory_of(result))
     info = run_info(result)
     write_json(out / "run.json", {**info, "metrics": None})  # the checker reads it; metrics follow
     report = safety.check_run(out)
+    logs = [i.log for i in result.infos if i.log is not None]
+    if logs:
+        write_bargaining_csv(out / "bargaining.csv", np.vstack(logs))
     values = metrics.compute(result, report)
     write_json(out / "metrics.json", values)
     write_json(out / "safety.json", report.to_dict())
     write_json(out / "run.json", {**info, "metrics": values})
     return values, report
+
+
+def write_bargaining_csv(path: Path, rows: np.ndarray) -> None:
+    """bargaining.csv (DESIGN 4.2): step, iteration, agent as integers, then the costs and factors."""
+    from .bargaining import COLUMNS
+    ints = rows[:, :3].astype(np.int64)
+    body = "\n".join(
+        f"{a},{b},{c}," + ",".join(f"{v:.10g}" for v in rest) for (a, b, c), rest in zip(ints, rows[:, 3:]))
+    atomic_write_text(path, ",".join(COLUMNS) + "\n" + body + "\n")
 
 
 def _json_default(obj):

@@ -119,6 +119,10 @@ class Model(ABC):
     def initial_states(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         """(N, nx) states at rest at `start` (N, 3), facing `towards` where the model has a heading."""
 
+    @abstractmethod
+    def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
+        """(H, nu) inputs of a simple feedback law chasing p_ref (H, 3): an initial guess for the NLP."""
+
     def rest_inputs(self, n: int) -> np.ndarray:
         """(n, nu) the input 'at rest', u_{-1} for the first rate constraint."""
         lb, ub = self.u_bounds

@@ -68,6 +68,18 @@ class DoubleIntegrator(Model):
         a = self.limits["a_max"]
         return np.clip(-np.atleast_2d(states)[:, 3:6] / self.dt, -a, a)
 
+    def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
+        """A saturated PD law toward the reference: critically damped over about a second."""
+        a_max, v_max = self.limits["a_max"], self.limits["v_max"]
+        x = np.array(x0, float)
+        inputs = np.zeros((len(p_ref), 3))
+        for h, target in enumerate(p_ref):
+            a = 4.0 * (target - x[:3]) - 4.0 * x[3:]
+            a = np.clip(a, (-v_max - x[3:]) / self.dt, (v_max - x[3:]) / self.dt)
+            inputs[h] = np.clip(a, -a_max, a_max)
+            x = self.step(x, inputs[h])[0]
+        return inputs
+
     def initial_states(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         start = np.atleast_2d(start)
         return np.hstack([start, np.zeros_like(start)])

@@ -100,6 +100,22 @@ class Unicycle(Model):
         speed = np.clip(np.atleast_2d(u_prev)[:, 0] - self.limits["dv_max"], lb[0], ub[0])
         return np.column_stack([speed, np.zeros(len(speed))])
 
+    def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
+        """Turn toward the reference point and speed up when it lies ahead, within every limit."""
+        lim, dt = self.limits, self.dt
+        x, v = np.array(x0, float), float(u_prev[0])
+        inputs = np.zeros((len(p_ref), 2))
+        for h, target in enumerate(p_ref):
+            d = target[:2] - x[:2]
+            error = np.arctan2(np.sin(np.arctan2(d[1], d[0]) - x[2]), np.cos(np.arctan2(d[1], d[0]) - x[2]))
+            wanted = min(lim["v_max"], np.linalg.norm(d) / dt) if abs(error) < np.pi / 2 else lim["v_min"]
+            v = float(np.clip(wanted, v - lim["dv_max"], v + lim["dv_max"]))
+            v = float(np.clip(v, lim["v_min"], lim["v_max"]))
+            w_max = min(lim["omega_max"], self.lateral_accel_max / max(v, 1e-9))
+            inputs[h] = [v, np.clip(error / dt, -w_max, w_max)]
+            x = self.step(x, inputs[h])[0]
+        return inputs
+
     def initial_states(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
         d = np.atleast_2d(towards) - np.atleast_2d(start)
         heading = np.arctan2(d[:, 1], d[:, 0])
