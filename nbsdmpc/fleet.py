@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, did_you_mean
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
-from .reference import Reference
+from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
 
 
@@ -100,7 +100,8 @@ class Fleet:
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
-            max_iter=settings.max_iter, tol=settings.tol,
+            max_iter=settings.max_iter, tol=settings.tol, q_formation=scenario.q_formation, beta=scenario.beta,
+            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n)
@@ -194,12 +195,14 @@ class Fleet:
                  agents: np.ndarray | None = None) -> list[LocalProblem]:
         """The local problems of `agents` (default all) against the given neighbour predictions."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
-        refs = self.reference.positions(times)  # (H, N, 3)
+        true_refs = self.reference.positions(times)  # (H, N, 3)
+        refs = true_refs.copy()
         detour = self.detour_until >= k
         refs[:, detour] = self.detour_point[detour]
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
+        waypoints = self.reference.waypoints(times) if self.scenario.beta > 0 else None
         agents = np.arange(self.n) if agents is None else agents
         out = []
         for i in agents:
@@ -208,12 +211,18 @@ class Fleet:
             ids = neighbors[i]
             nbr[: len(ids)] = self._biased(predictions[i, 1:], predictions[ids, 1:])
             mask[: len(ids)] = 1.0
+            offset = None
+            if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
+                offset = np.zeros((self.M, self.H, 3))
+                offset[: len(ids)] = (true_refs[:, i][None] - true_refs[:, ids].transpose(1, 0, 2)
+                                      - (nbr[: len(ids)] - predictions[ids, 1:]))
             out.append(LocalProblem(
                 agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
                 p_ref=refs[:, i], neighbors=nbr, neighbor_mask=mask,
                 connect_mask=mask if self.settings.keep_connected else np.zeros(self.M),
                 obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
-                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), new_step=new_step,
+                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=offset,
+                waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
             ))
         return out
 

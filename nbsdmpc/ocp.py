@@ -9,6 +9,11 @@ positions, the obstacles and the penalty weight 1/sigma. Costs (seed 003, DESIGN
           workspace and (optionally) communication-range constraints g_c <= 0
     Jhat = J + P / sigma
 
+Optional terms, off by default: formation keeping (seed 000) q_f sum_h sum_j ||p_i - p_j - d_ij,ref||^2
+over the neighbours, with d_ij,ref the references' offset; temporal alignment (seed 003)
+beta sum_h (t_i - t_ref)^2 with t = (distance to the leg's waypoint) / v_ref for the drone and for its
+reference, i.e. being ahead of or behind the show's schedule.
+
 The h = 0 tracking term of the seed is a constant (the current position) and is left out. Collision
 and obstacle terms use an inflated radius d_safe (1 + margin) so the exterior penalty pushes drones
 apart before the true limit is reached.
@@ -44,6 +49,9 @@ class OCPShape:
     workspace_max: tuple[float, float, float]
     max_iter: int = 200
     tol: float = 1e-6
+    q_formation: float = 0.0  # q_f of seed 000's formation-keeping term (0 = off)
+    beta: float = 0.0  # beta of seed 003's temporal-alignment term (0 = off)
+    v_ref: float = 1.0  # m/s, converts distance-to-waypoint into time-to-waypoint for the beta term
 
 
 @dataclass(frozen=True)
@@ -63,6 +71,8 @@ class LocalProblem:
     obstacle_cylinder: np.ndarray  # (O,) 1 = vertical cylinder (horizontal distance), 0 = sphere
     obstacle_mask: np.ndarray  # (O,)
     sigma_inv: float  # penalty weight 1/sigma
+    neighbor_offset: np.ndarray | None = None  # (M, H, 3) desired p_i - neighbor parameter (formation term)
+    waypoint: np.ndarray | None = None  # (H, 3) the slot this leg heads for (temporal term)
     new_step: bool = True  # True: shift the warm start by one control step; False: same step again
 
 
@@ -138,6 +148,12 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
             P += p["nbr_mask"][j] * ca.fmax(0, d_plan - dist) ** 2
             gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
             P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
+            if s.q_formation > 0:
+                J += s.q_formation * p["nbr_mask"][j] * ca.sumsqr(pos - p["nbr"][j][:, h] - p["nbr_off"][j][:, h])
+        if s.beta > 0:
+            t_i = ca.sqrt(ca.sumsqr(pos - p["waypoint"][:, h]) + 1e-9) / s.v_ref
+            t_ref = ca.sqrt(ca.sumsqr(p["p_ref"][:, h] - p["waypoint"][:, h]) + 1e-9) / s.v_ref
+            J += s.beta * (t_i - t_ref) ** 2
         for o in range(O):
             rel = pos - p["obs"][o][:, h]
             flat = ca.vertcat(rel[0], rel[1], (1 - p["obs_cyl"][o]) * rel[2])
@@ -291,7 +307,7 @@ class _Params:
         self.H, self.M, self.O = H, M, O
         self.sizes = {
             "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
-            "conn_mask": M, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
+            "conn_mask": M, "nbr_off": 3 * H * M, "waypoint": 3 * H, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
         }
         self.vector = ca.SX.sym("p", sum(self.sizes.values()))
         self.symbols: dict = {}
@@ -302,6 +318,8 @@ class _Params:
         sym = self.symbols
         sym["p_ref"] = ca.reshape(sym["p_ref"], 3, H)
         sym["nbr"] = [ca.reshape(sym["nbr"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
+        sym["nbr_off"] = [ca.reshape(sym["nbr_off"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
+        sym["waypoint"] = ca.reshape(sym["waypoint"], 3, H)
         sym["obs"] = [ca.reshape(sym["obs"][3 * H * o:3 * H * (o + 1)], 3, H) for o in range(O)]
 
     def pack(self, prob: LocalProblem) -> np.ndarray:
@@ -310,6 +328,9 @@ class _Params:
             prob.x0, prob.u_prev, [prob.altitude], prob.p_ref.ravel(),
             np.asarray(prob.neighbors, float).reshape(self.M, self.H, 3).ravel(),
             prob.neighbor_mask, prob.connect_mask,
+            np.zeros(3 * self.H * self.M) if prob.neighbor_offset is None
+            else np.asarray(prob.neighbor_offset, float).reshape(self.M, self.H, 3).ravel(),
+            (prob.p_ref if prob.waypoint is None else np.asarray(prob.waypoint, float)).ravel(),
             np.asarray(prob.obstacles, float).reshape(self.O, self.H, 3).ravel(),
             prob.obstacle_radius, prob.obstacle_cylinder, prob.obstacle_mask, [prob.sigma_inv],
         ])

@@ -82,6 +82,18 @@ class Reference:
         return out
 
 
+    def waypoints(self, t) -> np.ndarray:
+        """(T, N, 3) where each drone's current leg ends (its slot at the leg's arrival); the reference
+        itself outside legs (holds, after the last arrival)."""
+        t = np.atleast_1d(np.asarray(t, float))
+        out = self.positions(t)
+        for leg in self.legs:
+            inside = (t >= leg.depart) & (t < leg.arrive)
+            if inside.any():
+                out[inside] = leg.target.at(np.array([leg.arrive]))[0]
+        return out
+
+
 def build(scenario: Scenario) -> Reference:
     """Assign the drones to the slots of each keyframe in turn and time the legs."""
     v_ref = REFERENCE_SPEED_FRACTION * scenario.make_model().v_max

@@ -88,6 +88,8 @@ class Scenario:
     energy: Energy
     q: float  # tracking weight
     r: tuple[float, ...]  # input weights, R = diag(r)
+    q_formation: float  # q_f, formation keeping with the neighbours (seed 000), 0 = off
+    beta: float  # temporal alignment with the show's schedule (seed 003), 0 = off
     goal_tolerance: float  # m: a drone has arrived when this close to its reference
     planner: dict = field(default_factory=dict)  # raw [planner.NAME] tables, validated by each planner
 
@@ -284,7 +286,7 @@ class _Reader:
                              choices=ASSIGNMENT_METHODS)
         obstacles = self.obstacles(raw)
         energy = self.energy(raw)
-        q, r = self.cost(raw, model)
+        q, r, q_formation, beta = self.cost(raw, model)
         planner = self.table(raw, "planner", "", tuple(raw.get("planner", {}) or ()))
         for key, value in planner.items():
             if not isinstance(value, dict):
@@ -294,7 +296,7 @@ class _Reader:
             name=name, description=description, source=self.source, model_name=model_name, dt=dt,
             horizon=horizon, duration=duration, seed=seed, limits=model.limits, d_safe=d_safe,
             downwash=downwash, workspace_min=ws_min, workspace_max=ws_max, starts=starts, show=show,
-            assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, goal_tolerance=goal_tolerance,
+            assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, q_formation=q_formation, beta=beta, goal_tolerance=goal_tolerance,
             planner=planner,
         )
         _Consistency(self, scenario, model).check()
@@ -394,13 +396,15 @@ class _Reader:
             drag=self.number(table, "drag", "energy.", default=0.02, low=0.0),
         )
 
-    def cost(self, raw: dict, model: Model) -> tuple[float, tuple[float, ...]]:
-        table = self.table(raw, "cost", "", ("q", "r"))
+    def cost(self, raw: dict, model: Model) -> tuple[float, tuple[float, ...], float, float]:
+        table = self.table(raw, "cost", "", ("q", "r", "formation", "temporal"))
         q = self.number(table, "q", "cost.", default=1.0, low=0.0, strict=True)
         r = self.vector(table, "r", "cost.", default=DEFAULT_R[model.name], length=model.nu)
         if np.any(r < 0):
             raise self.fail("cost.r", f"expected weights >= 0, got {r.tolist()}")
-        return q, tuple(float(v) for v in r)
+        q_formation = self.number(table, "formation", "cost.", default=0.0, low=0.0)
+        beta = self.number(table, "temporal", "cost.", default=0.0, low=0.0)
+        return q, tuple(float(v) for v in r), q_formation, beta
 
 
 @dataclass(frozen=True)

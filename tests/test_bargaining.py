@@ -73,3 +73,35 @@ def test_nbs_bad_settings(tmp_path, line, fragment):
     sc = scenario.load(write(tmp_path, TINY_UNICYCLE + f"\n[planner.nbs]\n{line}\n"))
     with pytest.raises(InputError, match=fragment):
         make_planner("nbs").reset(sc, build(sc), np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("terms", ["formation = 0.5", "temporal = 2.0", "formation = 0.5\ntemporal = 2.0"])
+def test_optional_cost_terms_run_and_stay_safe(tmp_path, terms):
+    text = CROSSING.replace("[assignment]", f"[cost]\n{terms}\n\n[assignment]") + "\n[planner.nbs]\nworkers = 1\n"
+    sc = scenario.load(write(tmp_path, text))
+    assert sc.q_formation > 0 or sc.beta > 0
+    out = tmp_path / "run"
+    assert main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)]) == 0
+
+
+def test_formation_term_pulls_toward_the_reference_offset():
+    """One local NLP: reference at the origin, a neighbour at (10, 0) that should be 5 m away: with q_f > 0
+    the plan moves toward x = 5, without it the drone stays on its reference."""
+    from nbsdmpc.models import make_model
+    from nbsdmpc.ocp import LocalOCP, LocalProblem, OCPShape
+
+    model = make_model("double_integrator", 0.2, {})
+    H = 10
+    ends = []
+    for q_f in (0.0, 1.0):
+        shape = OCPShape(H, 1, 0, 1.0, (1.0, 1.0, 1.0), 0.35, 1.0, 0.2, 100.0, (-50, -50, -50), (50, 50, 50),
+                         q_formation=q_f)
+        prob = LocalProblem(
+            agent=0, x0=np.zeros(6), u_prev=np.zeros(3), altitude=0.0, p_ref=np.zeros((H, 3)),
+            neighbors=np.tile([10.0, 0.0, 0.0], (1, H, 1)), neighbor_mask=np.ones(1), connect_mask=np.zeros(1),
+            obstacles=np.zeros((0, H, 3)), obstacle_radius=np.zeros(0), obstacle_cylinder=np.zeros(0),
+            obstacle_mask=np.zeros(0), sigma_inv=100.0, neighbor_offset=np.tile([-5.0, 0.0, 0.0], (1, H, 1)))
+        sol = LocalOCP(model, shape).solve(prob)
+        assert sol.success
+        ends.append(sol.positions[-1, 0])
+    assert abs(ends[0]) < 1e-6 and ends[1] > 0.5
