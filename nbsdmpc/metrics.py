@@ -67,7 +67,6 @@ def compute(result: Result, safety: SafetyReport) -> dict:
     t_mission = mission_time(result)
     energy = energy_per_drone_j(result)
     failures = int(sum(i.solver_failures for i in infos)) + result.invalid_inputs
-    iterations = np.array([i.iterations for i in infos]) if infos else np.zeros(0)
     r = np.array(s.r)
     effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt if len(result.inputs) else np.zeros(s.n_agents)
     metrics = {
@@ -93,8 +92,10 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "compute_time_per_step_p95_s": _pct(step_times, 95),
         "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
     }
-    if any(i.log is not None for i in infos):
-        metrics["bargaining_iterations_mean"] = float(iterations.mean())
+    logs = [i.log for i in infos if i.log is not None]
+    if logs:
+        from .bargaining import summarize
+        metrics.update(summarize(np.vstack(logs)))
     return metrics
 
 

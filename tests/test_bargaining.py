@@ -105,3 +105,16 @@ def test_formation_term_pulls_toward_the_reference_offset():
         assert sol.success
         ends.append(sol.positions[-1, 0])
     assert abs(ends[0]) < 1e-6 and ends[1] > 0.5
+
+
+def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp_path):
+    from nbsdmpc.safety import check_run
+    path = write(tmp_path, TINY_UNICYCLE)
+    results = {}
+    for name, extra in (("nbs", []), ("blind", ["max_neighbors = 0"])):
+        text = TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n" + "\n".join(extra) + "\n"
+        out = tmp_path / name
+        main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)])
+        results[name] = check_run(out)
+    assert results["nbs"].ok and results["nbs"].min_separation_m >= 5.0
+    assert results["blind"].collision_rate_pct == 100.0 and results["blind"].min_separation_m < 1.0

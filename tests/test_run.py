@@ -121,3 +121,17 @@ def test_interrupted_run_keeps_finished_steps(tiny_unicycle, tmp_path):
     values, report = rundir.write(result, tmp_path / "partial")
     assert values["complete"] is False and values["success"] is False and values["steps"] == 7
     assert read_csv(tmp_path / "partial" / "trajectory.csv").n_steps == 7
+
+
+def test_solver_failures_fall_back_and_are_counted(tiny_unicycle, tmp_path):
+    """Ipopt stopped after one iteration fails every solve: the run still completes on the fallback."""
+    text = tiny_unicycle.read_text().replace("[planner.decentral]\nworkers = 1",
+                                             "[planner.decentral]\nworkers = 1\nmax_iter = 1")
+    sc = scenario.load(write(tmp_path, text))
+    result = simulate(sc, make_planner("decentral"), progress=False, n_steps=30)
+    assert result.complete and len(result.t) == 31
+    failures = sum(i.solver_failures for i in result.infos)
+    assert failures >= 30  # both drones fail (almost) every step
+    values, _ = rundir.write(result, tmp_path / "out")
+    assert values["solver_failures"] == failures
+    assert np.all(np.isfinite(result.positions))
