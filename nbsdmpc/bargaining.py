@@ -6,11 +6,19 @@ Per control step k:
      profile, evaluated with every drone's decentralized plan.
   2. Bargaining, p = 1..P_max. Every drone minimizes Jhat_i^p = J_i + P_i / sigma_i^p against its
      neighbours' proposals of iteration p - 1 (Jacobi; Gauss-Seidel: in index order, each against the
-     latest proposals), then the penalty factors are updated
-         log sigma_i^{p+1} = log sigma + sum_{j in N_i} log max(d_j - Jhat_j^p, gain_floor)
-     (the seed's sigma * prod_j (d_j - Jhat_j^p) in log space). Safeguards: gains are floored at
-     `gain_floor` (a drone whose cost exceeds its disagreement point counts as gaining almost nothing),
-     sigma_i never increases from one iteration to the next, and never falls below `sigma_min`.
+     latest proposals). Each proposal moves `relaxation` of the way from the previous one to the new
+     solution (inputs blended, flown through the model): plain Jacobi (relaxation = 1) oscillates with
+     period 2 when drones dodge each other. Then the penalty factors are updated (`sigma_update`):
+       literal:     log sigma_i^{p+1} = log sigma + sum_{j in N_i} log max(d_j - Jhat_j^p, gain_floor),
+                    the seed's sigma * prod_j (d_j - Jhat_j^p) in log space. It has units of cost^|N_i|:
+                    large gains leave sigma at its cap, and one neighbour without gain multiplies it by
+                    gain_floor, so it swings between "no update" and "penalty x 1e6" (measured);
+       normalized:  (default) the same product made scale-free: relative gains (d_j - Jhat_j)/max(|d_j|, 1)
+                    clipped to [gain_floor, 1], geometric mean over N_i, so sigma_i = sigma x (typical
+                    relative gain of the neighbours): the less they gain, the harder the penalty;
+       fixed:       sigma_i = sigma (an ablation).
+     Safeguards for all: sigma_i never increases from one iteration to the next and never falls below
+     `sigma_min`.
      Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * max(1, |Jhat_i^{p-1}|) (relative, so one
      tolerance fits costs of any scale) or at P_max.
   3. Each drone flies the first input of its last successful proposal of this step (the fleet's
@@ -23,20 +31,22 @@ G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from .errors import InputError
 from .fleet import Fleet, LocalSettings
-from .ocp import LocalCosts, LocalSolution
+from .ocp import LocalCosts, LocalProblem, LocalSolution
 from .planning import StepInfo
 from .reference import Reference
 from .scenario import Scenario
 
 COLUMNS = ("step", "iteration", "agent", "J", "Jhat", "P", "sigma", "d", "gain", "G", "nash_log_product")
 MODES = ("jacobi", "gauss-seidel")
-NBS_DEFAULTS = {"max_iterations": 10, "tolerance": 1e-3, "mode": "jacobi", "gain_floor": 1e-6,
-                "sigma_min": 1e-8}
+SIGMA_UPDATES = ("normalized", "literal", "fixed")
+NBS_DEFAULTS = {"max_iterations": 10, "tolerance": 1e-3, "mode": "jacobi", "relaxation": 0.5,
+                "sigma_update": "normalized", "gain_floor": 1e-3, "sigma_min": 1e-5}
 
 
 class NBSDMPC:
@@ -57,6 +67,13 @@ class NBSDMPC:
         self.mode = str(extra["mode"])
         self.gain_floor = float(extra["gain_floor"])
         self.sigma_min = float(extra["sigma_min"])
+        self.relaxation = float(extra["relaxation"])
+        self.sigma_update = str(extra["sigma_update"])
+        if self.sigma_update not in SIGMA_UPDATES:
+            raise InputError(f'{where}.sigma_update: unknown value "{self.sigma_update}"; expected one of '
+                             f'{", ".join(SIGMA_UPDATES)}')
+        if not 0 < self.relaxation <= 1:
+            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
         if self.mode not in MODES:
             raise InputError(f'{where}.mode: unknown value "{self.mode}"; expected one of {", ".join(MODES)}')
         if self.max_iterations < 0 or not self.tolerance > 0 or not self.gain_floor > 0 or not self.sigma_min > 0:
@@ -74,76 +91,97 @@ class NBSDMPC:
         fleet, n = self.fleet, self.fleet.n
         start = time.perf_counter()
         solve_s = np.zeros(n)
+        failed = 0
         predictions, neighbors = fleet.begin_step(k, states)
         sigma = np.full(n, self.settings.sigma)
 
         # 1. disagreement point: the decentralized joint profile
-        solutions = fleet.solve(fleet.problems(k, states, u_prev, predictions, neighbors, 1 / sigma, True))
-        solve_s += [s.solve_time_s for s in solutions]
-        best = {s.agent: s for s in solutions if s.success}
-        proposals = self._proposals(predictions, solutions)
-        J, P = self._evaluate(k, states, u_prev, proposals, neighbors, sigma, solutions)
-        d = J + P / sigma  # d_i
-        rows = [self._log(k, 0, J, d, P, sigma, d)]
+        current = fleet.solve(fleet.problems(k, states, u_prev, predictions, neighbors, 1 / sigma, True))
+        solve_s += [s.solve_time_s for s in current]
+        failed += sum(not s.success for s in current)
+        proposals = self._proposals(predictions, current)
+        joint = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False)
+        current = [self._evaluated(prob, sol) for prob, sol in zip(joint, current)]
+        d = np.array([s.Jhat for s in current])  # d_i
+        rows = [self._log(k, 0, current, sigma, d)]
 
         # 2. bargaining
         jhat_prev, iterations = d, 0
         for p in range(1, self.max_iterations + 1):
             iterations = p
-            if self.mode == "jacobi":
-                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False)
-                solutions = fleet.solve(problems)
-                proposals = self._proposals(proposals, solutions)
-            else:
-                solutions = []
-                for i in range(n):
-                    prob = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False,
-                                          agents=np.array([i]))
-                    sol = fleet.solve(prob)[0]
-                    solutions.append(sol)
-                    proposals = self._proposals(proposals, [sol])
-            solve_s += [s.solve_time_s for s in solutions]
-            best.update({s.agent: s for s in solutions if s.success})
-            J = np.array([s.J for s in solutions])
-            P = np.array([s.P for s in solutions])
-            jhat = np.array([s.Jhat for s in solutions])
-            rows.append(self._log(k, p, J, jhat, P, sigma, d))
+            order = [np.arange(n)] if self.mode == "jacobi" else [np.array([i]) for i in range(n)]
+            for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
+                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents)
+                for prob, sol in zip(problems, fleet.solve(problems)):
+                    solve_s[prob.agent] += sol.solve_time_s
+                    failed += not sol.success
+                    current[prob.agent] = self._relaxed(prob, current[prob.agent], sol)
+                if self.mode != "jacobi":
+                    proposals = self._proposals(proposals, [current[i] for i in agents])
+            proposals = self._proposals(proposals, current)
+            jhat = np.array([s.Jhat for s in current])
+            rows.append(self._log(k, p, current, sigma, d))
             converged = np.all(np.abs(jhat - jhat_prev) <= self.tolerance * np.maximum(1.0, np.abs(jhat_prev)))
-            sigma = self._update_sigma(sigma, d - jhat, neighbors)
+            sigma = self._update_sigma(sigma, d, jhat, neighbors)
             jhat_prev = jhat
             if converged:
                 break
 
-        # 3. apply the last successful proposals
-        final = [best.get(i, solutions[i]) for i in range(n)]
-        inputs, failures = fleet.accept(states, final)
-        log = np.vstack(rows)
+        # 3. apply the first inputs of the final proposals
+        inputs, failures = fleet.accept(states, current)
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plan_positions.copy(),
-                                iterations=iterations, log=log)
+                                iterations=iterations, failed_solves=failed, log=np.vstack(rows))
 
     # ---- pieces
     @staticmethod
     def _proposals(previous: np.ndarray, solutions: list[LocalSolution]) -> np.ndarray:
-        """(N, H+1, 3) predicted positions: each successful solution's, else the previous proposal."""
+        """(N, H+1, 3) predicted positions: each successful plan's, else the previous proposal."""
         out = previous.copy()
         for s in solutions:
             if s.success:
                 out[s.agent] = s.positions
         return out
 
-    def _evaluate(self, k, states, u_prev, proposals, neighbors, sigma, solutions) -> tuple[np.ndarray, np.ndarray]:
-        """J_i, P_i of every drone's plan against everyone's proposals (the joint profile)."""
-        problems = self.fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False)
-        values = [self.costs(prob, sol.states, sol.inputs) for prob, sol in zip(problems, solutions)]
-        return np.array([v[0] for v in values]), np.array([v[1] for v in values])
+    def _evaluated(self, prob: LocalProblem, sol: LocalSolution) -> LocalSolution:
+        """`sol` with J, P and Jhat of its plan in `prob` (another joint profile or penalty factor)."""
+        if not sol.success:
+            return sol
+        J, P = self.costs(prob, sol.states, sol.inputs)
+        return replace(sol, J=J, P=P, Jhat=J + prob.sigma_inv * P)
 
-    def _update_sigma(self, sigma: np.ndarray, gains: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
-        """sigma_i <- sigma * prod_{j in N_i} gain_j, in log space, floored and never increasing."""
-        log_gain = np.log(np.maximum(gains, self.gain_floor))
-        log_new = np.array([np.log(self.settings.sigma) + log_gain[nb].sum() for nb in neighbors])
-        return np.clip(np.minimum(np.exp(np.minimum(log_new, 700.0)), sigma), self.sigma_min, None)
+    def _relaxed(self, prob: LocalProblem, previous: LocalSolution, new: LocalSolution) -> LocalSolution:
+        """The proposal moves a fraction `relaxation` of the way from the previous plan to the new
+        solution (inputs blended, then flown through the model): damps the period-2 oscillation of
+        plain Jacobi iterations. relaxation = 1 takes the new solution as it is."""
+        if not new.success or not previous.success or self.relaxation >= 1.0:
+            return new if new.success else previous
+        model = self.fleet.model
+        inputs = model.project_inputs(previous.inputs + self.relaxation * (new.inputs - previous.inputs))
+        states = [prob.x0]
+        for u in inputs:
+            states.append(model.step(states[-1], u)[0])
+        states = np.vstack(states)
+        positions = model.positions(states, np.full(len(states), prob.altitude))
+        return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))
 
-    def _log(self, k, p, J, jhat, P, sigma, d) -> np.ndarray:
+    def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,
+                      neighbors: list[np.ndarray]) -> np.ndarray:
+        """The penalty-factor update (module docstring), floored and never increasing."""
+        if self.sigma_update == "fixed":
+            return sigma
+        if self.sigma_update == "literal":
+            log_gain = np.log(np.maximum(d - jhat, self.gain_floor))
+            log_new = np.array([log_gain[nb].sum() for nb in neighbors])
+        else:  # normalized: geometric mean of the neighbours' relative gains
+            log_gain = np.log(np.clip((d - jhat) / np.maximum(np.abs(d), 1.0), self.gain_floor, 1.0))
+            log_new = np.array([log_gain[nb].mean() if len(nb) else 0.0 for nb in neighbors])
+        new = np.exp(np.minimum(np.log(self.settings.sigma) + log_new, 700.0))
+        return np.clip(np.minimum(new, sigma), self.sigma_min, None)
+
+    def _log(self, k: int, p: int, current: list[LocalSolution], sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
+        J = np.array([s.J for s in current])
+        P = np.array([s.P for s in current])
+        jhat = np.array([s.Jhat for s in current])
         n = len(J)
         gain = d - jhat
         nash = float(np.log(np.maximum(gain, self.gain_floor)).sum())

@@ -80,6 +80,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "mission_time_s": t_mission,
         "success": bool(result.complete and safety.ok and t_mission is not None),
         "solver_failures": failures,
+        "failed_local_solves": int(sum(i.failed_solves for i in infos)),
         "n_agents": s.n_agents,
         "steps": int(len(result.t) - 1),
         "complete": bool(result.complete),

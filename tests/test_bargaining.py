@@ -1,6 +1,7 @@
 """NBS-DMPC: bargaining log contract, safeguards, modes, serial = parallel, bad settings."""
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -49,6 +50,11 @@ def test_nbs_four_drones_crossing_is_safe_and_logged(tmp_path, mode):
             assert np.ptp(d[rows]) == 0  # the disagreement point is fixed within a step
     # the interaction made them bargain: more than one iteration in some steps
     assert iteration.max() >= 2
+    # seed 003 claims G decreases monotonically and the outcome is individually rational: measured
+    # (star_to_spiral figures are in the README); here a large majority of steps must show both
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["g_monotone_share"] >= 0.7, metrics
+    assert metrics["individual_rationality_share"] >= 0.7, metrics
 
 
 def test_nbs_serial_equals_processes(tmp_path):

@@ -123,6 +123,10 @@ class Model(ABC):
     def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
         """(H, nu) inputs of a simple feedback law chasing p_ref (H, 3): an initial guess for the NLP."""
 
+    def project_inputs(self, inputs: np.ndarray) -> np.ndarray:
+        """(H, nu) inputs moved into the limits that are not a box (identity by default)."""
+        return inputs
+
     def rest_inputs(self, n: int) -> np.ndarray:
         """(n, nu) the input 'at rest', u_{-1} for the first rate constraint."""
         lb, ub = self.u_bounds
