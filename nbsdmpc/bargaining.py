@@ -21,8 +21,8 @@ Per control step k:
      `sigma_min`.
      Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * max(1, |Jhat_i^{p-1}|) (relative, so one
      tolerance fits costs of any scale) or at P_max.
-  3. Each drone flies the first input of its last successful proposal of this step (the fleet's
-     fallback when it has none), and the plans shift.
+  3. Each drone flies the first input of its final proposal of this step (the fleet's fallback when
+     none of its solves succeeded), and the plans shift.
 
 Logged per step and iteration (iteration 0 = the disagreement point): J, Jhat, P, sigma, d, gain = d - Jhat,
 G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor).
@@ -31,7 +31,7 @@ G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor
 from __future__ import annotations
 
 import time
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -45,8 +45,29 @@ from .scenario import Scenario
 COLUMNS = ("step", "iteration", "agent", "J", "Jhat", "P", "sigma", "d", "gain", "G", "nash_log_product")
 MODES = ("jacobi", "gauss-seidel")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
-NBS_DEFAULTS = {"max_iterations": 10, "tolerance": 1e-3, "mode": "jacobi", "relaxation": 0.5,
-                "sigma_update": "normalized", "gain_floor": 1e-3, "sigma_min": 1e-5}
+
+
+@dataclass(frozen=True)
+class BargainingSettings:
+    """The [planner.nbs] keys beyond the local MPC's (module docstring)."""
+
+    max_iterations: int = 10  # P_max
+    tolerance: float = 1e-3  # epsilon, relative
+    mode: str = "jacobi"  # or "gauss-seidel"
+    relaxation: float = 0.5  # fraction of the way to each new solution
+    sigma_update: str = "normalized"  # or "literal", "fixed"
+    gain_floor: float = 1e-3
+    sigma_min: float = 1e-5
+
+    def check(self, where: str) -> None:
+        for key, choices in (("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
+            if getattr(self, key) not in choices:
+                raise InputError(f'{where}.{key}: unknown value "{getattr(self, key)}"; expected one of '
+                                 f'{", ".join(choices)}')
+        if not 0 < self.relaxation <= 1:
+            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
+        if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
+            raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
 
 
 class NBSDMPC:
@@ -61,23 +82,9 @@ class NBSDMPC:
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"
         table = {**scenario.planner_settings(self.name), **self.overrides}
-        self.settings, extra = LocalSettings.from_table(table, where, NBS_DEFAULTS)
-        self.max_iterations = int(extra["max_iterations"])
-        self.tolerance = float(extra["tolerance"])
-        self.mode = str(extra["mode"])
-        self.gain_floor = float(extra["gain_floor"])
-        self.sigma_min = float(extra["sigma_min"])
-        self.relaxation = float(extra["relaxation"])
-        self.sigma_update = str(extra["sigma_update"])
-        if self.sigma_update not in SIGMA_UPDATES:
-            raise InputError(f'{where}.sigma_update: unknown value "{self.sigma_update}"; expected one of '
-                             f'{", ".join(SIGMA_UPDATES)}')
-        if not 0 < self.relaxation <= 1:
-            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
-        if self.mode not in MODES:
-            raise InputError(f'{where}.mode: unknown value "{self.mode}"; expected one of {", ".join(MODES)}')
-        if self.max_iterations < 0 or not self.tolerance > 0 or not self.gain_floor > 0 or not self.sigma_min > 0:
-            raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
+        self.settings, extra = LocalSettings.from_table(table, where, asdict(BargainingSettings()))
+        self.bargain = BargainingSettings(**extra)
+        self.bargain.check(where)
         self.close()
         self.fleet = Fleet(scenario, reference, self.settings)
         self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
@@ -107,21 +114,22 @@ class NBSDMPC:
 
         # 2. bargaining
         jhat_prev, iterations = d, 0
-        for p in range(1, self.max_iterations + 1):
+        for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
-            order = [np.arange(n)] if self.mode == "jacobi" else [np.array([i]) for i in range(n)]
+            order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
             for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents)
                 for prob, sol in zip(problems, fleet.solve(problems)):
                     solve_s[prob.agent] += sol.solve_time_s
                     failed += not sol.success
                     current[prob.agent] = self._relaxed(prob, current[prob.agent], sol)
-                if self.mode != "jacobi":
+                if self.bargain.mode != "jacobi":
                     proposals = self._proposals(proposals, [current[i] for i in agents])
             proposals = self._proposals(proposals, current)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
-            converged = np.all(np.abs(jhat - jhat_prev) <= self.tolerance * np.maximum(1.0, np.abs(jhat_prev)))
+            change = np.abs(jhat - jhat_prev)
+            converged = np.all(change <= self.bargain.tolerance * np.maximum(1.0, np.abs(jhat_prev)))
             sigma = self._update_sigma(sigma, d, jhat, neighbors)
             jhat_prev = jhat
             if converged:
@@ -129,7 +137,7 @@ class NBSDMPC:
 
         # 3. apply the first inputs of the final proposals
         inputs, failures = fleet.accept(states, current)
-        return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plan_positions.copy(),
+        return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, log=np.vstack(rows))
 
     # ---- pieces
@@ -153,10 +161,10 @@ class NBSDMPC:
         """The proposal moves a fraction `relaxation` of the way from the previous plan to the new
         solution (inputs blended, then flown through the model): damps the period-2 oscillation of
         plain Jacobi iterations. relaxation = 1 takes the new solution as it is."""
-        if not new.success or not previous.success or self.relaxation >= 1.0:
+        if not new.success or not previous.success or self.bargain.relaxation >= 1.0:
             return new if new.success else previous
         model = self.fleet.model
-        inputs = model.project_inputs(previous.inputs + self.relaxation * (new.inputs - previous.inputs))
+        inputs = model.project_inputs(previous.inputs + self.bargain.relaxation * (new.inputs - previous.inputs))
         states = [prob.x0]
         for u in inputs:
             states.append(model.step(states[-1], u)[0])
@@ -167,16 +175,16 @@ class NBSDMPC:
     def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,
                       neighbors: list[np.ndarray]) -> np.ndarray:
         """The penalty-factor update (module docstring), floored and never increasing."""
-        if self.sigma_update == "fixed":
+        if self.bargain.sigma_update == "fixed":
             return sigma
-        if self.sigma_update == "literal":
-            log_gain = np.log(np.maximum(d - jhat, self.gain_floor))
+        if self.bargain.sigma_update == "literal":
+            log_gain = np.log(np.maximum(d - jhat, self.bargain.gain_floor))
             log_new = np.array([log_gain[nb].sum() for nb in neighbors])
         else:  # normalized: geometric mean of the neighbours' relative gains
-            log_gain = np.log(np.clip((d - jhat) / np.maximum(np.abs(d), 1.0), self.gain_floor, 1.0))
+            log_gain = np.log(np.clip((d - jhat) / np.maximum(np.abs(d), 1.0), self.bargain.gain_floor, 1.0))
             log_new = np.array([log_gain[nb].mean() if len(nb) else 0.0 for nb in neighbors])
         new = np.exp(np.minimum(np.log(self.settings.sigma) + log_new, 700.0))
-        return np.clip(np.minimum(new, sigma), self.sigma_min, None)
+        return np.clip(np.minimum(new, sigma), self.bargain.sigma_min, None)
 
     def _log(self, k: int, p: int, current: list[LocalSolution], sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
         J = np.array([s.J for s in current])
@@ -184,7 +192,7 @@ class NBSDMPC:
         jhat = np.array([s.Jhat for s in current])
         n = len(J)
         gain = d - jhat
-        nash = float(np.log(np.maximum(gain, self.gain_floor)).sum())
+        nash = float(np.log(np.maximum(gain, self.bargain.gain_floor)).sum())
         return np.column_stack([np.full(n, k), np.full(n, p), np.arange(n), J, jhat, P, sigma, d, gain,
                                 np.full(n, jhat.sum()), np.full(n, nash)])
 

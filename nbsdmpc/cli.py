@@ -19,14 +19,17 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
-    return value
+def _integer(low: int):
+    """An argparse type: an integer >= low."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < low:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}")
+        return value
+    return parse
 
 
 def _seed(text: str) -> int:
@@ -48,9 +51,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--planner", default=DEFAULT_PLANNER, help=f"planner name (default {DEFAULT_PLANNER})")
     run.add_argument("--out", type=Path, help="run directory (default runs/<scenario>-<planner>)")
     run.add_argument("--seed", type=_seed, help="override the scenario's seed")
-    run.add_argument("--agents", type=_positive_int, help="override the number of drones")
-    run.add_argument("--steps", type=_positive_int, help="simulate only this many control steps")
-    run.add_argument("--workers", type=int, help="worker processes for local solves (0 = one per core, 1 = serial)")
+    run.add_argument("--agents", type=_integer(1), help="override the number of drones")
+    run.add_argument("--steps", type=_integer(1), help="simulate only this many control steps")
+    run.add_argument("--workers", type=_integer(0),
+                     help="worker processes for local solves (0 = one per core, 1 = serial)")
 
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
@@ -75,8 +79,6 @@ def cmd_run(args) -> int:
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
     options = {} if args.workers is None else {"workers": args.workers}
-    if args.workers is not None and args.workers < 0:
-        raise InputError(f"--workers: expected an integer >= 0, got {args.workers}")
     planner = make_planner(args.planner, **options)
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
     if out.exists() and not out.is_dir():

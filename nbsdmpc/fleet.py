@@ -1,11 +1,8 @@
 """The fleet of local MPCs shared by decentralized MPC and NBS-DMPC.
 
-It owns each drone's plan, picks each drone's neighbours (communication range d_com, KD-tree, then
-the `max_neighbors` whose predicted paths come closest), builds the local problems, runs them on an
-executor and applies the documented fallback when a solve fails:
-
-    fallback: fly the drone's previous plan shifted by one step (its next planned input); once that
-    plan is used up, brake within the limits (`Model.brake`). Every fallback is counted.
+It owns each drone's plan (`Plans`, with the documented fallback when a solve fails), picks each
+drone's neighbours (communication range d_com, KD-tree, then the `max_neighbors` whose predicted paths
+come closest), builds the local problems and runs them on an executor.
 """
 
 from __future__ import annotations
@@ -19,6 +16,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, did_you_mean
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
+from .plans import Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
 
@@ -41,17 +39,11 @@ class LocalSettings:
     def from_table(cls, table: dict, where: str, extra: dict | None = None) -> tuple["LocalSettings", dict]:
         """Validate a [planner.NAME] table; `extra` holds planner-specific keys and their defaults."""
         extra = dict(extra or {})
-        known = {**{f: getattr(cls, f) for f in cls.__dataclass_fields__}, **extra}
-        values = {}
-        for key, value in table.items():
-            if key not in known:
-                raise InputError(f"{where}.{key}: unknown key{did_you_mean(key, known)}; "
-                                 f"expected one of {', '.join(known)}")
-            values[key] = _typed(value, known[key], f"{where}.{key}")
-        own = {k: v for k, v in values.items() if k in cls.__dataclass_fields__}
-        settings = cls(**own)
+        own_defaults = {f: getattr(cls, f) for f in cls.__dataclass_fields__}
+        values = read_table(table, {**own_defaults, **extra}, where)
+        settings = cls(**{k: v for k, v in values.items() if k in own_defaults})
         settings.check(where)
-        return settings, {**extra, **{k: v for k, v in values.items() if k in extra}}
+        return settings, {k: v for k, v in values.items() if k in extra}
 
     def check(self, where: str) -> None:
         positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
@@ -63,6 +55,17 @@ class LocalSettings:
                 raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
         if self.max_neighbors < 0 or self.max_iter < 1 or self.workers < 0:
             raise InputError(f"{where}: expected max_neighbors >= 0, max_iter >= 1, workers >= 0")
+
+
+def read_table(table: dict, defaults: dict, where: str) -> dict:
+    """A settings table checked against its defaults (unknown keys, types); missing keys take defaults."""
+    values = dict(defaults)
+    for key, value in table.items():
+        if key not in defaults:
+            raise InputError(f"{where}.{key}: unknown key{did_you_mean(key, defaults)}; "
+                             f"expected one of {', '.join(defaults)}")
+        values[key] = _typed(value, defaults[key], f"{where}.{key}")
+    return values
 
 
 def _typed(value, default, key: str):
@@ -106,27 +109,25 @@ class Fleet:
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n)
         self.altitude = scenario.starts[:, 2].copy()
-        self.plan_inputs: np.ndarray | None = None  # (N, H, nu) last accepted plans
-        self.plan_positions: np.ndarray | None = None  # (N, H+1, 3)
-        self.plan_used = np.zeros(self.n, int)  # steps each plan has been flown without a new solve
+        self.plans = Plans(self.model, self.H, self.altitude)
         self.detour_until = np.full(self.n, -1)  # last step of each drone's detour (deadlock rule)
         self.detour_point = np.zeros((self.n, 3))
         self.detours = 0  # how many detours were started
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Shifted predictions and neighbours for step k; starts detours for stuck drones."""
-        predictions = self.shifted_predictions(states)
+        predictions = self.plans.shifted(states)
         self._update_detours(k, predictions)
         return predictions, self.neighbors(predictions[:, 0], predictions)
 
     def _update_detours(self, k: int, predictions: np.ndarray) -> None:
         """The deadlock rule of the module docstring."""
-        if self.plan_positions is None:
+        if self.plans.positions is None:
             return
         d = self.scenario.d_safe
         here = predictions[:, 0]
         ahead = self.reference.positions((k + self.H) * self.scenario.dt)[0] - here
-        moving = np.linalg.norm(self.plan_positions[:, -1] - self.plan_positions[:, 0], axis=1)
+        moving = np.linalg.norm(self.plans.positions[:, -1] - self.plans.positions[:, 0], axis=1)
         planned_for_reference = self.detour_until < k - 1  # the last plan aimed at the true reference
         stuck = (moving < d / 4) & (np.linalg.norm(ahead, axis=1) > d) & planned_for_reference
         for i in np.flatnonzero(stuck):
@@ -141,17 +142,6 @@ class Fleet:
         self.executor.close()
 
     # ---- predictions and neighbours
-    def shifted_predictions(self, states: np.ndarray) -> np.ndarray:
-        """(N, H+1, 3) everyone's last plan moved to this step (times k..k+H), extrapolated at the end."""
-        positions = self.model.positions(states, self.altitude)
-        if self.plan_positions is None:
-            return np.repeat(positions[:, None, :], self.H + 1, axis=1)
-        old = self.plan_positions
-        tail = 2 * old[:, -1:] - old[:, -2:-1] if self.H >= 1 else old[:, -1:]
-        shifted = np.concatenate([old[:, 1:], tail], axis=1)
-        shifted[:, 0] = positions
-        return shifted
-
     def neighbors(self, positions: np.ndarray, predictions: np.ndarray) -> list[np.ndarray]:
         """For each drone the (up to M) neighbours within d_com whose predicted paths come closest."""
         if self.M == 0:
@@ -231,45 +221,4 @@ class Fleet:
 
     def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int]:
         """Adopt the solutions as the new plans (fallback for failed ones); inputs to apply and failures."""
-        nu = self.model.nu
-        inputs = np.zeros((self.n, nu))
-        new_inputs = np.zeros((self.n, self.H, nu))
-        new_positions = np.zeros((self.n, self.H + 1, 3))
-        failures = 0
-        for sol in solutions:
-            i = sol.agent
-            if sol.success:
-                new_inputs[i], new_positions[i] = sol.inputs, sol.positions
-                self.plan_used[i] = 0
-            else:
-                failures += 1
-                new_inputs[i], new_positions[i] = self._fallback_plan(i, states[i])
-            inputs[i] = new_inputs[i, 0]
-        self.plan_inputs, self.plan_positions = new_inputs, new_positions
-        return inputs, failures
-
-    def _fallback_plan(self, i: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The previous plan shifted one step, or braking once it is used up (module docstring)."""
-        self.plan_used[i] += 1
-        nu = self.model.nu
-        if self.plan_inputs is not None and self.plan_used[i] < self.H:
-            rest = self.plan_inputs[i, 1:]
-            inputs = np.vstack([rest, rest[-1:]]) if len(rest) else self.plan_inputs[i]
-        else:
-            last = self.plan_inputs[i, 0] if self.plan_inputs is not None else self.model.rest_inputs(1)[0]
-            inputs = np.zeros((self.H, nu))
-            x, u = state[None], last[None]
-            for h in range(self.H):
-                u = self.model.brake(x, u)
-                inputs[h] = u[0]
-                x = self.model.step(x, u)
-        return inputs, self.rollout(i, state, inputs)
-
-    def rollout(self, i: int, state: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        """(H+1, 3) positions of drone i flying `inputs` from `state`."""
-        x = state[None]
-        out = [x]
-        for u in inputs:
-            x = self.model.step(x, u[None])
-            out.append(x)
-        return self.model.positions(np.vstack(out), np.full(len(out), self.altitude[i]))
+        return self.plans.accept(states, solutions)

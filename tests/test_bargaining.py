@@ -124,3 +124,27 @@ def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp
         results[name] = check_run(out)
     assert results["nbs"].ok and results["nbs"].min_separation_m >= 5.0
     assert results["blind"].collision_rate_pct == 100.0 and results["blind"].min_separation_m < 1.0
+
+
+def test_sigma_updates_follow_their_formulas():
+    from nbsdmpc.bargaining import BargainingSettings, NBSDMPC
+    from nbsdmpc.fleet import LocalSettings
+
+    planner = NBSDMPC()
+    planner.settings = LocalSettings(sigma=0.01)
+    d = np.array([100.0, 100.0, 100.0])
+    jhat = np.array([90.0, 100.0, 50.0])  # relative gains 0.1, 0 (floored), 0.5
+    neighbors = [np.array([1, 2]), np.array([0, 2]), np.array([0])]
+    sigma = np.full(3, 0.01)
+    planner.bargain = BargainingSettings(sigma_update="literal", gain_floor=1e-3, sigma_min=1e-12)
+    literal = planner._update_sigma(sigma, d, jhat, neighbors)
+    # drone 0: 0.01 * max(0, 1e-3) * 50 = 5e-4; drone 1: 0.01 * 10 * 50 -> capped at 0.01; drone 2: capped
+    np.testing.assert_allclose(literal, [5e-4, 0.01, 0.01])
+    planner.bargain = BargainingSettings(sigma_update="normalized", gain_floor=1e-3, sigma_min=1e-12)
+    normalized = planner._update_sigma(sigma, d, jhat, neighbors)
+    np.testing.assert_allclose(normalized, [0.01 * np.sqrt(1e-3 * 0.5), 0.01 * np.sqrt(0.1 * 0.5), 0.01 * 0.1])
+    assert np.all(planner._update_sigma(normalized / 10, d, jhat, neighbors) <= normalized / 10)  # never up
+    planner.bargain = BargainingSettings(sigma_update="normalized", gain_floor=1e-3, sigma_min=1e-3)
+    assert planner._update_sigma(sigma, d, jhat, neighbors).min() == 1e-3  # floor
+    planner.bargain = BargainingSettings(sigma_update="fixed")
+    np.testing.assert_array_equal(planner._update_sigma(sigma, d, jhat, neighbors), sigma)

@@ -135,3 +135,11 @@ def test_solver_failures_fall_back_and_are_counted(tiny_unicycle, tmp_path):
     values, _ = rundir.write(result, tmp_path / "out")
     assert values["solver_failures"] == failures
     assert np.all(np.isfinite(result.positions))
+
+
+def test_centralized_mpc_crossing_is_safe(tmp_path):
+    from .test_bargaining import CROSSING
+    out = tmp_path / "central"
+    assert main(["run", str(write(tmp_path, CROSSING)), "--planner", "central", "--out", str(out)]) == 0
+    report = check_run(out)
+    assert report.ok and report.min_separation_m >= 5.0

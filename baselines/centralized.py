@@ -1,0 +1,204 @@
+"""Centralized NMPC (seed 003's optimality reference): one Ipopt NLP over all drones.
+
+The same tracking and effort costs, limits and workspace penalty as the local MPC, but collisions are
+HARD constraints ||Theta^-1 (p_i - p_j)||^2 >= (d_safe (1 + margin))^2 at every horizon step for every
+pair that can meet within the horizon (start distance <= 2 v_max H dt + d_safe (1 + margin)), and
+obstacles are hard constraints too. The NLP is rebuilt only when a pair within reach is missing from
+the current pair set, which holds every pair within `pair_slack` times the reach; otherwise it is
+reused with new parameters and warm-started from the shifted previous solution.
+A failed solve flies every drone's previous plan (the fallback of `nbsdmpc.plans`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+from scipy.spatial import cKDTree
+
+from nbsdmpc.errors import InputError
+from nbsdmpc.fleet import read_table
+from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
+from nbsdmpc.planning import StepInfo
+from nbsdmpc.plans import Plans
+from nbsdmpc.reference import Reference
+from nbsdmpc.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class CentralSettings:
+    sigma: float = 0.01  # the workspace penalty weight is 1/sigma, as in the local MPC
+    margin: float = 0.05  # hard constraint at d_safe (1 + margin): room for the motion between samples
+    pair_slack: float = 1.5  # the NLP holds every pair within pair_slack x reach
+    max_iter: int = 500
+    tol: float = 1e-6
+
+    def check(self, where: str) -> None:
+        if not (self.sigma > 0 and self.margin >= 0 and self.pair_slack >= 1 and self.max_iter >= 1
+                and self.tol > 0):
+            raise InputError(f"{where}: expected sigma > 0, margin >= 0, pair_slack >= 1, max_iter >= 1, tol > 0")
+
+
+class CentralizedMPC:
+    """The planner `central`."""
+
+    name = "central"
+
+    def __init__(self, **overrides):
+        overrides.pop("workers", None)  # one NLP: nothing to spread over processes
+        self.overrides = overrides
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        where = f"{scenario.source}: planner.{self.name}"
+        defaults = {f: getattr(CentralSettings, f) for f in CentralSettings.__dataclass_fields__}
+        table = {**scenario.planner_settings(self.name), **self.overrides}
+        table.pop("workers", None)
+        self.settings = CentralSettings(**read_table(table, defaults, where))
+        self.settings.check(where)
+        if scenario.q_formation > 0 or scenario.beta > 0:
+            raise InputError(f"{scenario.source}: cost: the centralized MPC has no formation or temporal "
+                             "term; expected cost.formation = 0 and cost.temporal = 0")
+        self.scenario, self.reference = scenario, reference
+        self.model = scenario.make_model()
+        self.n, self.H = scenario.n_agents, scenario.horizon
+        self.altitude = scenario.starts[:, 2].copy()
+        self.plans = Plans(self.model, self.H, self.altitude)
+        self.d_hard = scenario.d_safe * (1 + self.settings.margin)
+        self.reach = 2 * self.model.v_max * self.H * scenario.dt + self.d_hard
+        self.pairs: frozenset = frozenset()
+        self.nlp = None
+        self.last_w: np.ndarray | None = None
+        self.rebuilds = 0
+
+    def close(self) -> None:
+        self.nlp = None
+
+    # ---- the NLP
+    def _build(self, pairs: frozenset) -> None:
+        m, s, H, n = self.model, self.scenario, self.H, self.n
+        nx, nu, O = m.nx, m.nu, len(s.obstacles)
+        X = [ca.SX.sym(f"X{i}", nx, H + 1) for i in range(n)]
+        U = [ca.SX.sym(f"U{i}", nu, H) for i in range(n)]
+        x0 = ca.SX.sym("x0", nx, n)
+        u_prev = ca.SX.sym("u_prev", nu, n)
+        alt = ca.SX.sym("alt", n)
+        p_ref = ca.SX.sym("p_ref", 3 * H, n)
+        obs = ca.SX.sym("obs", 3 * H, max(O, 1))
+        lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
+        R = ca.DM(s.r)
+        du = m.du_max
+        rate = np.flatnonzero(np.isfinite(du)).tolist()
+        J, P, g, lbg, ubg = 0, 0, [], [], []
+
+        def add(expr, low, high):
+            g.append(expr)
+            lbg.append(np.broadcast_to(low, (expr.shape[0],)))
+            ubg.append(np.broadcast_to(high, (expr.shape[0],)))
+
+        pos = [[m.sym_position(X[i][:, h], alt[i]) for h in range(H + 1)] for i in range(n)]
+        for i in range(n):
+            add(X[i][:, 0] - x0[:, i], 0.0, 0.0)
+            for h in range(H):
+                add(X[i][:, h + 1] - m.f(X[i][:, h], U[i][:, h]), 0.0, 0.0)
+                prev = u_prev[:, i] if h == 0 else U[i][:, h - 1]
+                if rate:
+                    add((U[i][:, h] - prev)[rate], -du[rate], du[rate])
+                for expr, low, high in m.sym_path_constraints(X[i][:, h], U[i][:, h]):
+                    add(expr, low, high)
+                p = pos[i][h + 1]
+                J += s.q * ca.sumsqr(p_ref[3 * h:3 * h + 3, i] - p) + ca.sumsqr(ca.sqrt(R) * U[i][:, h])
+                P += ca.sumsqr(ca.fmax(0, lo - p)) + ca.sumsqr(ca.fmax(0, p - hi))
+                for o, ob in enumerate(s.obstacles):
+                    rel = p - obs[3 * h:3 * h + 3, o]
+                    if ob.shape == "cylinder":
+                        rel = rel[0:2]
+                    add(ca.sumsqr(rel), (ob.radius + self.settings.margin * s.d_safe) ** 2, np.inf)
+        theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
+        for i, j in sorted(pairs):
+            for h in range(1, H + 1):
+                add(ca.sumsqr(theta_inv * (pos[i][h] - pos[j][h])), self.d_hard**2, np.inf)
+
+        w = ca.vertcat(*[ca.vertcat(ca.vec(X[i]), ca.vec(U[i])) for i in range(n)])
+        params = ca.vertcat(ca.vec(x0), ca.vec(u_prev), alt, ca.vec(p_ref), ca.vec(obs))
+        opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+                "ipopt.max_iter": self.settings.max_iter, "ipopt.tol": self.settings.tol,
+                "ipopt.mu_strategy": "adaptive"}
+        solver = ca.nlpsol("central", "ipopt", {"x": w, "p": params, "f": J + P / self.settings.sigma,
+                                                "g": ca.vertcat(*g)}, opts)
+        xlb, xub = m.x_bounds
+        ulb, uub = m.u_bounds
+        one_lb = np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)])
+        one_ub = np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)])
+        self.nlp = {"solver": solver, "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg),
+                    "lbw": np.tile(one_lb, n), "ubw": np.tile(one_ub, n)}
+        self.pairs = pairs
+        self.rebuilds += 1
+
+    def _pairs_needed(self, positions: np.ndarray, radius: float) -> frozenset:
+        scaled = positions / np.array([1.0, 1.0, self.scenario.downwash])
+        return frozenset(map(tuple, cKDTree(scaled).query_pairs(radius, output_type="ndarray")))
+
+    # ---- one control step
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        start = time.perf_counter()
+        m, H, n, dt = self.model, self.H, self.n, self.scenario.dt
+        positions = m.positions(states, self.altitude)
+        if self.nlp is None or not self._pairs_needed(positions, self.reach) <= self.pairs:
+            self._build(self._pairs_needed(positions, self.settings.pair_slack * self.reach))
+            self.last_w = None
+        times = (k + np.arange(1, H + 1)) * dt
+        refs = self.reference.positions(times)  # (H, N, 3)
+        obs = np.array([o.center + np.outer(times, o.velocity) for o in self.scenario.obstacles]).reshape(
+            len(self.scenario.obstacles), 3 * H)
+        params = np.concatenate([states.ravel(), u_prev.ravel(), self.altitude,
+                                 refs.transpose(1, 0, 2).reshape(n, 3 * H).ravel(),
+                                 obs.ravel() if len(obs) else np.zeros(3 * H)])
+        guess = self._guess(states, u_prev, refs)
+        sol = self.nlp["solver"](x0=guess, p=params, lbx=self.nlp["lbw"], ubx=self.nlp["ubw"],
+                                 lbg=self.nlp["lbg"], ubg=self.nlp["ubg"])
+        stats = self.nlp["solver"].stats()
+        w = np.asarray(sol["x"]).ravel()
+        success = (bool(stats.get("success")) or stats.get("return_status") in SUCCESS_STATUSES) and bool(
+            np.all(np.isfinite(w)))
+        solutions = self._split(w, success, states)
+        self.last_w = w if success else None
+        inputs, failures = self.plans.accept(states, solutions)
+        elapsed = time.perf_counter() - start
+        return inputs, StepInfo(elapsed, np.full(n, elapsed / n), failures, self.plans.positions.copy(),
+                                failed_solves=int(not success))
+
+    def _block(self) -> int:
+        return self.model.nx * (self.H + 1) + self.model.nu * self.H
+
+    def _split(self, w: np.ndarray, success: bool, states: np.ndarray) -> list[LocalSolution]:
+        m, H, b = self.model, self.H, self._block()
+        out = []
+        for i in range(self.n):
+            wi = w[i * b:(i + 1) * b]
+            X = wi[: m.nx * (H + 1)].reshape(H + 1, m.nx)
+            U = wi[m.nx * (H + 1):].reshape(H, m.nu)
+            pos = m.positions(X, np.full(H + 1, self.altitude[i]))
+            out.append(LocalSolution(i, success, "central", X, U, pos, 0.0, 0.0, 0.0, 0.0, 0))
+        return out
+
+    def _guess(self, states: np.ndarray, u_prev: np.ndarray, refs: np.ndarray) -> np.ndarray:
+        """The previous solution shifted by one step, else every drone's pursuit law."""
+        m, H, b = self.model, self.H, self._block()
+        blocks = []
+        for i in range(self.n):
+            if self.last_w is not None:
+                wi = self.last_w[i * b:(i + 1) * b]
+                X = wi[: m.nx * (H + 1)].reshape(H + 1, m.nx)
+                U = wi[m.nx * (H + 1):].reshape(H, m.nu)
+                X = np.vstack([states[i], X[2:], X[-1:]])
+                U = np.vstack([U[1:], U[-1:]])
+            else:
+                U = m.pursuit(states[i], u_prev[i], refs[:, i])
+                X = [states[i]]
+                for u in U:
+                    X.append(m.step(X[-1], u)[0])
+                X = np.vstack(X)
+            blocks.append(np.concatenate([X.ravel(), U.ravel()]))
+        return np.concatenate(blocks)
