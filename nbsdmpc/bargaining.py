@@ -118,6 +118,7 @@ class NBSDMPC:
             iterations = p
             order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
             for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
+                agents = agents[[self._affected(i, current[i], proposals, neighbors) for i in agents]]
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents)
                 for prob, sol in zip(problems, fleet.solve(problems)):
                     solve_s[prob.agent] += sol.solve_time_s
@@ -149,6 +150,21 @@ class NBSDMPC:
             if s.success:
                 out[s.agent] = s.positions
         return out
+
+    def _affected(self, i: int, plan: LocalSolution, proposals: np.ndarray, neighbors: list[np.ndarray]) -> bool:
+        """Whether drone i must solve again. Not when its plan has zero penalty and stays farther than the
+        penalty's reach from every neighbour's proposal: then its NLP is unchanged near the plan (P and its
+        gradient vanish there, so sigma does not matter either) and the plan is still its optimum."""
+        fleet = self.fleet
+        if not plan.success or plan.P > 1e-12 or fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
+            return True
+        nb = neighbors[i]
+        if len(nb) == 0:
+            return False
+        scale = np.array([1.0, 1.0, 1.0 / fleet.scenario.downwash])
+        gap = np.linalg.norm((proposals[nb, 1:] - plan.positions[None, 1:]) * scale, axis=2).min()
+        reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
+        return bool(gap <= reach * 1.05)
 
     def _evaluated(self, prob: LocalProblem, sol: LocalSolution) -> LocalSolution:
         """`sol` with J, P and Jhat of its plan in `prob` (another joint profile or penalty factor)."""
