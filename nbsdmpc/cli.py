@@ -8,7 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .errors import InputError
+from .errors import InputError, did_you_mean
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_PLANNER = "decentral"
@@ -56,6 +56,15 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=_integer(0),
                      help="worker processes for local solves (0 = one per core, 1 = serial)")
 
+    compare = sub.add_parser("compare", help="run several planners on one scenario and write a report")
+    compare.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
+    compare.add_argument("--planners", default="nbs,central,decentral",
+                         help="comma-separated planner names (default nbs,central,decentral)")
+    compare.add_argument("--out", type=Path, help="report directory (default reports/<scenario>)")
+    compare.add_argument("--seed", type=_seed, help="override the scenario's seed")
+    compare.add_argument("--agents", type=_integer(1), help="override the number of drones")
+    compare.add_argument("--workers", type=_integer(0), help="worker processes per planner")
+
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
 
@@ -66,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return {"run": cmd_run, "check": cmd_check, "scenarios": cmd_scenarios}[args.command](args)
+        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios}
+        return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -95,6 +105,38 @@ def cmd_run(args) -> int:
     for violation in report.violations[:5]:
         print(f"  {violation.describe()}")
     return EXIT_OK if values["success"] else EXIT_FAILED
+
+
+def cmd_compare(args) -> int:
+    from . import report, scenario
+    from .planning import planner_names
+
+    sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
+    planners = [p.strip() for p in args.planners.split(",") if p.strip()]
+    known = planner_names()
+    for name in planners:
+        if name not in known:
+            raise InputError(f"--planners: unknown planner \"{name}\"{did_you_mean(name, known)}; "
+                             f"expected names from {', '.join(known)}")
+    if not planners or len(set(planners)) != len(planners):
+        raise InputError(f"--planners: expected distinct planner names, got {args.planners!r}")
+    out = args.out or Path("reports") / sc.name
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        rows = report.compare(sc, planners, out, workers=args.workers)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"wrote {out}/report.md")
+    for name, row in rows.items():
+        if "error" in row:
+            print(f"  {name:10s} not applicable: {row['error']}")
+        else:
+            print(f"  {name:10s} energy {row['energy_kj']:.1f} kJ, tracking {row['tracking_error_m']:.3f} m, "
+                  f"collisions {row['collision_rate_pct']:.1f} %, {row['compute_time_per_step_s']:.3f} s/step, "
+                  f"success {row['success']}")
+    return EXIT_OK if all(r.get("success") for r in rows.values()) else EXIT_FAILED
 
 
 def cmd_check(args) -> int:
