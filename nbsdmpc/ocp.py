@@ -174,8 +174,8 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
 class LocalCosts:
     """J and P of given plans against given problems, without solving (NBS disagreement, logs)."""
 
-    def __init__(self, model: Model, shape: OCPShape):
-        form = formulate(model, shape)
+    def __init__(self, model: Model, shape: OCPShape, form: Formulation | None = None):
+        form = form or formulate(model, shape)
         self.params = form.params
         self.function = ca.Function("costs", [form.w, form.p], [form.J, form.P])
 
@@ -202,7 +202,7 @@ class LocalOCP:
             "ipopt.mu_strategy": "adaptive",
         }
         self.solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
-        self.costs = ca.Function("costs", [form.w, form.p], [form.J, form.P])
+        self.costs = LocalCosts(model, shape, form)
         self.params = form.params
         self.lbg, self.ubg, self.lbw, self.ubw = form.lbg, form.ubg, form.lbw, form.ubw
         self.nw = form.w.shape[0]
@@ -245,7 +245,7 @@ class LocalOCP:
         success = (bool(stats.get("success", False)) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(w)))
         states = w[: nx * (H + 1)].reshape(H + 1, nx)
         inputs = w[nx * (H + 1):].reshape(H, nu)
-        J, P = (float(v) for v in self.costs(w, pvec))
+        J, P = (float(v) for v in self.costs.function(w, pvec))
         positions = self.model.positions(states, np.full(H + 1, prob.altitude))
         solution = LocalSolution(
             agent=prob.agent, success=success, status=status, states=states, inputs=inputs,
@@ -270,14 +270,13 @@ class LocalOCP:
         return {"x": w, "lam_x": np.zeros(self.nw), "lam_g": np.zeros(len(self.lbg))}
 
     def _initial_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
-        """Last solution (shifted by one step for a new control step), else rest at x0."""
+        """Last solution (shifted by one step for a new control step; bound multipliers shifted with it,
+        constraint multipliers reused), else the model's pursuit law."""
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         ng = len(self.lbg)
         last = self._warm.get(prob.agent)
         if last is None:
-            X = np.tile(prob.x0, H + 1)
-            U = np.tile(np.clip(prob.u_prev, *self.model.u_bounds), H)
-            return {"x": np.concatenate([X, U]), "lam_x": np.zeros(self.nw), "lam_g": np.zeros(ng)}
+            return self._pursuit_guess(prob)
         if not prob.new_step:
             return last
         return {"x": _shift(last["x"], nx, nu, H, prob.x0), "lam_x": _shift_duals(last["lam_x"], nx, nu, H),
