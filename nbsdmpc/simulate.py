@@ -37,16 +37,32 @@ class Result:
     invalid_inputs: int  # planner outputs replaced because they were not finite
 
 
+def initial_conditions(scenario: Scenario, model, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """States at rest at the starts, facing each drone's first destination, and the rest inputs."""
+    towards = scenario.starts.copy()
+    for leg in reversed(reference.legs):  # the earliest leg target that differs from the start wins
+        target = leg.target.at(np.array([leg.arrive]))[0]
+        moved = np.linalg.norm(target - scenario.starts, axis=1) > 1e-6
+        towards[moved] = target[moved]
+    return model.initial_states(scenario.starts, towards), model.rest_inputs(scenario.n_agents)
+
+
+def plant_inputs(model, x: np.ndarray, u_prev: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, int]:
+    """The inputs the plant applies: non-finite rows replaced by braking (counted), the rest clipped."""
+    u = np.asarray(u, float)
+    bad = ~np.all(np.isfinite(u), axis=1)
+    if bad.any():
+        u = np.where(bad[:, None], model.brake(x, u_prev), u)
+    return np.clip(u, *model.u_bounds), int(bad.sum())
+
+
 def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = None,
              n_steps: int | None = None) -> Result:
     """Run `planner` in closed loop for the scenario's duration (or `n_steps`)."""
     model = scenario.make_model()
     reference = reference_mod.build(scenario)
     n_steps = scenario.n_steps if n_steps is None else n_steps
-    first_targets = reference.positions(scenario.dt)[0]
-    x = model.initial_states(scenario.starts, first_targets + (first_targets == scenario.starts) * 1e-9)
-    u_prev = model.rest_inputs(scenario.n_agents)
-    lb, ub = model.u_bounds
+    x, u_prev = initial_conditions(scenario, model, reference)
     states, inputs, infos, invalid = [x], [], [], 0
     planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
     show = sys.stderr.isatty() if progress is None else progress
@@ -55,11 +71,8 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
         for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
                       unit="step", leave=False):
             u, info = planner.step(k, x, u_prev)
-            bad = ~np.all(np.isfinite(u), axis=1)
-            if bad.any():
-                invalid += int(bad.sum())
-                u = np.where(bad[:, None], model.brake(x, u_prev), u)
-            u = np.clip(u, lb, ub)
+            u, bad = plant_inputs(model, x, u_prev, u)
+            invalid += bad
             x = model.step(x, u)
             states.append(x)
             inputs.append(u)

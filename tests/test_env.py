@@ -1,0 +1,125 @@
+"""The PettingZoo environment: the library's own checks, our multi-step checks, and NBSPolicy = run."""
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test
+
+import nbsdmpc.env as env_module
+from nbsdmpc import scenario
+from nbsdmpc.env import FormationEnv, env, parallel_env
+from nbsdmpc.errors import InputError
+from nbsdmpc.planning import make_planner
+from nbsdmpc.policies import DecentralizedPolicy, NBSPolicy
+from nbsdmpc.simulate import simulate
+
+from .conftest import TINY_UNICYCLE, write
+
+pytestmark = pytest.mark.filterwarnings("ignore:Agent's m")
+
+
+def test_pettingzoo_parallel_api():
+    parallel_api_test(parallel_env(), num_cycles=60)
+
+
+def test_pettingzoo_aec_api():
+    api_test(env(), num_cycles=60)
+
+
+def test_pettingzoo_seed_and_render_and_max_cycles():
+    parallel_seed_test(parallel_env, num_cycles=30)
+    render_test(lambda render_mode=None: env(render_mode=render_mode))
+    max_cycles_test(env_module)
+
+
+def random_rollout(seed, steps=40):
+    e = parallel_env(scenario="random_transition", n_agents=6)
+    obs, _ = e.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    trace = []
+    for _ in range(steps):
+        actions = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in e.agents}
+        obs, rewards, terms, truncs, infos = e.step(actions)
+        trace.append((e.state().copy(), sorted(rewards.items())))
+        if not e.agents:
+            break
+    return trace
+
+
+def test_multi_step_determinism():
+    a, b, c = random_rollout(1), random_rollout(1), random_rollout(2)
+    assert len(a) == len(b)
+    for (sa, ra), (sb, rb) in zip(a, b):
+        np.testing.assert_array_equal(sa, sb)
+        assert ra == rb
+    assert not np.array_equal(a[0][0], c[0][0])  # another seed, other random starts
+
+
+def test_observations_stay_in_their_space_and_spaces_are_cached():
+    e = parallel_env(scenario="random_transition", n_agents=8)
+    obs, _ = e.reset(seed=0)
+    assert e.observation_space("drone_0") is e.observation_space("drone_0")
+    assert e.action_space("drone_3") is e.action_space("drone_3")
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        for agent, o in obs.items():
+            assert e.observation_space(agent).contains(o), agent
+        actions = {a: e.action_space(a).sample() for a in e.agents}
+        obs, rewards, terms, truncs, infos = e.step(actions)
+        assert all(type(v) is bool for v in terms.values()) and all(type(v) is bool for v in truncs.values())
+        assert set(infos[next(iter(infos))]) == {"t", "min_distance", "reference"}
+        if not e.agents:
+            break
+
+
+def test_collided_drones_leave_the_agents(tmp_path):
+    # two drones flying straight at each other with no planner collide and terminate
+    e = FormationEnv(scenario=write(tmp_path, TINY_UNICYCLE), max_cycles=100)
+    e.reset()
+    ended = set()
+    for _ in range(60):
+        actions = {a: np.array([8.0, 0.0], dtype=np.float32) for a in e.agents}
+        _, _, terms, truncs, _ = e.step(actions)
+        ended |= {a for a, t in terms.items() if t}
+        assert not (ended & set(e.agents))
+        if not e.agents:
+            break
+    assert ended == {"drone_0", "drone_1"} and e.agents == []
+
+
+def test_nbs_policy_reproduces_nbsdmpc_run(tmp_path):
+    path = write(tmp_path, TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n")
+    sc = scenario.load(path)
+    steps = 40
+    expected = simulate(sc, make_planner("nbs"), progress=False, n_steps=steps)
+    e = FormationEnv(scenario=path, max_cycles=steps)
+    policy = NBSPolicy(e)
+    obs, _ = e.reset()
+    positions = [e.positions()]
+    while e.agents:
+        obs, *_ = e.step(policy(obs))
+        positions.append(e.positions())
+    policy.close()
+    np.testing.assert_allclose(np.array(positions), expected.positions, atol=1e-9, rtol=0)
+
+
+def test_mixed_fleet(tmp_path):
+    e = parallel_env(scenario="random_transition", n_agents=5, max_cycles=15)
+    policy = DecentralizedPolicy(e, workers=1)
+    obs, _ = e.reset(seed=3)
+    rng = np.random.default_rng(0)
+    while e.agents:
+        actions = policy(obs)
+        if "drone_0" in actions:
+            actions["drone_0"] = rng.uniform(-1, 1, 3).astype(np.float32)  # an "RL" drone
+        obs, *_ = e.step(actions)
+    policy.close()
+    assert e.k == 15
+
+
+@pytest.mark.parametrize("kwargs,fragment", [
+    ({"n_agents": 0}, "n_agents"), ({"max_cycles": -3}, "max_cycles"), ({"render_mode": "gif"}, "render_mode"),
+    ({"k_neighbors": 1.5}, "k_neighbors"), ({"scenario": "no_such"}, "not a scenario"),
+])
+def test_bad_constructor_arguments(kwargs, fragment):
+    with pytest.raises(InputError, match=fragment):
+        FormationEnv(**kwargs)
