@@ -29,7 +29,7 @@ PATTERNS: dict[str, dict[str, object]] = {
     "spiral": {"radius": 50.0, "turns": 2.0, "inner": 0.1, **COMMON},
     "heart": {"radius": 50.0, **COMMON},
     "line": {"length": 100.0, **COMMON},
-    "random": {"separation": None, "min": None, "max": None, "margin": None, "altitude": None},
+    "random": {"separation": None, "min": None, "max": None, "margin": None, "altitude": None, "downwash": 1.0},
     "points": {"positions": None, "altitude": None},
 }
 
@@ -288,17 +288,21 @@ def _random_box(p: Mapping[str, Any], workspace_min: Sequence[float], workspace_
 
 def _random(n: int, p: Mapping[str, Any], rng: np.random.Generator, workspace_min: Sequence[float],
             workspace_max: Sequence[float], d_safe: float) -> np.ndarray:
-    """Uniform points at least `separation` apart, by rejection sampling with a bounded budget."""
+    """Uniform points at least `separation` apart, by rejection sampling with a bounded budget.
+
+    With `downwash` c the separation is ellipsoidal, ||diag(1, 1, 1/c) (p_i - p_j)||, as collisions are."""
     sep = 2 * d_safe if p["separation"] is None else _number("separation", p["separation"], low=0, low_open=False)
+    c = _number("downwash", p["downwash"], low=0)
     planar = p["altitude"] is not None
     dims = 2 if planar else 3
+    metric = np.array([1.0, 1.0, 1.0 / c])[:dims]
     lo, hi = _random_box(p, workspace_min, workspace_max, d_safe, dims)
     placed = np.empty((n, dims))
     count, attempts, budget = 0, 0, RANDOM_ATTEMPTS_PER_POINT * n + 1000
     while count < n and attempts < budget:
         for cand in rng.uniform(lo[:dims], hi[:dims], size=(min(256, budget - attempts), dims)):
             attempts += 1
-            if count == 0 or np.min(np.sum((placed[:count] - cand) ** 2, axis=1)) >= sep * sep:
+            if count == 0 or np.min(np.sum(((placed[:count] - cand) * metric) ** 2, axis=1)) >= sep * sep:
                 placed[count] = cand
                 count += 1
                 if count == n:

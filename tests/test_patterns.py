@@ -190,3 +190,13 @@ def test_too_small_formation_is_rejected(pattern: str, key: str, params: dict) -
 def test_random_that_cannot_fit() -> None:
     message = expect_error("separation", "random", 50, {"min": [0, 0, 0], "max": [10, 10, 10], "separation": 8.0})
     assert message.startswith("separation: cannot place 50 points at least 8 m apart in the box")
+
+
+def test_random_downwash_makes_the_separation_ellipsoidal():
+    import numpy as np
+    from nbsdmpc.patterns import slots
+    pts = slots("random", 40, {"separation": 0.75, "downwash": 2.0}, rng=np.random.default_rng(0),
+                center=[0, 0, 2.5], workspace_min=[-2.5, -2.5, 0], workspace_max=[2.5, 2.5, 5], d_safe=0.35)
+    scaled = pts / np.array([1.0, 1.0, 2.0])
+    gaps = np.linalg.norm(scaled[:, None] - scaled[None], axis=2) + np.eye(40) * 9
+    assert gaps.min() >= 0.75
