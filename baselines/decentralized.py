@@ -37,7 +37,8 @@ class DecentralizedMPC:
         inputs, failures = fleet.accept(states, solutions)
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
-        return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(), failed_solves=failures)
+        return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(), failed_solves=failures,
+                                detours=fleet.detouring(k))
 
     def close(self) -> None:
         if self.fleet is not None:

@@ -139,7 +139,8 @@ class NBSDMPC:
         # 3. apply the first inputs of the final proposals
         inputs, failures = fleet.accept(states, current)
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
-                                iterations=iterations, failed_solves=failed, log=np.vstack(rows))
+                                iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
+                                log=np.vstack(rows))
 
     # ---- pieces
     @staticmethod

@@ -3,6 +3,12 @@
 It owns each drone's plan (`Plans`, with the documented fallback when a solve fails), picks each
 drone's neighbours (communication range d_com, KD-tree, then the `max_neighbors` whose predicted paths
 come closest), builds the local problems and runs them on an executor.
+
+    deadlock rule: a drone whose whole plan moves less than d_safe / 4 while its reference is more
+    than d_safe ahead is stuck (two drones head-on stop in front of each other, a local minimum of the
+    penalized cost). For H steps its local reference becomes a detour point 2 d_safe away, 45 degrees to
+    the right of the direction to its reference (the right-hand rule); metrics use the true reference
+    and count the drone-steps flown on a detour.
 """
 
 from __future__ import annotations
@@ -112,7 +118,6 @@ class Fleet:
         self.plans = Plans(self.model, self.H, self.altitude)
         self.detour_until = np.full(self.n, -1)  # last step of each drone's detour (deadlock rule)
         self.detour_point = np.zeros((self.n, 3))
-        self.detours = 0  # how many detours were started
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Shifted predictions and neighbours for step k; starts detours for stuck drones."""
@@ -136,7 +141,10 @@ class Fleet:
             self.detour_point[i] = here[i]
             self.detour_point[i, :2] += 2 * d * (np.asarray(direction) + right) / np.sqrt(2)
             self.detour_until[i] = k + self.H
-            self.detours += 1
+
+    def detouring(self, k: int) -> int:
+        """How many drones fly a detour (deadlock rule) in step k."""
+        return int(np.sum(self.detour_until >= k))
 
     def close(self) -> None:
         self.executor.close()

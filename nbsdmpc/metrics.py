@@ -81,6 +81,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "success": bool(result.complete and safety.ok and t_mission is not None),
         "solver_failures": failures,
         "failed_local_solves": int(sum(i.failed_solves for i in infos)),
+        "detour_drone_steps": int(sum(i.detours for i in infos)),
         "n_agents": s.n_agents,
         "steps": int(len(result.t) - 1),
         "complete": bool(result.complete),

@@ -31,6 +31,7 @@ class StepInfo:
     predictions: np.ndarray  # (N, H+1, 3) the plans' positions from this step on
     iterations: int = 1  # bargaining iterations (1 for non-iterative planners)
     failed_solves: int = 0  # local solves that failed in this step, whether or not a fallback flew
+    detours: int = 0  # drones flying a detour of the deadlock rule in this step
     log: np.ndarray | None = None  # NBS: rows of bargaining.csv (columns nbsdmpc.bargaining.COLUMNS)
 
 
