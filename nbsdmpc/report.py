@@ -34,6 +34,7 @@ TABLE_COLUMNS = [  # (metrics key, header, format)
     ("tracking_error_m", "Tracking error (m)", "{:.3f}"),
     ("collision_rate_pct", "Collision rate (%)", "{:.1f}"),
     ("compute_time_per_step_s", "Compute time per step (s)", "{:.3f}"),
+    ("control_effort_mean", "Control effort Σ‖u‖²_R dt per drone", "{:.2f}"),
     ("min_separation_m", "Min separation (m)", "{:.2f}"),
     ("path_length_m", "Path length per drone (m)", "{:.1f}"),
     ("mission_time_s", "Mission time (s)", "{:.1f}"),
@@ -114,6 +115,8 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
         f"NumPy {info['numpy']}, SciPy {info['scipy']}",
         "- collision rate, min separation and success come from the continuous-time checker "
         "(`nbsdmpc check runs/<planner>`), not from the planners",
+        "- energy follows the multirotor power model of the README (hover power dominates it, so planners differ "
+        "by little); the control effort column shows the differences in manoeuvring",
         "",
         "## Results (seed 003 Table 1, extended)",
         "",
