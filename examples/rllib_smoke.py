@@ -19,6 +19,6 @@ config = (
     .env_runners(num_env_runners=0)
     .training(train_batch_size=200)
 )
-algo = config.build()
+algo = config.build_algo()
 print(algo.train()["env_runners"]["episode_return_mean"])
 algo.stop()
