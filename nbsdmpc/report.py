@@ -176,12 +176,16 @@ def _reading(s: Scenario, rows: dict) -> list[str]:
         why = "collisions or limit violations" if r["safety_violations"] else "drones did not all arrive"
         text.append(f"- {LABELS.get(n, n)} did not succeed ({why}; final worst tracking error "
                     f"{r['final_tracking_error_max_m']:.2f} m, goal tolerance {s.goal_tolerance:g} m).")
+    def caveat(*names: str) -> str:
+        lost = [LABELS.get(n, n) for n in names if not ok[n]["success"]]
+        return f" — but {' and '.join(lost)} did not succeed, so this comparison says little" if lost else ""
+
     if "central" in ok and "nbs" in ok:
         c, b = ok["central"], ok["nbs"]
         de = 100 * (b["energy_kj"] - c["energy_kj"]) / c["energy_kj"]
         text.append(f"- NBS-DMPC used {abs(de):.2f} % {'more' if de >= 0 else 'less'} energy than centralized MPC "
                     f"(seed 003: +2.6 %) and tracked with {b['tracking_error_m']:.3f} m against "
-                    f"{c['tracking_error_m']:.3f} m (seed 003: 0.18 vs 0.15 m).")
+                    f"{c['tracking_error_m']:.3f} m (seed 003: 0.18 vs 0.15 m){caveat('central', 'nbs')}.")
         ratio = c["compute_time_per_step_s"] / max(b["compute_time_per_step_s"], 1e-12)
         text.append(f"- Centralized MPC took {ratio:.2f}× the compute time per step of NBS-DMPC, measured in this "
                     f"run (seed 003: 12.5 s / 1.2 s ≈ 10×).")
@@ -190,7 +194,8 @@ def _reading(s: Scenario, rows: dict) -> list[str]:
         text.append(f"- Against decentralized MPC, NBS-DMPC changed energy by "
                     f"{100 * (b['energy_kj'] - d['energy_kj']) / d['energy_kj']:+.2f} %, tracking error by "
                     f"{b['tracking_error_m'] - d['tracking_error_m']:+.3f} m and compute time per step by "
-                    f"{b['compute_time_per_step_s'] / max(d['compute_time_per_step_s'], 1e-12):.1f}×.")
+                    f"{b['compute_time_per_step_s'] / max(d['compute_time_per_step_s'], 1e-12):.1f}×"
+                    f"{caveat('decentral', 'nbs')}.")
     for n, r in ok.items():
         real_time = r["compute_time_per_step_s"] <= s.dt
         text.append(f"- {LABELS.get(n, n)}: {r['compute_time_per_step_s']:.3f} s per control step of "
