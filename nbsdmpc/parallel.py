@@ -60,7 +60,10 @@ class ProcessExecutor:
     """Persistent worker processes, each owning the agents i with i % workers == rank."""
 
     def __init__(self, spec: SolverSpec, workers: int):
-        ctx = mp.get_context("spawn")
+        # fork where the OS has it: workers then need no re-import of the user's __main__ (a script
+        # without an `if __name__ == "__main__"` guard works); spawn elsewhere. The parent never runs
+        # Ipopt for these solvers, so no solver state is shared through the fork.
+        ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         self.workers = workers
         self.conns, self.procs = [], []
         for _ in range(workers):
