@@ -6,7 +6,8 @@ pair that can meet within the horizon (start distance <= 2 v_max H dt + d_safe (
 obstacles are hard constraints too. The NLP is rebuilt only when a pair within reach is missing from
 the current pair set, which holds every pair within `pair_slack` times the reach; otherwise it is
 reused with new parameters and warm-started from the shifted previous solution.
-A failed solve flies every drone's previous plan (the fallback of `nbsdmpc.plans`).
+A failed solve flies every drone's previous plan, and a symmetric standoff (drones stopped in front of
+each other, a local minimum of the joint NLP) is broken by the deadlock rule; both from `nbsdmpc.plans`.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.fleet import read_table
 from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
 from nbsdmpc.planning import StepInfo
-from nbsdmpc.plans import Plans
+from nbsdmpc.plans import Detours, Plans
 from nbsdmpc.reference import Reference
 from nbsdmpc.scenario import Scenario
 
@@ -65,6 +66,7 @@ class CentralizedMPC:
         self.n, self.H = scenario.n_agents, scenario.horizon
         self.altitude = scenario.starts[:, 2].copy()
         self.plans = Plans(self.model, self.H, self.altitude)
+        self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
         self.d_hard = scenario.d_safe * (1 + self.settings.margin)
         self.reach = 2 * self.model.v_max * self.H * scenario.dt + self.d_hard
         self.pairs: frozenset = frozenset()
@@ -145,11 +147,12 @@ class CentralizedMPC:
         start = time.perf_counter()
         m, H, n, dt = self.model, self.H, self.n, self.scenario.dt
         positions = m.positions(states, self.altitude)
+        self.detours.update(k, positions, self.plans.positions)
         if self.nlp is None or not self._pairs_needed(positions, self.reach) <= self.pairs:
             self._build(self._pairs_needed(positions, self.settings.pair_slack * self.reach))
             self.last_w = None
         times = (k + np.arange(1, H + 1)) * dt
-        refs = self.reference.positions(times)  # (H, N, 3)
+        refs = self.detours.apply(k, self.reference.positions(times))  # (H, N, 3)
         obs = np.array([o.center + np.outer(times, o.velocity) for o in self.scenario.obstacles]).reshape(
             len(self.scenario.obstacles), 3 * H)
         params = np.concatenate([states.ravel(), u_prev.ravel(), self.altitude,
@@ -167,7 +170,7 @@ class CentralizedMPC:
         inputs, failures = self.plans.accept(states, solutions)
         elapsed = time.perf_counter() - start
         return inputs, StepInfo(elapsed, np.full(n, elapsed / n), failures, self.plans.positions.copy(),
-                                failed_solves=int(not success))
+                                failed_solves=int(not success), detours=self.detours.count(k))
 
     def _block(self) -> int:
         return self.model.nx * (self.H + 1) + self.model.nu * self.H

@@ -4,11 +4,7 @@ It owns each drone's plan (`Plans`, with the documented fallback when a solve fa
 drone's neighbours (communication range d_com, KD-tree, then the `max_neighbors` whose predicted paths
 come closest), builds the local problems and runs them on an executor.
 
-    deadlock rule: a drone whose whole plan moves less than d_safe / 4 while its reference is more
-    than d_safe ahead is stuck (two drones head-on stop in front of each other, a local minimum of the
-    penalized cost). For H steps its local reference becomes a detour point 2 d_safe away, 45 degrees to
-    the right of the direction to its reference (the right-hand rule); metrics use the true reference
-    and count the drone-steps flown on a detour.
+The deadlock rule (`plans.Detours`) replaces a stuck drone's reference by a detour point.
 """
 
 from __future__ import annotations
@@ -22,7 +18,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, did_you_mean
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
-from .plans import Plans
+from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
 
@@ -116,35 +112,17 @@ class Fleet:
         self.executor = make_executor(spec, settings.workers, self.n)
         self.altitude = scenario.starts[:, 2].copy()
         self.plans = Plans(self.model, self.H, self.altitude)
-        self.detour_until = np.full(self.n, -1)  # last step of each drone's detour (deadlock rule)
-        self.detour_point = np.zeros((self.n, 3))
+        self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Shifted predictions and neighbours for step k; starts detours for stuck drones."""
         predictions = self.plans.shifted(states)
-        self._update_detours(k, predictions)
+        self.detours.update(k, predictions[:, 0], self.plans.positions)
         return predictions, self.neighbors(predictions[:, 0], predictions)
-
-    def _update_detours(self, k: int, predictions: np.ndarray) -> None:
-        """The deadlock rule of the module docstring."""
-        if self.plans.positions is None:
-            return
-        d = self.scenario.d_safe
-        here = predictions[:, 0]
-        ahead = self.reference.positions((k + self.H) * self.scenario.dt)[0] - here
-        moving = np.linalg.norm(self.plans.positions[:, -1] - self.plans.positions[:, 0], axis=1)
-        planned_for_reference = self.detour_until < k - 1  # the last plan aimed at the true reference
-        stuck = (moving < d / 4) & (np.linalg.norm(ahead, axis=1) > d) & planned_for_reference
-        for i in np.flatnonzero(stuck):
-            direction = ahead[i, :2] / np.linalg.norm(ahead[i, :2]) if np.linalg.norm(ahead[i, :2]) > 0 else [1, 0]
-            right = np.array([direction[1], -direction[0]])
-            self.detour_point[i] = here[i]
-            self.detour_point[i, :2] += 2 * d * (np.asarray(direction) + right) / np.sqrt(2)
-            self.detour_until[i] = k + self.H
 
     def detouring(self, k: int) -> int:
         """How many drones fly a detour (deadlock rule) in step k."""
-        return int(np.sum(self.detour_until >= k))
+        return self.detours.count(k)
 
     def close(self) -> None:
         self.executor.close()
@@ -194,9 +172,7 @@ class Fleet:
         """The local problems of `agents` (default all) against the given neighbour predictions."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
         true_refs = self.reference.positions(times)  # (H, N, 3)
-        refs = true_refs.copy()
-        detour = self.detour_until >= k
-        refs[:, detour] = self.detour_point[detour]
+        refs = self.detours.apply(k, true_refs)
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)

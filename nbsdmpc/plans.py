@@ -1,7 +1,14 @@
-"""Every drone's current plan, its shift to the next step, and the fallback when a solve fails.
+"""Every drone's current plan, its shift to the next step, the fallback when a solve fails, and the
+deadlock rule.
 
     fallback: fly the drone's previous plan shifted by one step (its next planned input); once that
     plan is used up, brake within the limits (`Model.brake`). Every fallback is counted.
+
+    deadlock rule: a drone whose whole plan moves less than d_safe / 4 while its reference is more
+    than d_safe ahead is stuck (drones head-on stop in front of each other, a local minimum of the
+    planner's problem). For H steps its reference becomes a detour point 2 d_safe away, 45 degrees to
+    the right of the direction to its reference (the right-hand rule); metrics use the true reference
+    and count the drone-steps flown on a detour.
 """
 
 from __future__ import annotations
@@ -75,3 +82,39 @@ class Plans:
             x = self.model.step(x, u[None])
             out.append(x)
         return self.model.positions(np.vstack(out), np.full(len(out), self.altitude[i]))
+
+
+class Detours:
+    """The deadlock rule of the module docstring, for any planner that tracks a reference."""
+
+    def __init__(self, n: int, horizon: int, d_safe: float, dt: float, reference):
+        self.H, self.d, self.dt, self.reference = horizon, d_safe, dt, reference
+        self.until = np.full(n, -1)  # last step of each drone's detour
+        self.point = np.zeros((n, 3))
+
+    def update(self, k: int, here: np.ndarray, plan_positions: np.ndarray | None) -> None:
+        """Start detours for the drones stuck in step k (`here`: their positions)."""
+        if plan_positions is None:
+            return
+        ahead = self.reference.positions((k + self.H) * self.dt)[0] - here
+        moving = np.linalg.norm(plan_positions[:, -1] - plan_positions[:, 0], axis=1)
+        planned_for_reference = self.until < k - 1  # the last plan aimed at the true reference
+        stuck = (moving < self.d / 4) & (np.linalg.norm(ahead, axis=1) > self.d) & planned_for_reference
+        for i in np.flatnonzero(stuck):
+            norm = np.linalg.norm(ahead[i, :2])
+            direction = ahead[i, :2] / norm if norm > 0 else np.array([1.0, 0.0])
+            right = np.array([direction[1], -direction[0]])
+            self.point[i] = here[i]
+            self.point[i, :2] += 2 * self.d * (direction + right) / np.sqrt(2)
+            self.until[i] = k + self.H
+
+    def apply(self, k: int, refs: np.ndarray) -> np.ndarray:
+        """(H, N, 3) horizon references with the detouring drones' replaced by their detour points."""
+        out = refs.copy()
+        active = self.until >= k
+        out[:, active] = self.point[active]
+        return out
+
+    def count(self, k: int) -> int:
+        """How many drones fly a detour in step k."""
+        return int(np.sum(self.until >= k))
