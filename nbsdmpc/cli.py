@@ -11,7 +11,7 @@ from pathlib import Path
 from .errors import InputError, did_you_mean
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-DEFAULT_PLANNER = "decentral"
+DEFAULT_PLANNER = "nbs"
 
 
 class _Parser(argparse.ArgumentParser):
