@@ -287,7 +287,8 @@ class _Reader:
         obstacles = self.obstacles(raw)
         energy = self.energy(raw)
         q, r, q_formation, beta = self.cost(raw, model)
-        planner = self.table(raw, "planner", "", tuple(raw.get("planner", {}) or ()))
+        from .planning import planner_names  # planners are plug-ins: their names come from entry points
+        planner = self.table(raw, "planner", "", tuple(planner_names()))
         for key, value in planner.items():
             if not isinstance(value, dict):
                 raise self.fail(f"planner.{key}", f"expected a table, got {_show(value)}")

@@ -74,6 +74,8 @@ BAD = [
     ("[planner.decentral]", "[[obstacles]]\ncenter = [-20.0, 0.0, 100.0]\nradius = 2.0\n[planner.decentral]",
      ["obstacles[0]", "starts inside the obstacle"]),
     ("name = \"tiny\"", "name = \"tiny\"\nfoo = [", ["not valid TOML"]),
+    ("[planner.decentral]\nworkers = 1", "[planner.nsb]\nworkers = 1", ["planner.nsb: unknown key",
+                                                                     'did you mean "nbs"']),
 ]
 
 
