@@ -72,7 +72,6 @@ class CentralizedMPC:
         self.pairs: frozenset = frozenset()
         self.nlp = None
         self.last_w: np.ndarray | None = None
-        self.rebuilds = 0
 
     def close(self) -> None:
         self.nlp = None
@@ -136,7 +135,6 @@ class CentralizedMPC:
         self.nlp = {"solver": solver, "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg),
                     "lbw": np.tile(one_lb, n), "ubw": np.tile(one_ub, n)}
         self.pairs = pairs
-        self.rebuilds += 1
 
     def _pairs_needed(self, positions: np.ndarray, radius: float) -> frozenset:
         scaled = positions / np.array([1.0, 1.0, self.scenario.downwash])

@@ -96,7 +96,6 @@ class FormationEnv(ParallelEnv):
         return observations, self._infos()
 
     def step(self, actions: dict):
-        n = self.scenario.n_agents
         u = self.u_prev.copy()
         u[~self.active] = self.model.brake(self.x[~self.active], self.u_prev[~self.active])
         for agent, action in actions.items():

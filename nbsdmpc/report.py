@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import time
 from pathlib import Path
 
@@ -109,7 +108,7 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
         f"- dt = {s.dt:g} s, horizon H = {s.horizon}, duration {s.duration:g} s, d_safe = {s.d_safe:g} m, "
         f"downwash c = {s.downwash:g}, limits {dict(s.limits)}, cost q = {s.q:g}, R = diag{tuple(s.r)}",
         f"- planners, run one after another on the same machine: {', '.join(planners)}",
-        f"- planner settings: " + "; ".join(f"`{p}` {s.planner_settings(p) or 'defaults'}" for p in planners),
+        "- planner settings: " + "; ".join(f"`{p}` {s.planner_settings(p) or 'defaults'}" for p in planners),
         f"- machine: {info['platform']}, {info['processor']}, {info['cpu_count']} cores; started {started}",
         f"- versions: nbsdmpc {info['nbsdmpc']}, Python {info['python']}, CasADi {info['casadi']}, "
         f"NumPy {info['numpy']}, SciPy {info['scipy']}",

@@ -115,7 +115,6 @@ def test_formation_term_pulls_toward_the_reference_offset():
 
 def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp_path):
     from nbsdmpc.safety import check_run
-    path = write(tmp_path, TINY_UNICYCLE)
     results = {}
     for name, extra in (("nbs", []), ("blind", ["max_neighbors = 0"])):
         text = TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n" + "\n".join(extra) + "\n"

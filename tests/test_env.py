@@ -59,7 +59,6 @@ def test_observations_stay_in_their_space_and_spaces_are_cached():
     obs, _ = e.reset(seed=0)
     assert e.observation_space("drone_0") is e.observation_space("drone_0")
     assert e.action_space("drone_3") is e.action_space("drone_3")
-    rng = np.random.default_rng(0)
     for _ in range(30):
         for agent, o in obs.items():
             assert e.observation_space(agent).contains(o), agent

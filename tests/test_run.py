@@ -1,7 +1,6 @@
 """End to end: a scenario file through decentralized MPC to a checked run directory."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
