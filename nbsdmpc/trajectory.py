@@ -9,10 +9,11 @@ with equal steps. `read_csv` checks all of that and raises InputError naming the
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+
+from .files import atomic_open
 
 import numpy as np
 
@@ -80,18 +81,11 @@ def write_csv(path: str | os.PathLike, traj: Trajectory) -> None:
     columns = BASE_COLUMNS + tuple(traj.extra_columns)
     row_fmt = ",".join(["%.10g", "%d"] + ["%.10g"] * (len(columns) - 2)) + "\n"
     rows = to_rows(traj)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", newline="\n") as fh:
-            fh.write(",".join(columns) + "\n")
-            for start in range(0, len(rows), _WRITE_CHUNK):  # one %-format per chunk: C speed, bounded memory
-                chunk = rows[start : start + _WRITE_CHUNK]
-                fh.write((row_fmt * len(chunk)) % tuple(chunk.ravel().tolist()))
-        os.chmod(tmp, 0o644)  # mkstemp makes it private; a run's files are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_open(path) as fh:
+        fh.write(",".join(columns) + "\n")
+        for start in range(0, len(rows), _WRITE_CHUNK):  # one %-format per chunk: C speed, bounded memory
+            chunk = rows[start : start + _WRITE_CHUNK]
+            fh.write((row_fmt * len(chunk)) % tuple(chunk.ravel().tolist()))
 
 
 def read_csv(path: str | os.PathLike) -> Trajectory:
