@@ -1,12 +1,14 @@
 """The Planner protocol every planner implements, its per-step report, and the registry by name.
 
-Planners are found through the entry-point group `nbsdmpc.planners`, so a third party adds one by
-declaring an entry point; the core never imports `baselines`.
+The built-in planners are listed by import path in BUILTIN_PLANNERS (imported only when chosen, so
+the core never imports `baselines` up front); a third party adds one by declaring an entry point in
+the group `nbsdmpc.planners`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from importlib import import_module
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Protocol
 
@@ -19,6 +21,11 @@ if TYPE_CHECKING:
     from .scenario import Scenario
 
 ENTRY_POINT_GROUP = "nbsdmpc.planners"
+BUILTIN_PLANNERS = {
+    "nbs": "nbsdmpc.bargaining:NBSDMPC",
+    "decentral": "baselines.decentralized:DecentralizedMPC",
+    "central": "baselines.centralized:CentralizedMPC",
+}
 
 
 @dataclass(frozen=True)
@@ -48,15 +55,22 @@ class Planner(Protocol):
         """Release worker processes."""
 
 
+def _registry() -> dict[str, str]:
+    """Planner name -> "module:Class"; plug-ins may not shadow a built-in name."""
+    plugins = {ep.name: ep.value for ep in entry_points(group=ENTRY_POINT_GROUP)}
+    return {**plugins, **BUILTIN_PLANNERS}
+
+
 def planner_names() -> list[str]:
-    return sorted(ep.name for ep in entry_points(group=ENTRY_POINT_GROUP))
+    return sorted(_registry())
 
 
 def make_planner(name: str, **options) -> Planner:
     """The planner registered as `name`; InputError with a did-you-mean for unknown names."""
-    found = [ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name == name]
-    if not found:
+    target = _registry().get(name)
+    if target is None:
         names = planner_names()
         raise InputError(f"--planner: unknown planner \"{name}\"{did_you_mean(name, names)}; "
-                         f"expected one of {', '.join(names) or '(none installed: pip install -e .)'}")
-    return found[0].load()(**options)
+                         f"expected one of {', '.join(names)}")
+    module, _, attribute = target.partition(":")
+    return getattr(import_module(module), attribute)(**options)

@@ -287,7 +287,7 @@ class _Reader:
         obstacles = self.obstacles(raw)
         energy = self.energy(raw)
         q, r, q_formation, beta = self.cost(raw, model)
-        from .planning import planner_names  # planners are plug-ins: their names come from entry points
+        from .planning import planner_names  # built-in planners plus entry-point plug-ins
         planner = self.table(raw, "planner", "", tuple(planner_names()))
         for key, value in planner.items():
             if not isinstance(value, dict):
