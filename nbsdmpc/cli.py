@@ -68,6 +68,14 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
 
+    bench = sub.add_parser("bench", help="measure the planners' compute times in one run and write bench.md")
+    bench.add_argument("--out", type=Path, default=Path("reports/bench"), help="report directory (default reports/bench)")
+    bench.add_argument("--agents", default="25,50,100,200,400", help="fleet sizes for NBS-DMPC and decentralized MPC")
+    bench.add_argument("--central-agents", default="10,25", help="fleet sizes for centralized MPC")
+    bench.add_argument("--qp-agents", default="50,100,200", help="fleet sizes for the QP DMPC planners")
+    bench.add_argument("--steps", type=_integer(1), default=200, help="closed-loop steps per run (default 200)")
+    bench.add_argument("--workers", type=_integer(0), help="worker processes per planner")
+
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
@@ -75,7 +83,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios}
+        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios,
+                    "bench": cmd_bench}
         return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
@@ -155,6 +164,23 @@ def cmd_check(args) -> int:
     for violation in report.violations[:20]:
         print(f"  {violation.describe()}")
     return EXIT_FAILED
+
+
+def cmd_bench(args) -> int:
+    from .bench import BenchSettings, bench, parse_agents
+
+    settings = BenchSettings(
+        agents=parse_agents(args.agents, "--agents"), central_agents=parse_agents(args.central_agents, "--central-agents"),
+        qp_agents=parse_agents(args.qp_agents, "--qp-agents"), steps=args.steps, workers=args.workers)
+    if args.out.exists() and not args.out.is_dir():
+        raise InputError(f"--out: {args.out} exists and is not a directory")
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        result = bench(args.out, settings)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"wrote {args.out}/bench.md; NBS-DMPC scaling exponent {result['nbs_scaling_exponent']}")
+    return EXIT_OK
 
 
 def cmd_scenarios(args) -> int:

@@ -1,0 +1,252 @@
+"""`nbsdmpc bench`: the planners' compute times measured in one run, on one machine.
+
+The fleet is seed 003's star -> spiral show scaled to N drones: the formations' lengths, the workspace
+and the duration of the formation change grow with N / 100 (the spin shrinks by as much), so slots stay
+as far apart (the star and the spiral are curves) and drones fly as fast as at N = 100; the neighbours per drone, and so the local
+problems, stay alike as N grows. Each planner flies the first `steps` control steps of it in
+closed loop, one planner at a time with its own worker processes; every run is kept as a checked run
+directory under runs/. The QP planners of seeds 002/004 are timed on full `random_transition`
+transitions when they are installed.
+"""
+
+from __future__ import annotations
+
+import platform
+import time
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import rundir  # noqa: E402
+from .errors import InputError  # noqa: E402
+from .planning import make_planner, planner_names  # noqa: E402
+from .scenario import Scenario, from_dict, load, resolve  # noqa: E402
+from .simulate import Result, simulate  # noqa: E402
+
+BENCH_SCENARIO = "star_to_spiral"
+QP_SCENARIO = "random_transition"
+TAU_S = 0.1  # the control period the real-time goal refers to (seed 003)
+LENGTH_KEYS = ("radius", "spacing")
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    agents: tuple[int, ...] = (25, 50, 100, 200, 400)  # NBS-DMPC and decentralized MPC
+    central_agents: tuple[int, ...] = (10, 25)  # centralized MPC (one NLP over all drones)
+    qp_agents: tuple[int, ...] = (50, 100, 200)  # QP DMPC planners, full transitions
+    steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
+    workers: int | None = None  # worker processes per planner (None: each planner's default)
+
+
+def scaled_show(n: int) -> Scenario:
+    """star_to_spiral with n drones: lengths, workspace and the transition's duration times n / 100."""
+    path = resolve(BENCH_SCENARIO)
+    raw = tomllib.loads(path.read_text())
+    factor = n / 100.0
+    for corner in ("min", "max"):
+        raw["workspace"][corner][:2] = [v * factor for v in raw["workspace"][corner][:2]]
+    for formation in [raw["agents"]["start"]] + [key["formation"] for key in raw["show"]]:
+        for key in LENGTH_KEYS:
+            if key in formation:
+                formation[key] *= factor
+        if "spin" in formation:  # the outermost slot keeps its speed
+            formation["spin"] /= factor
+    first, second = raw["show"][0], raw["show"][1]
+    leg_start = first["at"] + first.get("hold", 0.0)
+    new_at = leg_start + (second["at"] - leg_start) * factor
+    raw["duration"] += new_at - second["at"]
+    second["at"] = new_at
+    return from_dict(raw, source=f"{path} (scaled to N = {n})", n_agents=n)
+
+
+def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, workers: int | None) -> dict:
+    """Fly one planner, write its checked run directory, and summarize its compute times."""
+    options = {} if workers is None else {"workers": workers}
+    result = simulate(scenario, make_planner(planner, **options), n_steps=steps)
+    metrics, _ = rundir.write(result, out)
+    return {"planner": planner, "n_agents": scenario.n_agents, "steps": metrics["steps"], **_times(result),
+            "collision_pairs": metrics["collision_pairs"], "min_separation_m": metrics["min_separation_m"],
+            "solver_failures": metrics["solver_failures"], "run_dir": str(out)}
+
+
+def _times(result: Result) -> dict:
+    """Per-step wall times (all steps and steps that bargained), iterations, per-agent solve times."""
+    step_s = np.array([i.compute_time_s for i in result.infos])
+    iterations = np.array([i.iterations for i in result.infos])
+    agent_ms = np.concatenate([i.agent_solve_s for i in result.infos]) * 1e3
+    bargained = step_s[iterations > 1]
+    return {
+        "step_median_s": float(np.median(step_s)), "step_p95_s": float(np.percentile(step_s, 95)),
+        "step_mean_s": float(step_s.mean()), "total_compute_s": float(step_s.sum()),
+        "bargaining_steps": int(len(bargained)),
+        "bargaining_step_median_s": float(np.median(bargained)) if len(bargained) else None,
+        "iterations_mean": float(iterations.mean()), "iterations_max": int(iterations.max()),
+        "agent_solve_median_ms": float(np.median(agent_ms)), "agent_solve_p95_ms": float(np.percentile(agent_ms, 95)),
+        "realtime_share": float(np.mean(step_s <= TAU_S)),
+    }
+
+
+def scaling_exponent(rows: list[dict]) -> float | None:
+    """Least-squares slope of log(median step time) against log N."""
+    if len(rows) < 2:
+        return None
+    n = np.log([r["n_agents"] for r in rows])
+    t = np.log([r["step_median_s"] for r in rows])
+    return float(np.polyfit(n, t, 1)[0])
+
+
+def machine() -> dict:
+    """CPU model, cores and library versions of this machine."""
+    model = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {**rundir.versions(), "cpu_model": model}
+
+
+def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) -> dict:
+    """Run every timing of the module docstring and write bench.json, bench.md and the figures."""
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    rows: list[dict] = []
+
+    def run(planner: str, scenario: Scenario, steps: int | None, label: str) -> None:
+        progress(f"bench: {planner} N={scenario.n_agents} ({label})")
+        rows.append({"case": label, **timed_run(planner, scenario, steps, out / "runs" / f"{label}-{planner}-{scenario.n_agents}",
+                                                settings.workers)})
+
+    for n in sorted(set(settings.agents) | set(settings.central_agents)):
+        show = scaled_show(n)
+        planners = (["nbs", "decentral"] if n in settings.agents else ["nbs"])
+        planners += ["central"] if n in settings.central_agents else []
+        for planner in planners:
+            run(planner, show, settings.steps, "show")
+    qp = [p for p in ("qp-dmpc", "qp-dmpc-hard", "bvc") if p in planner_names()]
+    for n in settings.qp_agents if qp else ():
+        transition = load(QP_SCENARIO, n_agents=n)
+        for planner in qp:
+            run(planner, transition, None, "transition")
+    result = {"started": started, "machine": machine(), "settings": _settings_dict(settings), "rows": rows,
+              "nbs_scaling_exponent": scaling_exponent(_select(rows, "show", "nbs", settings.agents))}
+    figures = _figures(rows, settings, out)
+    rundir.write_json(out / "bench.json", result)
+    rundir.atomic_write_text(out / "bench.md", _markdown(result, settings, figures))
+    return result
+
+
+def _settings_dict(s: BenchSettings) -> dict:
+    return {"agents": list(s.agents), "central_agents": list(s.central_agents), "qp_agents": list(s.qp_agents),
+            "steps": s.steps, "workers": s.workers, "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO}
+
+
+def _select(rows: list[dict], case: str, planner: str, agents=None) -> list[dict]:
+    return sorted((r for r in rows if r["case"] == case and r["planner"] == planner
+                   and (agents is None or r["n_agents"] in agents)), key=lambda r: r["n_agents"])
+
+
+def _figures(rows: list[dict], settings: BenchSettings, out: Path) -> dict[str, str]:
+    """Step time vs N (log-log) with the real-time line; per-agent solve time vs N."""
+    figures = {}
+    for key, name, ylabel, line in (("step_median_s", "time_vs_n.png", "wall time per control step (s)", TAU_S),
+                                    ("agent_solve_median_ms", "agent_solve_vs_n.png", "local solve per agent and step (ms)", None)):
+        fig, ax = plt.subplots(figsize=(6, 4.2))
+        for planner in ("nbs", "decentral", "central"):
+            sel = _select(rows, "show", planner)
+            if sel:
+                ax.loglog([r["n_agents"] for r in sel], [r[key] for r in sel], "o-", label=planner)
+        if line:
+            ax.axhline(line, color="r", ls="--", lw=1, label=f"real time (τ = {line:g} s)")
+        ax.set_xlabel("drones N")
+        ax.set_ylabel(ylabel)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=110)
+        plt.close(fig)
+        figures[key] = name
+    return figures
+
+
+def _f(value, pattern: str = "{:.3f}") -> str:
+    return "–" if value is None else pattern.format(value)
+
+
+def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
+    m = result["machine"]
+    rows = result["rows"]
+    lines = [
+        "# Benchmark: compute time of the planners",
+        "",
+        f"- produced by `nbsdmpc bench` (started {result['started']}); every figure below was measured in this one run",
+        f"- machine: {m['cpu_model']}, {m['cpu_count']} cores, {m['platform']}",
+        f"- versions: nbsdmpc {m['nbsdmpc']}, Python {m['python']}, CasADi {m['casadi']} (Ipopt with MUMPS), "
+        f"NumPy {m['numpy']}, SciPy {m['scipy']}",
+        f"- fleet: `{BENCH_SCENARIO}` scaled to N drones (formation lengths, workspace and the transition's duration "
+        f"× N/100, spin ÷ N/100: slots as far apart and drones as fast as at N = 100), first "
+        f"{settings.steps} control steps (τ = {TAU_S:g} s), each planner with its default settings "
+        f"and worker processes (one per core); safety columns come from the continuous-time checker",
+        "- a step's wall time covers the whole fleet: neighbour search, every local solve and, for NBS-DMPC, "
+        "all bargaining iterations; 'bargaining steps' are the steps with more than one iteration",
+        "",
+        "## Time per control step",
+        "",
+        "| planner | N | median (s) | p95 (s) | steps ≤ τ | bargaining steps | median of those (s) | iterations mean / max "
+        "| local solve median / p95 (ms) | collisions | min sep (m) | solver failures |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted((r for r in rows if r["case"] == "show"), key=lambda r: (r["planner"], r["n_agents"])):
+        lines.append(
+            f"| {r['planner']} | {r['n_agents']} | {r['step_median_s']:.3f} | {r['step_p95_s']:.3f} | "
+            f"{100 * r['realtime_share']:.0f} % | {r['bargaining_steps']} | {_f(r['bargaining_step_median_s'])} | "
+            f"{r['iterations_mean']:.2f} / {r['iterations_max']} | {r['agent_solve_median_ms']:.2f} / "
+            f"{r['agent_solve_p95_ms']:.2f} | {r['collision_pairs']} | {_f(r['min_separation_m'], '{:.2f}')} | "
+            f"{r['solver_failures']} |")
+    exponent = result["nbs_scaling_exponent"]
+    lines += ["", f"NBS-DMPC scaling exponent (slope of log median step time vs log N, N = "
+              f"{', '.join(str(n) for n in settings.agents)}): **{_f(exponent, '{:.2f}')}** (goal ≤ 1.2).", ""]
+    ratios = []
+    for c in _select(rows, "show", "central"):
+        nbs = [r for r in _select(rows, "show", "nbs") if r["n_agents"] == c["n_agents"]]
+        if nbs:
+            ratios.append(f"| {c['n_agents']} | {c['step_median_s']:.3f} | {nbs[0]['step_median_s']:.3f} | "
+                          f"{c['step_median_s'] / nbs[0]['step_median_s']:.1f}× |")
+    if ratios:
+        lines += ["## Centralized MPC against NBS-DMPC at equal N (same run)", "",
+                  "| N | centralized median (s) | NBS-DMPC median (s) | ratio |", "|---|---|---|---|", *ratios,
+                  "", "Seed 003 reports 12.5 s / 1.2 s ≈ 10× for 50–200 drones.", ""]
+    transitions = [r for r in rows if r["case"] == "transition"]
+    if transitions:
+        lines += [f"## QP DMPC planners on full `{QP_SCENARIO}` transitions", "",
+                  "| planner | N | per-agent solve median / p95 (ms) | step median (s) | transition compute total (s) "
+                  "| collisions | solver failures |", "|---|---|---|---|---|---|---|"]
+        for r in sorted(transitions, key=lambda r: (r["planner"], r["n_agents"])):
+            lines.append(f"| {r['planner']} | {r['n_agents']} | {r['agent_solve_median_ms']:.2f} / "
+                         f"{r['agent_solve_p95_ms']:.2f} | {r['step_median_s']:.3f} | {r['total_compute_s']:.1f} | "
+                         f"{r['collision_pairs']} | {r['solver_failures']} |")
+        lines += ["", "Published anchors: seed 000 3.94 ms per on-demand QP vs 12.91 ms BVC; seed 004 0.5 s per "
+                  "transition; Luis & Schoellig's C++ code 12.4 s single-threaded / 4.2 s on 8 threads for 100 agents.", ""]
+    lines += ["## Figures", "", f"![time per step vs N]({figures['step_median_s']})", "",
+              f"![local solve time vs N]({figures['agent_solve_median_ms']})", ""]
+    return "\n".join(lines)
+
+
+def parse_agents(text: str, option: str) -> tuple[int, ...]:
+    """'25,50,100' -> (25, 50, 100); InputError naming the option otherwise."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        values = ()
+    if not values or min(values) < 2:
+        raise InputError(f"{option}: expected comma-separated drone counts >= 2, got {text!r}")
+    return values

@@ -1,0 +1,45 @@
+"""`nbsdmpc bench` end to end on tiny fleets: files, fields, checked runs (no timing assertions)."""
+
+import json
+
+import pytest
+
+from nbsdmpc.bench import BenchSettings, bench, parse_agents, scaled_show, scaling_exponent
+from nbsdmpc.cli import main
+from nbsdmpc.errors import InputError
+
+
+def test_scaled_show_keeps_slot_spacing_and_speed():
+    small, large = scaled_show(50), scaled_show(200)
+    assert large.workspace_max[0] == pytest.approx(4 * small.workspace_max[0])
+    assert large.duration > small.duration
+    assert large.n_agents == 200
+
+
+def test_bench_writes_report_with_measured_rows(tmp_path):
+    settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), steps=3, workers=1)
+    result = bench(tmp_path, settings, progress=lambda _: None)
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert saved["rows"] == json.loads(json.dumps(result["rows"]))
+    show = {(r["planner"], r["n_agents"]) for r in result["rows"] if r["case"] == "show"}
+    assert show == {("nbs", 10), ("decentral", 10), ("central", 10), ("nbs", 20), ("decentral", 20)}
+    for row in result["rows"]:
+        assert row["steps"] == 3 or row["case"] == "transition"
+        assert row["step_median_s"] > 0 and row["collision_pairs"] == 0
+        assert (tmp_path / "runs" / f"{row['case']}-{row['planner']}-{row['n_agents']}" / "trajectory.csv").is_file()
+    assert result["nbs_scaling_exponent"] is not None
+    text = (tmp_path / "bench.md").read_text()
+    assert "scaling exponent" in text and "Centralized MPC against NBS-DMPC" in text
+    assert (tmp_path / "time_vs_n.png").stat().st_size > 1000
+
+
+def test_scaling_exponent_of_a_power_law():
+    rows = [{"n_agents": n, "step_median_s": 0.01 * n**1.1} for n in (25, 50, 100)]
+    assert scaling_exponent(rows) == pytest.approx(1.1)
+
+
+def test_bad_agent_lists_are_input_errors(capsys):
+    with pytest.raises(InputError, match="--agents"):
+        parse_agents("25,x", "--agents")
+    assert main(["bench", "--central-agents", "1"]) == 2
+    assert "--central-agents" in capsys.readouterr().err
