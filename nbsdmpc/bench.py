@@ -118,7 +118,7 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
     """Run every timing of the module docstring and write bench.json, bench.md and the figures."""
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     rows: list[dict] = []
 
     def run(planner: str, scenario: Scenario, steps: int | None, label: str) -> None:
@@ -137,6 +137,7 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
         transition = load(QP_SCENARIO, n_agents=n)
         for planner in qp:
             run(planner, transition, None, "transition")
+    started += f" ({rundir.load_note(load_start, rundir.load_average())})"
     result = {"started": started, "machine": machine(), "settings": _settings_dict(settings), "rows": rows,
               "nbs_scaling_exponent": scaling_exponent(_select(rows, "show", "nbs", settings.agents))}
     figures = _figures(rows, settings, out)

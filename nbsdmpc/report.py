@@ -49,7 +49,7 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
     (out / "runs").mkdir(parents=True, exist_ok=True)
     rows, results = {}, {}
     options = {} if workers is None else {"workers": workers}
-    started = time.strftime("%Y-%m-%d %H:%M:%S %Z")
+    started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     for name in planners:
         try:
             result = simulate(scenario, make_planner(name, **options))
@@ -62,6 +62,7 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
     rundir.write_json(out / "metrics.json", list(rows.values()))
     rundir.atomic_write_text(out / "metrics.csv", _csv(list(rows.values())))
     figures = _figures(results, scenario, out)
+    started += f" ({rundir.load_note(load_start, rundir.load_average())})"
     text = _markdown(scenario, planners, rows, figures, started)
     rundir.atomic_write_text(out / "report.md", text)
     return rows

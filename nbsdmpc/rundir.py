@@ -38,6 +38,24 @@ def versions() -> dict:
             "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()}
 
 
+def load_average() -> float | None:
+    """The 1-minute load average (None where the OS has none): shows whether timings shared the CPUs."""
+    try:
+        return os.getloadavg()[0]
+    except (AttributeError, OSError):
+        return None
+
+
+def load_note(start: float | None, end: float | None) -> str:
+    """One line on the machine's load during a timed run, for reports."""
+    if start is None or end is None:
+        return "load average not available"
+    cores = os.cpu_count() or 1
+    busy = max(start, end) > cores + 0.5
+    return (f"1-min load average {start:.1f} at start, {end:.1f} at end on {cores} cores"
+            + ("; other jobs shared the CPUs, so compute times are upper bounds" if busy else ""))
+
+
 def trajectory_of(result: Result) -> Trajectory:
     model = result.scenario.make_model()
     inputs = result.inputs
