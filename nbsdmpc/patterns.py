@@ -6,6 +6,7 @@ import json
 import math
 import numbers
 from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -19,8 +20,8 @@ COMMON: dict[str, object] = {"center": None, "altitude": None, "rotation": 0.0, 
 
 # Pattern name -> {param name: default}. None means the default is derived at call time
 # (ring width = 0.3 * radius, random separation = 2 * d_safe, margin = d_safe, box = workspace
-# shrunk by margin; points positions are required). `random` and `points` are absolute
-# placements, so they take no center/rotation/plane.
+# shrunk by margin; points need positions or a file, text its text, image its file). `random` and
+# `points` are absolute placements, so they take no center/rotation/plane; `globe` is 3-D (no plane).
 PATTERNS: dict[str, dict[str, object]] = {
     "grid": {"spacing": 10.0, "columns": 0, **COMMON},
     "circle": {"radius": 50.0, **COMMON},
@@ -29,12 +30,17 @@ PATTERNS: dict[str, dict[str, object]] = {
     "spiral": {"radius": 50.0, "turns": 2.0, "inner": 0.1, **COMMON},
     "heart": {"radius": 50.0, **COMMON},
     "line": {"length": 100.0, **COMMON},
+    "wave": {"length": 100.0, "amplitude": 10.0, "periods": 2.0, **COMMON},
+    "text": {"text": None, "height": 20.0, "width": None, "font": "DejaVu Sans", **COMMON},
+    "image": {"file": None, "height": 50.0, "width": None, "threshold": 0.5, **COMMON},
+    "globe": {"radius": 50.0, "center": None, "altitude": None, "rotation": 0.0},
     "random": {"separation": None, "min": None, "max": None, "margin": None, "altitude": None, "downwash": 1.0},
-    "points": {"positions": None, "altitude": None},
+    "points": {"positions": None, "file": None, "altitude": None},
 }
 
 # The key to blame when the slots end up closer than d_safe.
-SIZE_KEY: dict[str, str] = {"grid": "spacing", "random": "separation", "points": "positions", "line": "length"}
+SIZE_KEY: dict[str, str] = {"grid": "spacing", "random": "separation", "points": "positions", "line": "length",
+                            "wave": "length", "text": "height", "image": "height"}
 
 RANDOM_ATTEMPTS_PER_POINT = 100  # rejection-sampling budget: this many candidates per point, plus 1000
 
@@ -260,10 +266,133 @@ def _line(n: int, p: Mapping[str, Any]) -> np.ndarray:
     return np.column_stack([x, np.zeros_like(x)])
 
 
+def _wave(n: int, p: Mapping[str, Any]) -> np.ndarray:
+    """n points evenly by arc length along y = amplitude sin(2 pi periods x / length), x centred."""
+    length = _number("length", p["length"], low=0)
+    amplitude = _number("amplitude", p["amplitude"], low=0, low_open=False)
+    periods = _number("periods", p["periods"], low=0, low_open=False)
+    x = np.linspace(-length / 2, length / 2, max(2000, int(400 * periods)))
+    curve = np.column_stack([x, amplitude * np.sin(2 * np.pi * periods * (x + length / 2) / length)])
+    return resample_polyline(curve, n, closed=False)
+
+
+def _fit(shape: np.ndarray, p: Mapping[str, Any]) -> np.ndarray:
+    """Scale a drawing uniformly so its bounding box fits `height` (and `width` if given), centred."""
+    height = _number("height", p["height"], low=0)
+    lo, hi = shape.min(axis=0), shape.max(axis=0)
+    extent = np.maximum(hi - lo, 1e-12)
+    scale = height / extent[1]
+    if p["width"] is not None:
+        scale = min(scale, _number("width", p["width"], low=0) / extent[0])
+    return (shape - (lo + hi) / 2) * scale
+
+
+def sample_contours(contours: Sequence[np.ndarray], n: int) -> np.ndarray:
+    """n points evenly spaced by arc length along several closed contours taken as one path."""
+    starts, steps = [], []
+    for c in contours:
+        loop = np.vstack([c, c[:1]])
+        starts.append(loop[:-1])
+        steps.append(np.diff(loop, axis=0))
+    start, step = np.vstack(starts), np.vstack(steps)
+    length = np.linalg.norm(step, axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(length)])
+    s = (np.arange(n) + 0.5) * arc[-1] / n
+    seg = np.clip(np.searchsorted(arc, s, side="right") - 1, 0, len(length) - 1)
+    u = (s - arc[seg]) / np.where(length[seg] > 0, length[seg], 1.0)
+    return start[seg] + u[:, None] * step[seg]
+
+
+def glyph_contours(path, per_curve: int = 16) -> list[np.ndarray]:
+    """The closed outlines of a matplotlib Path, its Bezier curves evaluated at per_curve points each."""
+    from matplotlib.path import Path as MplPath
+
+    contours, current = [], []
+    for segment, code in path.iter_bezier():
+        if code == MplPath.MOVETO:
+            contours.append(current)
+            current = [segment.control_points[0]]
+        elif code != MplPath.CLOSEPOLY:
+            steps = 1 if code == MplPath.LINETO else per_curve
+            current.extend(segment(np.linspace(0.0, 1.0, steps + 1)[1:]))
+    contours.append(current)
+    return [np.array(c) for c in contours if len(c) > 2]
+
+
+def _text(n: int, p: Mapping[str, Any]) -> np.ndarray:
+    """n points evenly along the glyph outlines of `text` (matplotlib TextPath), fitted to height/width."""
+    from matplotlib.font_manager import FontProperties, findfont
+    from matplotlib.textpath import TextPath
+
+    text = p["text"]
+    if not isinstance(text, str) or not text.strip():
+        raise InputError(f'text: expected a non-empty string for pattern "text", got {_show(text)}')
+    font = p["font"]
+    prop = FontProperties(family=font)
+    try:
+        findfont(prop, fallback_to_default=False)
+    except (ValueError, TypeError):
+        raise InputError(f"font: no installed font named {_show(font)}; expected a font family such as "
+                         f'"DejaVu Sans"') from None
+    contours = glyph_contours(TextPath((0, 0), text, size=1.0, prop=prop))
+    if not contours:
+        raise InputError(f"text: {_show(text)} has no visible glyphs; expected letters or digits")
+    outline = np.vstack(contours)  # the glyphs' bounding box sets the size, not the samples'
+    return _fit(np.vstack([sample_contours(contours, n), outline.min(axis=0), outline.max(axis=0)]), p)[:n]
+
+
+def farthest_points(candidates: np.ndarray, n: int) -> np.ndarray:
+    """Indices of n well-spread candidates: greedy farthest-point selection from the first one."""
+    chosen = np.empty(n, dtype=int)
+    chosen[0] = 0
+    dist = np.linalg.norm(candidates - candidates[0], axis=1)
+    for k in range(1, n):
+        chosen[k] = int(np.argmax(dist))
+        dist = np.minimum(dist, np.linalg.norm(candidates - candidates[chosen[k]], axis=1))
+    return chosen
+
+
+def _image(n: int, p: Mapping[str, Any]) -> np.ndarray:
+    """n well-spread dark pixels of a black-and-white PNG (row 0 at the top), fitted to height/width."""
+    from matplotlib.image import imread
+
+    path = p["file"]
+    try:
+        img = np.asarray(imread(path), dtype=float)
+    except (OSError, ValueError, SyntaxError) as exc:
+        raise InputError(f"file: cannot read {path} as a PNG ({exc}); expected a black-and-white PNG") from None
+    if img.dtype.kind in "ui" or img.max() > 1.0:
+        img = img / 255.0
+    gray = img if img.ndim == 2 else img[..., :3].mean(axis=2)
+    alpha = np.ones_like(gray) if img.ndim == 2 or img.shape[2] < 4 else img[..., 3]
+    threshold = _number("threshold", p["threshold"], low=0, high=1, high_open=True)
+    rows, cols = np.nonzero((gray < threshold) & (alpha >= 0.5))
+    if len(rows) < n:
+        raise InputError(f"file: {path} has {len(rows)} dark pixels (below threshold {threshold:g}); "
+                         f"expected at least {n}, one per drone")
+    pixels = np.column_stack([cols, -rows]).astype(float)
+    order = np.lexsort((pixels[:, 0], -pixels[:, 1]))  # start from the top-left dark pixel
+    pixels = pixels[order]
+    picked = pixels[farthest_points(pixels, n)]
+    lo, hi = pixels.min(axis=0) - 0.5, pixels.max(axis=0) + 0.5  # the drawing's box, pixel edges included
+    return _fit(np.vstack([picked, lo, hi]), p)[:n]
+
+
 SHAPES: dict[str, Callable[[int, Mapping[str, Any]], np.ndarray]] = {
     "grid": _grid, "circle": _circle, "ring": _ring, "star": _star,
-    "spiral": _spiral, "heart": _heart, "line": _line,
+    "spiral": _spiral, "heart": _heart, "line": _line, "wave": _wave, "text": _text, "image": _image,
 }
+
+
+def _globe(n: int, p: Mapping[str, Any], center: np.ndarray) -> np.ndarray:
+    """n points evenly on a sphere (Fibonacci lattice, poles on the vertical axis), turned by `rotation`."""
+    radius = _number("radius", p["radius"], low=0)
+    a0 = math.radians(_number("rotation", p["rotation"]))
+    k = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * k / n
+    ring = np.sqrt(1.0 - z**2)
+    a = a0 + np.pi * (3.0 - math.sqrt(5.0)) * np.arange(n)  # the golden angle
+    return center + radius * np.column_stack([ring * np.cos(a), ring * np.sin(a), z])
 
 
 # ---------------------------------------------------------------- absolute placements
@@ -316,11 +445,37 @@ def _random(n: int, p: Mapping[str, Any], rng: np.random.Generator, workspace_mi
     return placed
 
 
+def _read_points_csv(path: Path, n: int) -> np.ndarray:
+    """Rows x,y[,z] of a CSV file (an optional header line), n of them well spread if there are more."""
+    try:
+        lines = [ln.strip() for ln in path.read_text(encoding="utf-8-sig").splitlines()]
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"file: cannot read {path} ({exc}); expected a CSV of x,y,z rows") from None
+    lines = [ln for ln in lines if ln]
+    if lines and lines[0].replace(" ", "").lower() in ("x,y,z", "x,y"):
+        lines = lines[1:]
+    rows = []
+    for lineno, line in enumerate(lines, start=1):
+        try:
+            rows.append(_vector("file", [float(c) for c in line.split(",")], (2, 3), "x,y or x,y,z"))
+        except (ValueError, InputError):
+            raise InputError(f"file: {path} row {lineno} is {line!r}; expected x,y or x,y,z finite numbers") from None
+    if len({len(r) for r in rows}) > 1:
+        raise InputError(f"file: {path} mixes rows of 2 and 3 values; expected x,y,z on every row")
+    if len(rows) < n:
+        raise InputError(f"file: {path} has {len(rows)} points; expected at least {n}, one per drone")
+    pts = np.array(rows)
+    return pts[np.sort(farthest_points(pts, n))] if len(pts) > n else pts
+
+
 def _points(n: int, p: Mapping[str, Any], center: np.ndarray) -> np.ndarray:
-    """The user's absolute [x, y, z] (or [x, y] at the altitude) rows, exactly n of them."""
+    """The user's absolute [x, y, z] (or [x, y] at the altitude) rows, exactly n of them, inline or from a CSV."""
     rows = p["positions"]
-    if rows is None:
-        raise InputError(f'positions: required for pattern "points"; expected {n} [x, y, z] rows')
+    if (rows is None) == (p["file"] is None):
+        raise InputError(f'positions: pattern "points" needs either positions ({n} [x, y, z] rows) or file '
+                         f"(a CSV of x,y,z rows), not both or neither")
+    if p["file"] is not None:
+        rows = _read_points_csv(p["file"], n)
     if not isinstance(rows, (list, tuple, np.ndarray)):
         raise InputError(f"positions: expected a list of [x, y, z] rows, got {_show(rows)}")
     if len(rows) != n:
@@ -338,19 +493,25 @@ def _points(n: int, p: Mapping[str, Any], center: np.ndarray) -> np.ndarray:
 
 def slots(pattern: str, n: int, params: Mapping[str, Any], *, rng: np.random.Generator,
           center: Sequence[float], workspace_min: Sequence[float], workspace_max: Sequence[float],
-          d_safe: float) -> np.ndarray:
-    """The (n, 3) target positions of a formation, checked to be at least d_safe apart."""
+          d_safe: float, base_dir: str | Path | None = None) -> np.ndarray:
+    """The (n, 3) target positions of a formation, checked to be at least d_safe apart.
+
+    A relative `file` (image, points) is taken relative to `base_dir` (the scenario file's folder)."""
     pattern = _check_pattern(pattern)
     if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
         raise InputError(f"count: expected at least 1 agent, got {_show(n)}")
     n = int(n)
     _check_keys(pattern, params)
     p = {**PATTERNS[pattern], **params}
+    if p.get("file") is not None:
+        p["file"] = _resolve_file(p["file"], base_dir)
     default_center = np.asarray(center, dtype=float)
     if pattern == "random":
         out = _random(n, p, rng, workspace_min, workspace_max, d_safe)
     elif pattern == "points":
         out = _points(n, p, default_center)
+    elif pattern == "globe":
+        out = _globe(n, p, _resolve_center(p, default_center))
     else:
         plane = p["plane"]
         if plane not in ("xy", "xz"):
@@ -358,15 +519,27 @@ def slots(pattern: str, n: int, params: Mapping[str, Any], *, rng: np.random.Gen
             raise InputError(f'plane: expected "xy" or "xz"{hint}, got {_show(plane)}')
         rotation = _number("rotation", p["rotation"])
         out = _place(SHAPES[pattern](n, p), _resolve_center(p, default_center), rotation, plane)
-    _check_spacing(pattern, out, d_safe)
+    from_file = pattern == "points" and p["file"] is not None
+    _check_spacing(pattern, out, d_safe, "file" if from_file else SIZE_KEY.get(pattern, "radius"))
     return out
 
 
-def _check_spacing(pattern: str, out: np.ndarray, d_safe: float) -> None:
+def _resolve_file(value: Any, base_dir: str | Path | None) -> Path:
+    """A pattern's `file` as a path, relative ones taken from base_dir; it must exist."""
+    if not isinstance(value, str) or not value:
+        raise InputError(f"file: expected a file name string, got {_show(value)}")
+    path = Path(value).expanduser()
+    if not path.is_absolute() and base_dir is not None:
+        path = Path(base_dir) / path
+    if not path.is_file():
+        raise InputError(f"file: {path} does not exist; expected a file (relative to the scenario file)")
+    return path
+
+
+def _check_spacing(pattern: str, out: np.ndarray, d_safe: float, key: str) -> None:
     """Raise, blaming the pattern's size key, when two slots are closer than d_safe."""
     gap = min_spacing(out)
     if gap < d_safe:
-        key = SIZE_KEY.get(pattern, "radius")
         fix = "move the positions apart" if pattern == "points" else "make the formation larger"
         raise InputError(f'{key}: the {len(out)} slots of "{pattern}" lie {gap:.3g} m apart, '
                          f"closer than d_safe {d_safe:g} m; {fix}")

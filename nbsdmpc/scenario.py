@@ -342,7 +342,8 @@ class _Reader:
         extra = {k: params.pop(k) for k in ("spin",) if k in params}
         try:
             slots = patterns.slots(pattern, ctx.n, params, rng=ctx.rng, center=ctx.center,
-                                   workspace_min=ctx.ws_min, workspace_max=ctx.ws_max, d_safe=ctx.d_safe)
+                                   workspace_min=ctx.ws_min, workspace_max=ctx.ws_max, d_safe=ctx.d_safe,
+                                   base_dir=None if self.source.startswith("<") else Path(self.source).parent)
         except InputError as exc:
             raise InputError(f"{self.source}: {full}.{exc}") from None
         return np.asarray(slots, float), extra

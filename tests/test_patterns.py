@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from scipy.spatial import cKDTree
+
 from nbsdmpc.errors import InputError
-from nbsdmpc.patterns import PATTERNS, formation_radius, min_spacing, resample_polyline, slots
+from nbsdmpc.patterns import PATTERNS, formation_radius, glyph_contours, min_spacing, resample_polyline, slots
 
 CENTER = (0.0, 0.0, 20.0)
 D_SAFE = 1.0
@@ -20,10 +23,21 @@ def make(pattern: str, n: int, params: dict | None = None, seed: int = 0, d_safe
                  workspace_min=(-200.0, -200.0, 0.0), workspace_max=(200.0, 200.0, 100.0), d_safe=d_safe)
 
 
+IMAGE = Path(__file__).parent / "data" / "ring_and_bar.png"  # a black ring and bar on white, 80 x 60 px
+
+
 def sized(pattern: str, n: int) -> dict:
     """Parameters large enough that n slots sit at least D_SAFE apart."""
     if pattern == "points":
         return {"positions": [[3.0 * i, 0.0, 10.0] for i in range(n)]}
+    if pattern == "text":
+        return {"text": "Hi!", "height": 60.0}
+    if pattern == "image":
+        return {"file": str(IMAGE), "height": 80.0}
+    if pattern == "wave":
+        return {"length": 300.0}
+    if pattern == "globe":
+        return {"radius": 30.0}
     if pattern in ("circle", "ring", "star", "spiral", "heart"):
         return {"radius": 150.0}
     if pattern == "line":
@@ -200,3 +214,107 @@ def test_random_downwash_makes_the_separation_ellipsoidal():
     scaled = pts / np.array([1.0, 1.0, 2.0])
     gaps = np.linalg.norm(scaled[:, None] - scaled[None], axis=2) + np.eye(40) * 9
     assert gaps.min() >= 0.75
+
+
+# ---------------------------------------------------------------- show patterns: text, globe, wave, image, points file
+
+
+@pytest.mark.parametrize("word", ["HELLO", "drones 2027", "ÄÖ"])
+@pytest.mark.parametrize("n", [30, 97])
+def test_text_gives_n_slots_on_the_glyph_outlines(word: str, n: int) -> None:
+    from matplotlib.font_manager import FontProperties
+    from matplotlib.textpath import TextPath
+
+    HEIGHT = 80.0
+    out = make("text", n, {"text": word, "height": HEIGHT, "center": [10.0, 0.0, 20.0]})
+    assert out.shape == (n, 3) and min_spacing(out) >= D_SAFE
+    assert math.isclose(np.ptp(out[:, 1]), HEIGHT, rel_tol=0.1)  # fitted to the height (samples lie inside)
+    # every slot lies on an outline of the glyphs, scaled and centred the same way
+    glyphs = TextPath((0, 0), word, size=1.0, prop=FontProperties(family="DejaVu Sans"))
+    box = glyphs.get_extents()  # the glyphs' exact bounding box (curves included)
+    unit = (out[:, :2] - [10.0, 0.0]) * (box.height / HEIGHT) + [box.x0 + box.width / 2, box.y0 + box.height / 2]
+    dense = np.vstack([resample_polyline(c, 4000, closed=True)  # the outlines, finely evaluated, lines too
+                       for c in glyph_contours(glyphs, per_curve=400)])
+    dist, _ = cKDTree(dense).query(unit)
+    assert dist.max() < 0.002 * box.height  # on the outline within 0.2 % of the height
+
+
+def test_text_fits_the_width_and_stands_in_xz() -> None:
+    out = make("text", 40, {"text": "WIDE WORD", "height": 50.0, "width": 100.0, "plane": "xz",
+                            "center": [0.0, 5.0, 40.0]})
+    assert np.ptp(out[:, 0]) <= 100.0 + 1e-9 and np.allclose(out[:, 1], 5.0)
+
+
+def test_text_too_small_names_height_and_d_safe() -> None:
+    message = expect_error("height", "text", 60, {"text": "HELLO", "height": 5.0})
+    assert "d_safe" in message
+
+
+def test_text_bad_font_and_empty_text() -> None:
+    expect_error("font", "text", 5, {"text": "A", "font": "No Such Font 123"})
+    expect_error("text", "text", 5, {"text": "   "})
+    expect_error("text", "text", 5, {})
+
+
+@pytest.mark.parametrize("n", [1, 12, 500])
+def test_globe_slots_lie_on_the_sphere_evenly(n: int) -> None:
+    out = make("globe", n, {"radius": 60.0, "center": [5.0, 5.0, 50.0]})
+    assert out.shape == (n, 3)
+    assert np.allclose(np.linalg.norm(out - [5.0, 5.0, 50.0], axis=1), 60.0)
+    if n > 12:  # the Fibonacci lattice: nearest-neighbour gaps within a factor 1.5 of each other
+        gaps = cKDTree(out).query(out, k=2)[0][:, 1]
+        assert gaps.max() / gaps.min() < 1.5 and gaps.min() >= D_SAFE
+
+
+def test_globe_too_small_fails() -> None:
+    expect_error("radius", "globe", 200, {"radius": 2.0})
+
+
+def test_wave_follows_its_sine() -> None:
+    out = make("wave", 25, {"length": 100.0, "amplitude": 10.0, "periods": 1.5})
+    expected = 10.0 * np.sin(2 * np.pi * 1.5 * (out[:, 0] + 50.0) / 100.0)
+    assert np.allclose(out[:, 1], expected, atol=1e-2)
+    assert np.isclose(out[:, 0].min(), -50.0) and np.isclose(out[:, 0].max(), 50.0)
+
+
+def test_image_slots_sit_on_dark_pixels() -> None:
+    from matplotlib.image import imread
+
+    out = make("image", 40, {"file": str(IMAGE), "height": 60.0})
+    assert out.shape == (40, 3) and min_spacing(out) >= D_SAFE
+    img = imread(IMAGE)
+    dark_rows, dark_cols = np.nonzero(img < 0.5)
+    scale = 60.0 / (np.ptp(dark_rows) + 1)  # the drawing's box (dark pixels, edges included) fits the height
+    cols = np.round(out[:, 0] / scale + (dark_cols.min() + dark_cols.max()) / 2).astype(int)  # box centred
+    rows = np.round(-out[:, 1] / scale + (dark_rows.min() + dark_rows.max()) / 2).astype(int)
+    assert np.all(img[rows, cols] < 0.5)
+
+
+def test_image_errors(tmp_path) -> None:
+    expect_error("file", "image", 5, {"file": str(tmp_path / "missing.png")})
+    bad = tmp_path / "bad.png"
+    bad.write_text("not a png")
+    expect_error("file", "image", 5, {"file": str(bad)})
+    expect_error("file", "image", 100_000, {"file": str(IMAGE)})  # more drones than dark pixels
+    expect_error("height", "image", 300, {"file": str(IMAGE), "height": 10.0})
+
+
+def test_points_from_csv_relative_to_base_dir_and_resampled(tmp_path) -> None:
+    rows = "\n".join(f"{2.0 * i},{0.0},{10.0 + i % 3}" for i in range(50))
+    (tmp_path / "cloud.csv").write_text("x,y,z\n" + rows + "\n")
+    out = slots("points", 20, {"file": "cloud.csv"}, rng=np.random.default_rng(0), center=CENTER,
+                workspace_min=(-200, -200, 0), workspace_max=(200, 200, 100), d_safe=D_SAFE, base_dir=tmp_path)
+    assert out.shape == (20, 3)
+    source = np.loadtxt(tmp_path / "cloud.csv", delimiter=",", skiprows=1)
+    assert all(np.any(np.all(np.isclose(source, p), axis=1)) for p in out)  # chosen from the file's rows
+    assert np.ptp(out[:, 0]) > 90.0  # spread over the whole cloud, not its first rows
+
+
+def test_points_csv_errors(tmp_path) -> None:
+    (tmp_path / "few.csv").write_text("0,0,1\n5,0,1\n")
+    expect_error("file", "points", 3, {"file": str(tmp_path / "few.csv")})
+    (tmp_path / "bad.csv").write_text("0,0,1\n5,zero,1\n9,0,1\n")
+    expect_error("file", "points", 3, {"file": str(tmp_path / "bad.csv")})
+    (tmp_path / "close.csv").write_text("0,0,1\n0.5,0,1\n9,0,1\n")
+    expect_error("file", "points", 3, {"file": str(tmp_path / "close.csv")})
+    expect_error("positions", "points", 2, {"file": str(tmp_path / "few.csv"), "positions": [[0, 0], [5, 5]]})
