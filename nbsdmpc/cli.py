@@ -32,6 +32,30 @@ def _integer(low: int):
     return parse
 
 
+def _positive(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _numbers(count: int):
+    """An argparse type: `count` comma-separated finite numbers."""
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(","))
+        except ValueError:
+            values = ()
+        if len(values) != count or not all(abs(v) != float("inf") and v == v for v in values):
+            raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
+        return values
+    return parse
+
+
 def _seed(text: str) -> int:
     try:
         value = int(text)
@@ -64,6 +88,22 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--seed", type=_seed, help="override the scenario's seed")
     compare.add_argument("--agents", type=_integer(1), help="override the number of drones")
     compare.add_argument("--workers", type=_integer(0), help="worker processes per planner")
+    compare.add_argument("--animate", action="store_true", help="also write show_<planner>.gif per planner")
+
+    anim = sub.add_parser("animate", help="animate a run directory (top view and 3-D view) as a GIF or MP4")
+    anim.add_argument("run_dir", type=Path)
+    anim.add_argument("--out", type=Path, help="show.gif or show.mp4 (default DIR/show.gif; MP4 needs ffmpeg)")
+    anim.add_argument("--max-frames", type=_integer(2), default=None, help="subsample to at most this many frames")
+    anim.add_argument("--fps", type=_integer(1), default=None, help="frames per second")
+
+    export = sub.add_parser("export", help="export a checked run for show tools (csv, skybrush-csv, crazyswarm)")
+    export.add_argument("run_dir", type=Path)
+    export.add_argument("--format", required=True, help="csv | skybrush-csv | crazyswarm")
+    export.add_argument("--out", type=Path, help="output directory (zip file for skybrush-csv); default DIR/export/")
+    export.add_argument("--area", type=_numbers(6), help="xmin,ymin,zmin,xmax,ymax,zmax: scale the show into it")
+    export.add_argument("--d-safe", type=_positive, help="separation the flying drones need (default the run's)")
+    export.add_argument("--tolerance", type=_positive, help="crazyswarm: max fitting error in m (default 0.05)")
+    export.add_argument("--force", action="store_true", help="export even if closer than d_safe")
 
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
@@ -75,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios}
+        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios,
+                    "animate": cmd_animate, "export": cmd_export}
         return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
@@ -125,7 +166,7 @@ def cmd_compare(args) -> int:
         raise InputError(f"--out: {out} exists and is not a directory")
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        rows = report.compare(sc, planners, out, workers=args.workers)
+        rows = report.compare(sc, planners, out, workers=args.workers, animate=args.animate)
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(f"wrote {out}/report.md")
@@ -155,6 +196,30 @@ def cmd_check(args) -> int:
     for violation in report.violations[:20]:
         print(f"  {violation.describe()}")
     return EXIT_FAILED
+
+
+def cmd_animate(args) -> int:
+    from .animate import animate
+
+    options = {k: v for k, v in (("max_frames", args.max_frames), ("fps", args.fps)) if v is not None}
+    result = animate(args.run_dir, args.out, **options)
+    print(f"wrote {result.path} ({result.frames} frames in {result.seconds:.1f} s; near misses in "
+          f"{result.near_miss_frames} frames, closer than d_safe in {result.collision_frames})")
+    return EXIT_OK
+
+
+def cmd_export(args) -> int:
+    from .export import DEFAULT_TOLERANCE, export
+
+    r = export(args.run_dir, args.format, args.out, area=args.area, d_safe=args.d_safe, force=args.force,
+               tolerance=args.tolerance or DEFAULT_TOLERANCE)
+    pieces = "" if r.pieces is None else f", {r.pieces} polynomial pieces per drone"
+    print(f"wrote {r.path} ({r.files} drones, {args.format}{pieces}); max position error {r.max_error_m:.3g} m; "
+          f"scale {r.placement.scale:.4g}, offset {[round(o, 3) for o in r.placement.offset]}; "
+          f"checked min distance {r.min_separation_m:.4g} m (d_safe {r.d_safe:g} m); max speed {r.max_speed_m_s:.3g} m/s")
+    for warning in r.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    return EXIT_OK
 
 
 def cmd_scenarios(args) -> int:

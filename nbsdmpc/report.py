@@ -43,8 +43,10 @@ TABLE_COLUMNS = [  # (metrics key, header, format)
 ]
 
 
-def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | None = None) -> dict:
-    """Run the planners, write runs/, metrics.json, metrics.csv, figures and report.md into `out`."""
+def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | None = None,
+            animate: bool = False) -> dict:
+    """Run the planners, write runs/, metrics.json, metrics.csv, figures and report.md into `out`
+    (with `animate`, also show_<planner>.gif of every run)."""
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     rows, results = {}, {}
@@ -62,7 +64,8 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
     rundir.write_json(out / "metrics.json", list(rows.values()))
     rundir.atomic_write_text(out / "metrics.csv", _csv(list(rows.values())))
     figures = _figures(results, scenario, out)
-    text = _markdown(scenario, planners, rows, figures, started)
+    animations = _animations(list(results), out) if animate else {}
+    text = _markdown(scenario, planners, rows, figures, started, animations)
     rundir.atomic_write_text(out / "report.md", text)
     return rows
 
@@ -89,13 +92,21 @@ def _figures(results: dict[str, Result], scenario: Scenario, out: Path) -> dict[
     return {k: v.name for k, v in made.items() if v is not None}
 
 
+def _animations(planners: list[str], out: Path) -> dict[str, str]:
+    """show_<planner>.gif of every finished run (nbsdmpc.animate), by planner."""
+    from .animate import animate
+
+    return {name: animate(out / "runs" / name, out / f"show_{name}.gif").path.name for name in planners}
+
+
 def _fmt(value, pattern: str) -> str:
     if value is None:
         return "–"
     return pattern.format(value)
 
 
-def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, started: str) -> str:
+def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, started: str,
+              animations: dict[str, str] | None = None) -> str:
     info = rundir.versions()
     lines = [
         f"# Comparison: {s.name}",
@@ -154,6 +165,10 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
         }
         for key, file in figures.items():
             lines += [f"![{key}]({file})", "", captions[key], ""]
+    if animations:
+        lines += ["## Animations", "", "Top view and 3-D view of the show; orange drones are closer than 1.5 d_safe "
+                  "to another at that sample, red closer than d_safe (`nbsdmpc animate runs/<planner>`).", ""]
+        lines += [f"- {LABELS.get(name, name)}: [{file}]({file})" for name, file in animations.items()] + [""]
     return "\n".join(lines) + "\n"
 
 
