@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
+import scipy.sparse
+import scipy.sparse.linalg
 
 from . import safety
 from .errors import InputError, did_you_mean
@@ -41,6 +42,7 @@ FIT_POINTS_PER_STEP = 4  # the fit sees the exact motion at this many times per 
 ERROR_POINTS_PER_STEP = 10  # ... and its error is measured at these (more, and different) times
 DEFAULT_TOLERANCE = 0.05  # m, the crazyswarm fit's default maximum position error
 WHITE = (255, 255, 255)
+REGULARIZATION = 1e-10  # on the normalized coefficients: keeps the KKT matrix regular
 
 
 @dataclass(frozen=True)
@@ -286,11 +288,12 @@ def fit_pieces(t_fit: np.ndarray, p_fit: np.ndarray, v_start: np.ndarray, v_end:
     rhs = np.zeros((len(c), n * 3))
     rhs[-2 * nbound:] = np.vstack([p_fit[0].ravel(), (v_start * duration).ravel(),
                                    p_fit[-1].ravel(), (v_end * duration).ravel()])
-    particular = np.linalg.lstsq(c, rhs, rcond=None)[0]  # c is full row rank: an exact solution
-    null = scipy.linalg.null_space(c)
-    residual = p_fit.reshape(len(t_fit), n * 3) - a @ particular
-    z = np.linalg.lstsq(a @ null, residual, rcond=None)[0]
-    normalized = (particular + null @ z).reshape(m, POLY_ORDER + 1, n, 3)  # powers of s = tau / duration
+    # KKT system of min ||A x - b||^2 s.t. C x = d; sparse (A^T A is block diagonal), so long shows stay fast
+    gram = scipy.sparse.csc_matrix(a.T @ a) + REGULARIZATION * scipy.sparse.identity(a.shape[1])
+    cs = scipy.sparse.csc_matrix(c)
+    kkt = scipy.sparse.bmat([[gram, cs.T], [cs, None]], format="csc")
+    solution = scipy.sparse.linalg.splu(kkt).solve(np.vstack([a.T @ p_fit.reshape(len(t_fit), n * 3), rhs]))
+    normalized = solution[: a.shape[1]].reshape(m, POLY_ORDER + 1, n, 3)  # powers of s = tau / duration
     coeffs = normalized.transpose(2, 0, 3, 1) / duration ** np.arange(POLY_ORDER + 1)  # powers of tau
     error = np.linalg.norm(evaluate(coeffs, duration, t_err) - p_err, axis=2)  # (S, N)
     worst = np.unravel_index(int(np.argmax(error)), error.shape)

@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
