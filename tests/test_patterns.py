@@ -317,3 +317,34 @@ def test_points_csv_errors(tmp_path) -> None:
     (tmp_path / "close.csv").write_text("0,0,1\n0.5,0,1\n9,0,1\n")
     expect_error("file", "points", 3, {"file": str(tmp_path / "close.csv")})
     expect_error("positions", "points", 2, {"file": str(tmp_path / "few.csv"), "positions": [[0, 0], [5, 5]]})
+
+
+def test_show_patterns_in_a_scenario_file(tmp_path) -> None:
+    from nbsdmpc import scenario
+
+    from .conftest import TINY_DI
+
+    (tmp_path / "pic.png").write_bytes(IMAGE.read_bytes())
+    text = (TINY_DI.replace("count = 4", "count = 12")
+            .replace('formation = { pattern = "random", separation = 0.75 }',
+                     'formation = { pattern = "image", file = "pic.png", height = 3.0, plane = "xz", '
+                     "center = [0.0, 0.0, 1.5] }"))
+    path = tmp_path / "show.toml"
+    path.write_text(text)
+    sc = scenario.load(path)  # the image is found beside the scenario file
+    assert sc.show[0].slots.shape == (12, 3) and min_spacing(sc.show[0].slots) >= sc.d_safe
+    path.write_text(text.replace("height = 3.0", "height = 0.5"))
+    with pytest.raises(InputError) as info:
+        scenario.load(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: show[0].formation.height: ") and "d_safe" in message and "\n" not in message
+
+
+def test_hello_text_scenario_spells_two_words() -> None:
+    from nbsdmpc import scenario
+
+    sc = scenario.load("hello_text")
+    assert [f.pattern for f in sc.show] == ["text", "text"]
+    for frame in sc.show:
+        assert frame.slots.shape == (sc.n_agents, 3) and min_spacing(frame.slots) >= sc.d_safe
+        assert np.allclose(frame.slots[:, 1], 0.0)  # a vertical plane facing the audience
