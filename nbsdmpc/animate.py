@@ -64,6 +64,8 @@ def animate(run_dir: str | Path, out: str | Path | None = None, *, max_frames: i
     if not (run_dir / "run.json").is_file() or not (run_dir / "trajectory.csv").is_file():
         raise InputError(f"{run_dir}: not a run directory; expected run.json and trajectory.csv in it")
     out = Path(out) if out is not None else run_dir / "show.gif"
+    if out.is_dir():
+        raise InputError(f"--out: {out} is a directory; expected a file name ending in .gif or .mp4")
     writer = _writer(out, fps)
     if max_frames < 2:
         raise InputError(f"--max-frames: expected an integer >= 2, got {max_frames}")

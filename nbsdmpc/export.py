@@ -109,6 +109,10 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
     min_sep = report.min_separation_m * placement.scale
     warnings = _safety_gate(run_dir, report, min_sep, required, placement.scale, force)
     out = Path(out) if out is not None else run_dir / DEFAULT_OUT[fmt]
+    if fmt == "skybrush-csv" and out.is_dir():
+        raise InputError(f"--out: {out} is a directory; expected a .zip file name for skybrush-csv")
+    if fmt != "skybrush-csv" and out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory; expected a directory for {fmt}")
     out.parent.mkdir(parents=True, exist_ok=True)
     positions = placement.apply(traj.positions)
     velocities = traj.velocities * placement.scale

@@ -183,6 +183,11 @@ def test_bad_input_is_exit_2_and_one_line(run_dir, tmp_path, capsys):
     assert "--area" in _one_line_error(capsys)
     assert main(["export", str(run_dir), "--format", "crazyswarm", "--tolerance", "-1"]) == 2
     _one_line_error(capsys)
+    (tmp_path / "file.txt").write_text("mine\n")
+    assert main(["export", str(run_dir), "--format", "csv", "--out", str(tmp_path / "file.txt")]) == 2
+    assert "not a directory" in _one_line_error(capsys) and (tmp_path / "file.txt").read_text() == "mine\n"
+    assert main(["export", str(run_dir), "--format", "skybrush-csv", "--out", str(tmp_path)]) == 2
+    assert ".zip" in _one_line_error(capsys)
 
 
 def test_export_replaces_an_old_export_atomically(run_dir, tmp_path, capsys):

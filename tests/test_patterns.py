@@ -348,3 +348,22 @@ def test_hello_text_scenario_spells_two_words() -> None:
     for frame in sc.show:
         assert frame.slots.shape == (sc.n_agents, 3) and min_spacing(frame.slots) >= sc.d_safe
         assert np.allclose(frame.slots[:, 1], 0.0)  # a vertical plane facing the audience
+
+
+def test_a_spinning_globe_revolves_in_a_scenario(tmp_path) -> None:
+    from nbsdmpc import reference, scenario
+
+    from .conftest import TINY_DI
+
+    text = (TINY_DI.replace("count = 4", "count = 20").replace("max = [2.0, 2.0, 3.0]", "max = [2.0, 2.0, 4.0]")
+            .replace('formation = { pattern = "random", separation = 0.75 }',
+                     'formation = { pattern = "globe", radius = 1.5, center = [0.0, 0.0, 2.0], spin = 0.5 }'))
+    path = tmp_path / "globe.toml"
+    path.write_text(text)
+    sc = scenario.load(path)
+    frame = sc.show[0]
+    assert np.allclose(np.linalg.norm(frame.slots - [0.0, 0.0, 2.0], axis=1), 1.5) and frame.spin == 0.5
+    ref = reference.build(sc)
+    a, b = ref.positions(8.0)[0], ref.positions(9.0)[0]
+    assert np.allclose(np.linalg.norm(a - [0.0, 0.0, 2.0], axis=1), 1.5)  # still on the sphere ...
+    assert np.allclose(a[:, 2], b[:, 2]) and not np.allclose(a, b)  # ... turning about the vertical axis
