@@ -245,23 +245,26 @@ def exact_motion(traj: Trajectory, spec: safety.CheckSpec, placement: Placement,
     return np.concatenate(times), placement.apply(np.concatenate(pos + [traj.positions[-1:]]))
 
 
+def _derivative_rows(order: int, s: np.ndarray) -> np.ndarray:
+    """(len(s), 8): d^order/ds^order of [1, s, ..., s^7] at each s."""
+    k = np.arange(POLY_ORDER + 1)
+    factor = np.array([math.factorial(j) / math.factorial(j - order) if j >= order else 0.0 for j in k])
+    return factor * np.asarray(s, float)[:, None] ** np.maximum(k - order, 0)
+
+
 def _derivative_row(order: int, s: float) -> np.ndarray:
     """d^order/ds^order of [1, s, ..., s^7] at s."""
-    row = np.zeros(POLY_ORDER + 1)
-    for k in range(order, POLY_ORDER + 1):
-        row[k] = math.factorial(k) / math.factorial(k - order) * s ** (k - order)
-    return row
+    return _derivative_rows(order, np.array([s]))[0]
 
 
-def _basis(times: np.ndarray, duration: float, m: int) -> np.ndarray:
-    """(len(times), 8m) design matrix: each time's piece and normalized local time s = tau / duration."""
+def _basis(times: np.ndarray, duration: float, m: int) -> scipy.sparse.csr_matrix:
+    """(len(times), 8m) sparse design matrix: each time's piece and normalized local time s = tau / duration."""
     piece = np.minimum((times / duration).astype(int), m - 1)
     s = times / duration - piece
-    a = np.zeros((len(times), 8 * m))
     powers = s[:, None] ** np.arange(POLY_ORDER + 1)
-    for k in range(POLY_ORDER + 1):
-        a[np.arange(len(times)), 8 * piece + k] = powers[:, k]
-    return a
+    rows = np.repeat(np.arange(len(times)), POLY_ORDER + 1)
+    cols = (8 * piece[:, None] + np.arange(POLY_ORDER + 1)).ravel()
+    return scipy.sparse.csr_matrix((powers.ravel(), (rows, cols)), shape=(len(times), 8 * m))
 
 
 def _constraints(m: int) -> np.ndarray:
@@ -293,10 +296,13 @@ def fit_pieces(t_fit: np.ndarray, p_fit: np.ndarray, v_start: np.ndarray, v_end:
     rhs[-2 * nbound:] = np.vstack([p_fit[0].ravel(), (v_start * duration).ravel(),
                                    p_fit[-1].ravel(), (v_end * duration).ravel()])
     # KKT system of min ||A x - b||^2 s.t. C x = d; sparse (A^T A is block diagonal), so long shows stay fast
-    gram = scipy.sparse.csc_matrix(a.T @ a) + REGULARIZATION * scipy.sparse.identity(a.shape[1])
+    gram = (a.T @ a).tocsc() + REGULARIZATION * scipy.sparse.identity(a.shape[1], format="csc")
     cs = scipy.sparse.csc_matrix(c)
     kkt = scipy.sparse.bmat([[gram, cs.T], [cs, None]], format="csc")
-    solution = scipy.sparse.linalg.splu(kkt).solve(np.vstack([a.T @ p_fit.reshape(len(t_fit), n * 3), rhs]))
+    lu = scipy.sparse.linalg.splu(kkt, permc_spec="MMD_AT_PLUS_A")  # symmetric ordering: fast multi-rhs solves
+    right = np.vstack([a.T @ p_fit.reshape(len(t_fit), n * 3), rhs])
+    solution = lu.solve(right)
+    solution += lu.solve(right - kkt @ solution)  # one step of iterative refinement
     normalized = solution[: a.shape[1]].reshape(m, POLY_ORDER + 1, n, 3)  # powers of s = tau / duration
     coeffs = normalized.transpose(2, 0, 3, 1) / duration ** np.arange(POLY_ORDER + 1)  # powers of tau
     error = np.linalg.norm(evaluate(coeffs, duration, t_err) - p_err, axis=2)  # (S, N)
@@ -309,7 +315,7 @@ def evaluate(coeffs: np.ndarray, duration: float, times: np.ndarray, order: int 
     m = coeffs.shape[1]
     piece = np.minimum((np.asarray(times) / duration).astype(int), m - 1)
     tau = np.asarray(times) - piece * duration
-    rows = np.stack([_derivative_row(order, x) for x in tau])  # (S, 8): d^order/dtau^order of tau^k
+    rows = _derivative_rows(order, tau)  # (S, 8): d^order/dtau^order of tau^k
     return np.einsum("sk,nsak->sna", rows, coeffs[:, piece])
 
 
