@@ -16,6 +16,7 @@ continuous-time checker; a show whose minimum distance, after scaling, is below 
 from __future__ import annotations
 
 import io
+import json
 import math
 import zipfile
 from dataclasses import dataclass
@@ -108,6 +109,8 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
     required = spec.d_safe if d_safe is None else d_safe
     min_sep = report.min_separation_m * placement.scale
     warnings = _safety_gate(run_dir, report, min_sep, required, placement.scale, force)
+    if json.loads((run_dir / "run.json").read_text()).get("complete") is False:
+        warnings.append(f"{run_dir} holds an interrupted run (complete: false); the show ends early")
     out = Path(out) if out is not None else run_dir / DEFAULT_OUT[fmt]
     if fmt == "skybrush-csv" and out.is_dir():
         raise InputError(f"--out: {out} is a directory; expected a .zip file name for skybrush-csv")

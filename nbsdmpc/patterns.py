@@ -361,7 +361,7 @@ def _image(n: int, p: Mapping[str, Any]) -> np.ndarray:
         img = np.asarray(imread(path), dtype=float)
     except (OSError, ValueError, SyntaxError) as exc:
         raise InputError(f"file: cannot read {path} as a PNG ({exc}); expected a black-and-white PNG") from None
-    if img.dtype.kind in "ui" or img.max() > 1.0:
+    if img.max() > 1.0:  # 8-bit values (matplotlib gives PNGs as floats in [0, 1])
         img = img / 255.0
     gray = img if img.ndim == 2 else img[..., :3].mean(axis=2)
     alpha = np.ones_like(gray) if img.ndim == 2 or img.shape[2] < 4 else img[..., 3]

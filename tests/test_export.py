@@ -198,3 +198,12 @@ def test_export_replaces_an_old_export_atomically(run_dir, tmp_path, capsys):
     assert "max position error" in capsys.readouterr().out
     assert not (out / "stale.csv").exists() and (out / "drone_000.csv").is_file()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cf"]  # no temp directories left
+
+
+def test_an_interrupted_run_is_exported_with_a_warning(run_dir, tmp_path):
+    run = _copy(run_dir, tmp_path)
+    info = json.loads((run / "run.json").read_text())
+    (run / "run.json").write_text(json.dumps({**info, "complete": False}))
+    result = export(run, "csv", tmp_path / "csv")
+    assert any("interrupted" in w for w in result.warnings)
+    assert not export(run_dir, "csv", tmp_path / "csv2").warnings
