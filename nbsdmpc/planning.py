@@ -25,6 +25,9 @@ BUILTIN_PLANNERS = {
     "nbs": "nbsdmpc.bargaining:NBSDMPC",
     "decentral": "baselines.decentralized:DecentralizedMPC",
     "central": "baselines.centralized:CentralizedMPC",
+    "qp-dmpc": "baselines.qp_dmpc:QPDMPC",
+    "qp-dmpc-hard": "baselines.qp_dmpc:QPDMPCHard",
+    "bvc": "baselines.bvc:BVC",
 }
 
 

@@ -1,0 +1,369 @@
+"""Linear QP DMPC with on-demand collision constraints (seeds 002/004, Luis & Schoellig RA-L 2019).
+
+Every drone solves one QP per control step over its input sequence U (K steps), with the prediction
+P = A0 X0 + Λ U derived from the model's exact step (CasADi jacobians; the model must be linear):
+
+    min  Σ_{h=K-κ+1..K} q ||p(h) - p_d(h)||²  +  Σ_h r ||u(h)||²  +  Σ_h s ||u(h) - u(h-1)||²
+         + Σ_m (ζ ε_m² - λ ε_m)                                  (soft variant only, ε_m <= 0)
+    s.t. input box, position box (workspace shrunk by WORKSPACE_MARGIN), the model's state box (velocity),
+         ν_mᵀ p(h_m) - ξ_m ε_m >= ρ_m                             (collision rows)
+
+with u(-1) the input applied in the previous step and p_d the reference (the assigned goal).
+
+Collision rows, on demand: from everyone's previous plans shifted by one step, drone i finds the first
+step k_c at which some neighbour j is predicted closer than r = d_safe (1 + margin) (ellipsoidal,
+Θ = diag(1, 1, c)); for each such neighbour (the `max_constraints` closest) it adds one row at k_c, the
+linearization of ||Θ⁻¹(p_i - p_j)|| >= r around the previous predictions: with δ = p̂_i - p̂_j and
+ξ = ||Θ⁻¹ δ||, ν = Θ⁻² δ / ξ and ρ = r - ξ + νᵀ p̂_i (a tangent plane of the ellipsoid, so the row is
+conservative). No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; `qp-dmpc-hard` has no
+slack, and an infeasible QP is a failed solve that flies the fallback of `nbsdmpc.plans` (the previous
+plan shifted by one step, braking once it is used up).
+
+Each worker builds the conic solver once: the collision rows are a fixed maximum number, unused rows
+get infinite bounds and zero coefficients, unused slacks are fixed to 0. Solves are warm-started from
+the shifted previous solution.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+
+import casadi as ca
+import numpy as np
+
+from nbsdmpc.errors import InputError
+from nbsdmpc.fleet import read_table
+from nbsdmpc.models import Model, make_model
+from nbsdmpc.ocp import LocalSolution
+from nbsdmpc.parallel import make_executor
+from nbsdmpc.planning import StepInfo
+from nbsdmpc.plans import Plans
+from nbsdmpc.reference import Reference
+from nbsdmpc.scenario import Scenario
+
+WORKSPACE_MARGIN = 0.01  # m: the position box is imposed at the samples; a_max h² / 8 = 5 mm overshoot between
+SOLVERS = ("daqp", "qpoases", "osqp")
+
+
+@dataclass(frozen=True)
+class QPSettings:
+    """Settings of the QP planners, read from the scenario's [planner.NAME] table."""
+
+    kappa: int = 1  # terminal-gap steps κ: the goal is penalized over the last κ steps of the horizon
+    q: float = 1000.0  # terminal-gap weight
+    r: float = 1.0  # control-effort weight
+    s: float = 10.0  # input-change weight
+    zeta: float = 1.0  # quadratic slack weight ζ
+    lam: float = 1e5  # linear slack weight λ (cost - λ ε with ε <= 0)
+    margin: float = 0.2  # constraints and conflict detection use r = d_safe (1 + margin)
+    max_constraints: int = 8  # collision rows per QP (closest conflicts first)
+    solver: str = "daqp"  # conic plugin: daqp | qpoases | osqp
+    workers: int = 1  # worker processes; 1 = serial in this process, 0 = one per core
+
+    @classmethod
+    def from_table(cls, table: dict, where: str) -> "QPSettings":
+        values = read_table(table, {f.name: getattr(cls, f.name) for f in fields(cls)}, where)
+        settings = cls(**values)
+        settings.check(where)
+        return settings
+
+    def check(self, where: str) -> None:
+        for key in ("q", "r", "s", "zeta", "lam"):
+            if not getattr(self, key) >= 0:
+                raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
+        if self.r + self.s <= 0:
+            raise InputError(f"{where}: expected r + s > 0 (the QP must be strictly convex)")
+        if self.margin < 0:
+            raise InputError(f"{where}.margin: expected a number >= 0, got {self.margin:g}")
+        if self.kappa < 1 or self.max_constraints < 1 or self.workers < 0:
+            raise InputError(f"{where}: expected kappa >= 1, max_constraints >= 1, workers >= 0")
+        if self.solver not in SOLVERS:
+            raise InputError(f"{where}.solver: expected one of {', '.join(SOLVERS)}, got \"{self.solver}\"")
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """P = A0 x0 + Λ U (positions at steps 1..K, stacked) and X = Ax x0 + Bx U (states), from the model."""
+
+    A0: np.ndarray  # (3K, nx)
+    Lam: np.ndarray  # (3K, nu K)
+    Ax: np.ndarray  # (nx K, nx)
+    Bx: np.ndarray  # (nx K, nu K)
+
+    @classmethod
+    def of(cls, model: Model, K: int) -> "Prediction":
+        """Stack the jacobians of the model's exact step; InputError if the model is not linear."""
+        x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
+        step, pos = model.sym_step(x, u), model.sym_position(x, ca.SX(0.0))
+        jac = [ca.jacobian(step, x), ca.jacobian(step, u), ca.jacobian(pos, x)]
+        if any(ca.depends_on(J, ca.vertcat(x, u)) for J in jac) or ca.depends_on(pos, u):
+            raise InputError(f"model {model.name}: the QP planners need a linear model (double_integrator)")
+        A, B, C = (np.array(ca.evalf(J)) for J in jac)
+        nx, nu = model.nx, model.nu
+        Ax, Bx = np.zeros((nx * K, nx)), np.zeros((nx * K, nu * K))
+        power = np.eye(nx)
+        for h in range(K):
+            power = A @ power  # A^(h+1)
+            Ax[nx * h: nx * (h + 1)] = power
+            for j in range(h + 1):  # x(h+1) = A^(h+1) x0 + Σ_j A^(h-j) B u(j)
+                Bx[nx * h: nx * (h + 1), nu * j: nu * (j + 1)] = np.linalg.matrix_power(A, h - j) @ B
+        Cs = np.kron(np.eye(K), C)
+        return cls(Cs @ Ax, Cs @ Bx, Ax, Bx)
+
+
+@dataclass(frozen=True)
+class QPShape:
+    """Picklable recipe of one drone's QP: model, horizon, weights, limits and the collision-row layout."""
+
+    model: str
+    dt: float
+    limits: dict
+    horizon: int
+    settings: QPSettings
+    rows: int  # collision rows (maximum)
+    slack_of_row: tuple[int, ...]  # slack index of each collision row; () = hard rows
+    workspace_min: tuple[float, float, float]
+    workspace_max: tuple[float, float, float]
+
+    @property
+    def slacks(self) -> int:
+        return max(self.slack_of_row, default=-1) + 1
+
+    def build(self) -> "LocalQP":
+        return LocalQP(self)
+
+
+@dataclass(frozen=True)
+class QPProblem:
+    """One drone's QP data. Collision row m: ν_mᵀ p(steps[m]) - scale[m] ε >= rho[m] (steps in 1..K)."""
+
+    agent: int
+    x0: np.ndarray  # (nx,)
+    u_prev: np.ndarray  # (nu,)
+    p_goal: np.ndarray  # (K, 3) reference positions at steps 1..K
+    steps: np.ndarray  # (R,) int, active rows first; R <= shape.rows
+    normals: np.ndarray  # (R, 3)
+    rho: np.ndarray  # (R,)
+    scale: np.ndarray  # (R,) slack coefficient ξ (ignored by hard rows)
+    new_step: bool = True
+
+
+def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
+    rows, cols = sp.get_triplet()
+    return np.asarray(rows, int), np.asarray(cols, int)
+
+
+class LocalQP:
+    """The conic solver of one QP shape, built once, warm-started per agent."""
+
+    def __init__(self, shape: QPShape):
+        self.shape = shape
+        st = shape.settings
+        self.model = model = make_model(shape.model, shape.dt, shape.limits)
+        K, nu, nx = shape.horizon, model.nu, model.nx
+        self.K, self.nu, self.nx = K, nu, nx
+        self.pred = pred = Prediction.of(model, K)
+        self.nU, self.nS, self.R = nu * K, shape.slacks, shape.rows
+        # cost: ½ zᵀ H z + gᵀ z
+        kappa = min(st.kappa, K)
+        self.Qt = np.kron(np.diag((np.arange(K) >= K - kappa).astype(float)), np.eye(3)) * st.q
+        D = np.eye(self.nU) - np.eye(self.nU, k=-nu)  # ΔU, u(-1) enters the linear term
+        HU = 2 * (pred.Lam.T @ self.Qt @ pred.Lam + st.r * np.eye(self.nU) + st.s * D.T @ D)
+        H = np.zeros((self.nU + self.nS,) * 2)
+        H[: self.nU, : self.nU] = HU
+        H[self.nU:, self.nU:] = 2 * st.zeta * np.eye(self.nS)
+        self.H = H
+        self.H_sp = ca.DM(H).sparsity()
+        # constraints: position box rows, finite state-bound rows, collision rows
+        x_lo, x_hi = model.x_bounds
+        self.state_rows = np.flatnonzero(np.isfinite(np.tile(x_lo, K)) | np.isfinite(np.tile(x_hi, K)))
+        self.bounds_lo = np.concatenate([np.tile(np.asarray(shape.workspace_min) + WORKSPACE_MARGIN, K),
+                                         np.tile(x_lo, K)[self.state_rows]])
+        self.bounds_hi = np.concatenate([np.tile(np.asarray(shape.workspace_max) - WORKSPACE_MARGIN, K),
+                                         np.tile(x_hi, K)[self.state_rows]])
+        self.static_A = np.vstack([pred.Lam, pred.Bx[self.state_rows]])
+        self.static_b = np.vstack([pred.A0, pred.Ax[self.state_rows]])
+        self.S = len(self.static_A)
+        pattern = np.zeros((self.S + self.R, self.nU + self.nS))
+        pattern[: self.S, : self.nU] = self.static_A != 0
+        pattern[self.S:, : self.nU] = 1
+        for m, j in enumerate(shape.slack_of_row):
+            pattern[self.S + m, self.nU + j] = 1
+        self.A_sp = ca.DM(pattern).sparsity()
+        self.A_rows, self.A_cols = _triplets(self.A_sp)
+        self.H_vals = H[_triplets(self.H_sp)]
+        opts = {"error_on_fail": False, "verbose": False}
+        if st.solver == "qpoases":
+            opts.update(printLevel="none", sparse=False)
+        elif st.solver == "osqp":
+            opts.update(osqp={"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True,
+                              "max_iter": 20000}, warm_start_primal=True, warm_start_dual=True)
+        self.solver = ca.conic("qp", st.solver, {"h": self.H_sp, "a": self.A_sp}, opts)
+        u_lo, u_hi = model.u_bounds
+        self.lbx = np.concatenate([np.tile(u_lo, K), np.full(self.nS, -np.inf)])
+        self.ubx = np.concatenate([np.tile(u_hi, K), np.zeros(self.nS)])
+        self.warm: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def solve(self, p: QPProblem) -> LocalSolution:
+        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
+        st, K, nU, S = self.shape.settings, self.K, self.nU, self.S
+        pred = self.pred
+        goal = p.p_goal.reshape(-1)
+        U_star = np.zeros(nU)
+        U_star[: self.nu] = p.u_prev
+        g = np.zeros(nU + self.nS)
+        g[:nU] = 2 * pred.Lam.T @ self.Qt @ (pred.A0 @ p.x0 - goal) - 2 * st.s * U_star
+        g[nU:] = -st.lam
+        A = np.zeros((S + self.R, nU + self.nS))
+        A[:S, :nU] = self.static_A
+        lba = np.full(S + self.R, -np.inf)
+        uba = np.full(S + self.R, np.inf)
+        free = self.static_b @ p.x0
+        lba[:S], uba[:S] = self.bounds_lo - free, self.bounds_hi - free
+        lbx, ubx = self.lbx.copy(), self.ubx.copy()
+        lbx[nU:] = 0.0  # unused slacks fixed to 0
+        n = len(p.steps)
+        for m in range(n):
+            rows = slice(3 * (p.steps[m] - 1), 3 * p.steps[m])
+            A[S + m, :nU] = p.normals[m] @ pred.Lam[rows]
+            lba[S + m] = p.rho[m] - p.normals[m] @ pred.A0[rows] @ p.x0
+            if self.nS:
+                j = self.shape.slack_of_row[m]
+                A[S + m, nU + j] = -p.scale[m]
+                lbx[nU + j] = -np.inf
+        x0, lam_x0, lam_a0 = self._warm_start(p)
+        start = time.perf_counter()
+        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=g, a=ca.DM(self.A_sp, A[self.A_rows, self.A_cols]),
+                          lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
+        elapsed = time.perf_counter() - start
+        stats = self.solver.stats()
+        z = np.array(out["x"]).ravel()
+        success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
+        U = z[:nU].reshape(K, self.nu)
+        if success:
+            self.warm[p.agent] = (z, np.array(out["lam_x"]).ravel(), np.array(out["lam_a"]).ravel())
+        else:
+            self.warm.pop(p.agent, None)
+        X = (pred.Ax @ p.x0 + pred.Bx @ z[:nU]).reshape(K, self.nx)
+        positions = np.vstack([p.x0[None, :3], (pred.A0 @ p.x0 + pred.Lam @ z[:nU]).reshape(K, 3)])
+        J = float(0.5 * z @ self.H @ z + g @ z) if success else float("inf")
+        slack = float(np.sum(np.abs(z[nU:]))) if success else 0.0
+        return LocalSolution(p.agent, success, str(stats.get("return_status", "")), np.vstack([p.x0[None], X]),
+                             U, positions, J, slack, J, elapsed, int(stats.get("iter_count", 0) or 0))
+
+    def _warm_start(self, p: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The previous solution shifted by one step (inputs; slacks and multipliers of rows reset)."""
+        nz, na = self.nU + self.nS, self.S + self.R
+        if p.agent not in self.warm:
+            return np.zeros(nz), np.zeros(nz), np.zeros(na)
+        z, lam_x, lam_a = (v.copy() for v in self.warm[p.agent])
+        if p.new_step:
+            nu = self.nu
+            z[: self.nU - nu], lam_x[: self.nU - nu] = z[nu: self.nU], lam_x[nu: self.nU]
+        z[self.nU:], lam_x[self.nU:], lam_a[self.S:] = 0.0, 0.0, 0.0
+        return z, lam_x, lam_a
+
+
+@dataclass(frozen=True)
+class Rows:
+    """Collision rows of one drone (see QPProblem)."""
+
+    steps: np.ndarray
+    normals: np.ndarray
+    rho: np.ndarray
+    scale: np.ndarray
+
+    @staticmethod
+    def none() -> "Rows":
+        return Rows(np.zeros(0, int), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+
+
+class QPDMPC:
+    """`qp-dmpc`: soft on-demand collision rows (module docstring)."""
+
+    name = "qp-dmpc"
+    soft = True
+
+    def __init__(self, **overrides):
+        self.overrides = overrides
+        self.executor = None
+        self.active_rows: np.ndarray = np.zeros(0, int)  # collision rows each drone had in the last step
+
+    # ---- the parts BVC overrides
+    def row_layout(self, settings: QPSettings, n_agents: int) -> tuple[int, tuple[int, ...]]:
+        """Maximum collision rows and the slack of each row (one slack per row; none when hard)."""
+        rows = min(settings.max_constraints, max(n_agents - 1, 1))
+        return rows, tuple(range(rows)) if self.soft else ()
+
+    def collision_rows(self, predictions: np.ndarray) -> list[Rows]:
+        """On demand: one linearized row per neighbour in conflict at each drone's first conflict step."""
+        n, r = len(predictions), self.radius
+        inv = 1.0 / self.theta
+        out = []
+        for i in range(n):
+            delta = predictions[i, 1:] - predictions[:, 1:]  # (N, K, 3) p̂_i - p̂_j
+            xi = np.linalg.norm(delta * inv, axis=2)
+            xi[i] = np.inf
+            conflict = xi < r
+            if not conflict.any():
+                out.append(Rows.none())
+                continue
+            kc = int(np.argmax(conflict.any(axis=0)))  # first conflict step (index into 1..K)
+            js = np.flatnonzero(conflict[:, kc])
+            js = js[np.argsort(xi[js, kc], kind="stable")][: self.max_rows]
+            d = delta[js, kc]
+            x = np.maximum(xi[js, kc], 1e-9)[:, None]
+            tiny = x[:, 0] < 1e-6  # same predicted point: push apart along the current offset
+            if tiny.any():
+                d[tiny] = predictions[i, 0] - predictions[js[tiny], 0] + np.array([1e-3, 0.0, 0.0])
+                x[tiny] = np.linalg.norm(d[tiny] * inv, axis=1, keepdims=True)
+            nu = d * inv**2 / x
+            rho = r - x[:, 0] + nu @ predictions[i, kc + 1]
+            out.append(Rows(np.full(len(js), kc + 1), nu, rho, x[:, 0]))
+        return out
+
+    # ---- Planner protocol
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        self.settings = settings = QPSettings.from_table({**scenario.planner_settings(self.name), **self.overrides},
+                                                         f"{scenario.source}: planner.{self.name}")
+        self.close()
+        self.scenario, self.reference = scenario, reference
+        self.model = model = scenario.make_model()
+        Prediction.of(model, scenario.horizon)  # InputError for a nonlinear model, before any worker starts
+        self.K, self.n = scenario.horizon, scenario.n_agents
+        self.theta = np.array([1.0, 1.0, scenario.downwash])
+        self.radius = scenario.d_safe * (1 + settings.margin)
+        self.max_rows, slack_of_row = self.row_layout(settings, self.n)
+        shape = QPShape(model.name, scenario.dt, dict(model.limits), self.K, settings, self.max_rows, slack_of_row,
+                        tuple(scenario.workspace_min), tuple(scenario.workspace_max))
+        self.executor = make_executor(shape, settings.workers, self.n)
+        self.plans = Plans(model, self.K, scenario.starts[:, 2].copy())
+        self.active_rows = np.zeros(self.n, int)
+
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        start = time.perf_counter()
+        predictions = self.plans.shifted(states)
+        times = (k + np.arange(1, self.K + 1)) * self.scenario.dt
+        goals = self.reference.positions(times)  # (K, N, 3)
+        rows = self.collision_rows(predictions)
+        problems = [QPProblem(i, states[i], u_prev[i], goals[:, i], rows[i].steps, rows[i].normals, rows[i].rho,
+                              rows[i].scale) for i in range(self.n)]
+        solutions = self.executor.solve(problems)
+        inputs, failures = self.plans.accept(states, solutions)
+        self.active_rows = np.array([len(r.steps) for r in rows])
+        elapsed = time.perf_counter() - start
+        solve_s = np.array([s.solve_time_s for s in solutions])
+        return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures)
+
+    def close(self) -> None:
+        if self.executor is not None:
+            self.executor.close()
+            self.executor = None
+
+
+class QPDMPCHard(QPDMPC):
+    """`qp-dmpc-hard`: the same rows without slack; infeasible QPs fly the fallback and are counted."""
+
+    name = "qp-dmpc-hard"
+    soft = False
