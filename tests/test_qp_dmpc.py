@@ -1,0 +1,158 @@
+"""QP DMPC (on-demand soft / hard collision rows) and BVC on tiny double-integrator scenarios."""
+
+import numpy as np
+import pytest
+
+from baselines.bvc import BVC
+from baselines.qp_dmpc import Prediction, QPDMPC
+from nbsdmpc import reference, rundir, scenario
+from nbsdmpc.errors import InputError
+from nbsdmpc.planning import make_planner
+from nbsdmpc.simulate import simulate
+
+from .conftest import TINY_DI, TINY_UNICYCLE, write
+
+# four drones on the corners of a square fly to the opposite corners: all meet near the centre
+CROSSING = TINY_DI.replace("count = 4", "count = 4").replace(
+    'start = { pattern = "random", separation = 0.75 }',
+    'start = { pattern = "points", positions = [[-1.2, -1.2, 1.5], [1.2, -1.1, 1.5], [1.1, 1.2, 1.5], '
+    '[-1.2, 1.1, 1.5]] }').replace(
+    'formation = { pattern = "random", separation = 0.75 }',
+    'formation = { pattern = "points", positions = [[1.2, 1.2, 1.5], [-1.2, 1.1, 1.5], [-1.1, -1.2, 1.5], '
+    '[1.2, -1.1, 1.5]] }').replace("duration = 10.0", "duration = 12.0") + '[assignment]\nmethod = "fixed"\n'
+
+# two drones swap places, 0.1 m off head-on (BVC deadlocks on the 3- and 4-drone crossings: see README)
+SWAP = TINY_DI.replace("count = 4", "count = 2").replace(
+    'start = { pattern = "random", separation = 0.75 }',
+    'start = { pattern = "points", positions = [[-1.2, 0.0, 1.5], [1.2, 0.1, 1.5]] }').replace(
+    'formation = { pattern = "random", separation = 0.75 }',
+    'formation = { pattern = "points", positions = [[1.2, 0.0, 1.5], [-1.2, 0.1, 1.5]] }').replace(
+    "duration = 10.0", "duration = 16.0") + '[assignment]\nmethod = "fixed"\n'
+
+# two drones 0.38 m apart (d_safe 0.35, constraint radius 0.42): no QP can separate them in one step
+TOO_CLOSE = TINY_DI.replace("count = 4", "count = 2").replace(
+    'start = { pattern = "random", separation = 0.75 }',
+    'start = { pattern = "points", positions = [[0.0, 0.0, 1.5], [0.38, 0.0, 1.5]] }').replace(
+    'formation = { pattern = "random", separation = 0.75 }',
+    'formation = { pattern = "points", positions = [[0.0, 1.0, 1.5], [0.38, 1.0, 1.5]] }').replace(
+    "duration = 10.0", "duration = 2.0") + '[assignment]\nmethod = "fixed"\n'
+
+
+def run(tmp_path, text, planner, steps=None, **options):
+    sc = scenario.load(write(tmp_path, text))
+    result = simulate(sc, make_planner(planner, **options), progress=False, n_steps=steps)
+    return sc, result
+
+
+@pytest.mark.parametrize("planner, text", [("qp-dmpc", CROSSING), ("qp-dmpc-hard", CROSSING), ("qp-dmpc", SWAP),
+                                           ("bvc", SWAP)], ids=["qp-dmpc-4", "hard-4", "qp-dmpc-2", "bvc-2"])
+def test_crossing_reaches_goals_without_collision(tmp_path, planner, text):
+    sc, result = run(tmp_path, text, planner)
+    values, report = rundir.write(result, tmp_path / "run")  # the continuous-time checker
+    assert report.ok, [v.describe() for v in report.violations]
+    assert values["min_separation_m"] >= sc.d_safe
+    assert np.all(np.linalg.norm(result.positions[-1] - result.references[-1], axis=1) < sc.goal_tolerance)
+    assert values["success"] and values["solver_failures"] == 0
+
+
+def test_prediction_matches_the_model_step(tmp_path):
+    sc = scenario.load(write(tmp_path, TINY_DI))
+    model = sc.make_model()
+    pred = Prediction.of(model, 5)
+    x0, U = np.array([0.1, -0.2, 1.0, 0.5, 0.0, -0.3]), np.random.default_rng(0).uniform(-1, 1, (5, 3))
+    x, expected = x0[None], []
+    for u in U:
+        x = model.step(x, u[None])
+        expected.append(x[0, :3])
+    assert np.allclose(pred.A0 @ x0 + pred.Lam @ U.ravel(), np.concatenate(expected))
+
+
+def _planner_for(tmp_path, text, cls=QPDMPC):
+    sc = scenario.load(write(tmp_path, text))
+    planner = cls()
+    planner.reset(sc, reference.build(sc), np.random.default_rng(0))
+    return planner
+
+
+def test_on_demand_rows_only_for_predicted_conflicts(tmp_path):
+    planner = _planner_for(tmp_path, CROSSING)
+    K = planner.K
+    t = np.linspace(0.0, 1.0, K + 1)[None, :, None]
+    far = np.concatenate([np.array([-1.5, 0.0, 1.5]) + t * [0.0, 1.0, 0.0],
+                          np.array([1.5, 0.0, 1.5]) + t * [0.0, 1.0, 0.0],
+                          np.array([0.0, -1.5, 1.5]) + t * [1.0, 0.0, 0.0],
+                          np.array([0.0, 1.5, 1.5]) + t * [-1.0, 0.0, 0.0]])
+    assert all(len(r.steps) == 0 for r in planner.collision_rows(far))
+    head_on = far.copy()  # drones 0 and 1 now fly along x towards each other and meet at t = 0.5
+    head_on[0] = np.array([-1.0, 0.05, 1.5]) + t[0] * [2.0, 0.0, 0.0]
+    head_on[1] = np.array([1.0, -0.05, 1.5]) + t[0] * [-2.0, 0.0, 0.0]
+    rows = planner.collision_rows(head_on)
+    assert [len(r.steps) for r in rows] == [1, 1, 0, 0]
+    xi = np.linalg.norm((head_on[0, 1:] - head_on[1, 1:]) / planner.theta, axis=1)
+    first = int(np.argmax(xi < planner.radius)) + 1
+    assert rows[0].steps[0] == rows[1].steps[0] == first
+    # the row is the tangent plane: the previous prediction of drone 0 violates it, a point r away does not
+    nu, rho = rows[0].normals[0], rows[0].rho[0]
+    p_j = head_on[1, first]
+    assert nu @ head_on[0, first] < rho
+    away = p_j + planner.theta * nu / np.linalg.norm(planner.theta * nu) * planner.radius
+    assert nu @ away >= rho - 1e-9
+
+
+def test_rows_appear_in_the_run_only_when_drones_meet(tmp_path):
+    planner = make_planner("qp-dmpc")
+    sc = scenario.load(write(tmp_path, CROSSING))
+    counts = []
+    ref = reference.build(sc)
+    planner.reset(sc, ref, np.random.default_rng(0))
+    from nbsdmpc.simulate import initial_conditions
+    x, u = initial_conditions(sc, planner.model, ref)
+    for k in range(30):
+        u, _ = planner.step(k, x, u)
+        x = planner.model.step(x, u)
+        counts.append(planner.active_rows.copy())
+    planner.close()
+    counts = np.array(counts)
+    assert counts[0].sum() == 0  # no previous plans: nothing predicted at the first step
+    assert counts.sum() > 0 and counts[-1].sum() == 0  # rows while they meet, none once past
+
+
+def test_hard_variant_records_infeasible_qp_and_flies_fallback(tmp_path):
+    sc, hard = run(tmp_path, TOO_CLOSE, "qp-dmpc-hard", steps=3)
+    assert hard.infos[0].failed_solves == 2 and hard.infos[0].solver_failures == 2
+    assert np.all(np.isfinite(hard.states))
+    assert np.allclose(hard.inputs[0], 0.0)  # no previous plan: the fallback brakes (at rest: zero input)
+    _, soft = run(tmp_path, TOO_CLOSE, "qp-dmpc", steps=3)
+    assert sum(i.failed_solves for i in soft.infos) == 0
+    assert not np.allclose(soft.inputs[0], 0.0)  # the soft rows push the two apart
+
+
+def test_bvc_keeps_two_drones_in_their_cells(tmp_path):
+    text = CROSSING.replace("count = 4", "count = 2").replace(
+        ", [1.1, 1.2, 1.5], [-1.2, 1.1, 1.5]]", "]").replace(", [-1.1, -1.2, 1.5], [1.2, -1.1, 1.5]]", "]")
+    sc = scenario.load(write(tmp_path, text))
+    planner = BVC()
+    _, result = sc, simulate(sc, planner, progress=False, n_steps=40)
+    theta, r = np.array([1.0, 1.0, sc.downwash]), planner.radius
+    for k, info in enumerate(result.infos):
+        q = result.positions[k] / theta
+        n = (q[1] - q[0]) / np.linalg.norm(q[1] - q[0])
+        mid = n @ (q[0] + q[1]) / 2
+        plan = info.predictions / theta  # (2, K+1, 3), the plans made at step k
+        assert np.all(plan[0, 1:] @ n <= mid - r / 2 + 1e-6)
+        assert np.all(plan[1, 1:] @ n >= mid + r / 2 - 1e-6)
+
+
+def test_reproducible_and_serial_equals_processes(tmp_path):
+    _, a = run(tmp_path, CROSSING, "qp-dmpc", steps=25)
+    _, b = run(tmp_path, CROSSING, "qp-dmpc", steps=25)
+    _, c = run(tmp_path, CROSSING, "qp-dmpc", steps=25, workers=2)
+    assert np.array_equal(a.states, b.states)
+    assert np.allclose(a.states, c.states, atol=1e-12)
+
+
+def test_bad_settings_and_nonlinear_model_are_input_errors(tmp_path):
+    with pytest.raises(InputError, match="solver"):
+        run(tmp_path, TINY_DI, "qp-dmpc", steps=1, solver="gurobi")
+    with pytest.raises(InputError, match="linear model"):
+        run(tmp_path, TINY_UNICYCLE, "bvc", steps=1)
