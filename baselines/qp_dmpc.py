@@ -174,7 +174,7 @@ class LocalQP:
         H[: self.nU, : self.nU] = HU
         H[self.nU:, self.nU:] = 2 * st.zeta * np.eye(self.nS)
         self.H = H
-        self.H_sp = ca.DM(H).sparsity()
+        self.H_sp = ca.sparsify(ca.DM(H)).sparsity()
         # constraints: position box rows, finite state-bound rows, collision rows
         x_lo, x_hi = model.x_bounds
         self.state_rows = np.flatnonzero(np.isfinite(np.tile(x_lo, K)) | np.isfinite(np.tile(x_hi, K)))
@@ -190,7 +190,7 @@ class LocalQP:
         pattern[self.S:, : self.nU] = 1
         for m, j in enumerate(shape.slack_of_row):
             pattern[self.S + m, self.nU + j] = 1
-        self.A_sp = ca.DM(pattern).sparsity()
+        self.A_sp = ca.sparsify(ca.DM(pattern)).sparsity()
         self.A_rows, self.A_cols = _triplets(self.A_sp)
         self.H_vals = H[_triplets(self.H_sp)]
         opts = {"error_on_fail": False, "verbose": False}
