@@ -331,6 +331,9 @@ class QPDMPC:
         self.scenario, self.reference = scenario, reference
         self.model = model = scenario.make_model()
         Prediction.of(model, scenario.horizon)  # InputError for a nonlinear model, before any worker starts
+        if scenario.obstacles:
+            raise InputError(f"{scenario.source}: obstacles: planner {self.name} has no obstacle constraints yet; "
+                             "expected a scenario without [[obstacles]]")
         self.K, self.n = scenario.horizon, scenario.n_agents
         self.theta = np.array([1.0, 1.0, scenario.downwash])
         self.radius = scenario.d_safe * (1 + settings.margin)
