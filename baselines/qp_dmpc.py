@@ -62,7 +62,7 @@ class QPSettings:
     workers: int = 1  # worker processes; 1 = serial in this process, 0 = one per core
 
     @classmethod
-    def from_table(cls, table: dict, where: str) -> "QPSettings":
+    def from_table(cls, table: dict, where: str) -> QPSettings:
         values = read_table(table, {f.name: getattr(cls, f.name) for f in fields(cls)}, where)
         settings = cls(**values)
         settings.check(where)
@@ -92,7 +92,7 @@ class Prediction:
     Bx: np.ndarray  # (nx K, nu K)
 
     @classmethod
-    def of(cls, model: Model, K: int) -> "Prediction":
+    def of(cls, model: Model, K: int) -> Prediction:
         """Stack the jacobians of the model's exact step; InputError if the model is not linear."""
         x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
         step, pos = model.sym_step(x, u), model.sym_position(x, ca.SX(0.0))
@@ -130,7 +130,7 @@ class QPShape:
     def slacks(self) -> int:
         return max(self.slack_of_row, default=-1) + 1
 
-    def build(self) -> "LocalQP":
+    def build(self) -> LocalQP:
         return LocalQP(self)
 
 
@@ -275,7 +275,7 @@ class Rows:
     scale: np.ndarray
 
     @staticmethod
-    def none() -> "Rows":
+    def none() -> Rows:
         return Rows(np.zeros(0, int), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
 
 

@@ -17,9 +17,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from nbsdmpc import scenario  # noqa: E402
-from nbsdmpc.planning import make_planner  # noqa: E402
-from nbsdmpc.simulate import simulate  # noqa: E402
+from nbsdmpc import scenario
+from nbsdmpc.planning import make_planner
+from nbsdmpc.simulate import simulate
 
 
 def measure(planner: str, agents: int, steps: int, **options) -> str:

@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 
 from baselines.bvc import BVC
-from baselines.qp_dmpc import Prediction, QPDMPC
+from baselines.qp_dmpc import QPDMPC, Prediction
 from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.errors import InputError
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.simulate import initial_conditions, simulate
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 
 # four drones on the corners of a square fly to the opposite corners: all meet near the centre
-CROSSING = TINY_DI.replace("count = 4", "count = 4").replace(
+CROSSING = TINY_DI.replace(
     'start = { pattern = "random", separation = 0.75 }',
     'start = { pattern = "points", positions = [[-1.2, -1.2, 1.5], [1.2, -1.1, 1.5], [1.1, 1.2, 1.5], '
     '[-1.2, 1.1, 1.5]] }').replace(
@@ -105,7 +105,6 @@ def test_rows_appear_in_the_run_only_when_drones_meet(tmp_path):
     counts = []
     ref = reference.build(sc)
     planner.reset(sc, ref, np.random.default_rng(0))
-    from nbsdmpc.simulate import initial_conditions
     x, u = initial_conditions(sc, planner.model, ref)
     for k in range(30):
         u, _ = planner.step(k, x, u)
@@ -118,7 +117,7 @@ def test_rows_appear_in_the_run_only_when_drones_meet(tmp_path):
 
 
 def test_hard_variant_records_infeasible_qp_and_flies_fallback(tmp_path):
-    sc, hard = run(tmp_path, TOO_CLOSE, "qp-dmpc-hard", steps=3)
+    _, hard = run(tmp_path, TOO_CLOSE, "qp-dmpc-hard", steps=3)
     assert hard.infos[0].failed_solves == 2 and hard.infos[0].solver_failures == 2
     assert np.all(np.isfinite(hard.states))
     assert np.allclose(hard.inputs[0], 0.0)  # no previous plan: the fallback brakes (at rest: zero input)
@@ -132,7 +131,7 @@ def test_bvc_keeps_two_drones_in_their_cells(tmp_path):
         ", [1.1, 1.2, 1.5], [-1.2, 1.1, 1.5]]", "]").replace(", [-1.1, -1.2, 1.5], [1.2, -1.1, 1.5]]", "]")
     sc = scenario.load(write(tmp_path, text))
     planner = BVC()
-    _, result = sc, simulate(sc, planner, progress=False, n_steps=40)
+    result = simulate(sc, planner, progress=False, n_steps=40)
     theta, r = np.array([1.0, 1.0, sc.downwash]), planner.radius
     for k, info in enumerate(result.infos):
         q = result.positions[k] / theta
