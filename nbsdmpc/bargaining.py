@@ -48,6 +48,16 @@ SIGMA_UPDATES = ("normalized", "literal", "fixed")
 
 
 @dataclass(frozen=True)
+class StepProfiles:
+    """The joint profiles of the last control step, for studies (nbsdmpc.convergence): the neighbour
+    sets, every drone's disagreement plan (decentralized) and its final proposal."""
+
+    neighbors: list[np.ndarray]
+    disagreement: list[LocalSolution]
+    final: list[LocalSolution]
+
+
+@dataclass(frozen=True)
 class BargainingSettings:
     """The [planner.nbs] keys beyond the local MPC's (module docstring)."""
 
@@ -78,13 +88,18 @@ class NBSDMPC:
     def __init__(self, **overrides):
         self.overrides = overrides
         self.fleet: Fleet | None = None
+        self.last_step: StepProfiles | None = None
 
-    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+    def configure(self, scenario: Scenario) -> None:
+        """Read and check the settings of [planner.nbs] and the overrides (without building solvers)."""
         where = f"{scenario.source}: planner.{self.name}"
         table = {**scenario.planner_settings(self.name), **self.overrides}
         self.settings, extra = LocalSettings.from_table(table, where, asdict(BargainingSettings()))
         self.bargain = BargainingSettings(**extra)
         self.bargain.check(where)
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        self.configure(scenario)
         self.close()
         self.fleet = Fleet(scenario, reference, self.settings)
         self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
@@ -110,6 +125,7 @@ class NBSDMPC:
         joint = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False)
         current = [self._evaluated(prob, sol) for prob, sol in zip(joint, current)]
         d = np.array([s.Jhat for s in current])  # d_i
+        disagreement = list(current)
         rows = [self._log(k, 0, current, sigma, d)]
 
         # 2. bargaining
@@ -138,6 +154,7 @@ class NBSDMPC:
 
         # 3. apply the first inputs of the final proposals
         inputs, failures = fleet.accept(states, current)
+        self.last_step = StepProfiles(neighbors, disagreement, list(current))
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
                                 log=np.vstack(rows))

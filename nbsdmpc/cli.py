@@ -42,6 +42,33 @@ def _seed(text: str) -> int:
     return value
 
 
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        value = None
+    if value is None or not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _mode(text: str) -> str:
+    from .bargaining import MODES
+    if text not in MODES:
+        raise argparse.ArgumentTypeError(f"expected one of {', '.join(MODES)}, got {text!r}")
+    return text
+
+
+def _list(item):
+    """An argparse type: a comma-separated list of distinct `item`s."""
+    def parse(text: str) -> tuple:
+        values = tuple(item(part.strip()) for part in text.split(",") if part.strip())
+        if not values or len(set(values)) != len(values):
+            raise argparse.ArgumentTypeError(f"expected distinct comma-separated values, got {text!r}")
+        return values
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nbsdmpc", description="Formation changes of drone swarms with NBS-DMPC.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -65,6 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--agents", type=_integer(1), help="override the number of drones")
     compare.add_argument("--workers", type=_integer(0), help="worker processes per planner")
 
+    conv = sub.add_parser("convergence", help="convergence study of the NBS-DMPC bargaining (issue 7)")
+    conv.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
+    conv.add_argument("--agents", type=_list(_integer(2)), help="comma-separated N (default: the scenario's)")
+    conv.add_argument("--sigma", type=_list(_positive), default="0.003,0.01,0.03", help="σ values to vary")
+    conv.add_argument("--tolerance", type=_list(_positive), default="1e-2,1e-3,1e-4", help="ε values to vary")
+    conv.add_argument("--max-iterations", type=_list(_integer(1)), default="5,10,20", help="P_max values to vary")
+    conv.add_argument("--mode", type=_list(_mode), default="jacobi,gauss-seidel", help="modes to compare")
+    conv.add_argument("--steps", type=_integer(1), default=300,
+                      help="closed-loop steps per run (default 300, capped at the scenario's duration)")
+    conv.add_argument("--sensitivity-agents", type=_integer(2), help="N of the sensitivity runs (default: smallest)")
+    conv.add_argument("--samples", type=_integer(1), default=5, help="sampled steps for figures and optimality")
+    conv.add_argument("--out", type=Path, help="report directory (default reports/convergence_<scenario>)")
+    conv.add_argument("--seed", type=_seed, help="override the scenario's seed")
+    conv.add_argument("--workers", type=_integer(0), default=0, help="runs at once (0 = one per core)")
+
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
 
@@ -75,7 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios}
+        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios,
+                    "convergence": cmd_convergence}
         return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
@@ -137,6 +180,31 @@ def cmd_compare(args) -> int:
                   f"collisions {row['collision_rate_pct']:.1f} %, {row['compute_time_per_step_s']:.3f} s/step, "
                   f"success {row['success']}")
     return EXIT_OK if all(r.get("success") for r in rows.values()) else EXIT_FAILED
+
+
+def cmd_convergence(args) -> int:
+    from . import convergence, scenario
+
+    sc = scenario.load(args.scenario, seed=args.seed)
+    agents = args.agents or (sc.n_agents,)
+    out = args.out or Path("reports") / f"convergence_{sc.name}"
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    study = convergence.Study(
+        scenario=args.scenario, agents=agents, sigmas=args.sigma, tolerances=args.tolerance,
+        max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
+        sensitivity_agents=args.sensitivity_agents or min(agents), samples=args.samples, seed=args.seed,
+        workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        result = convergence.run(study, out)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"wrote {out}/convergence.md ({result['wall_s'] / 60:.1f} min)")
+    for s in result["runs"]:
+        print(f"  {s['label']:44s} iterations {s['iterations_mean']:.2f} (max {s['iterations_max']}), "
+              f"G monotone {100 * s['monotone_share']:.1f} %, conflict steps {s['conflict_steps']}")
+    return EXIT_OK
 
 
 def cmd_check(args) -> int:

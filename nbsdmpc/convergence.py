@@ -1,0 +1,590 @@
+"""`nbsdmpc convergence`: how and how fast NBS-DMPC's bargaining converges (issue 7, seed 003).
+
+One closed-loop NBS-DMPC run per configuration, the configurations run in parallel worker processes:
+  - scaling: the scenario's own settings at every N of `agents`;
+  - sensitivity: at N = `sensitivity_agents`, one setting at a time changed (sigma, tolerance epsilon,
+    P_max, Jacobi / Gauss-Seidel).
+From each run's bargaining log it measures the iterations per step, G(U^p) = sum_i Jhat_i^p against p
+(monotone or not, and by how much it rises), the Nash log-product of the bargaining players against p,
+individual rationality and sigma_i^p; safety comes from the continuous-time checker (`rundir.write`).
+For N <= `optimality_max_agents` it solves, at sampled steps with a conflict, the centralized NBS
+(`nbsdmpc.nash`) and the centralized MPC (`baselines.centralized`) from the same state, and compares
+their Nash products and sum_i J_i with the distributed result.
+
+A "conflict" step is one in which some drone has a positive penalty P_i at the disagreement point;
+only there is there anything to bargain about (elsewhere every drone flies its own optimum and the
+bargaining stops after one iteration).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import multiprocessing as mp
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from . import nash, rundir, scenario as scenario_mod
+from .bargaining import COLUMNS, MODES, NBSDMPC
+from .errors import InputError
+from .files import atomic_open
+from .reference import build as build_reference
+from .simulate import simulate
+
+C = {name: i for i, name in enumerate(COLUMNS)}
+SEED_ITERATIONS = (5, 10)  # seed 003: "convergence occurred within 5-10 iterations per time step" (N = 100)
+REL_TOL = 1e-9  # rounding tolerance of "non-increasing" (as bargaining.summarize)
+
+
+@dataclass(frozen=True)
+class Config:
+    """One closed-loop run of the study."""
+
+    group: str  # "scaling", "sigma", "tolerance", "max_iterations" or "mode"
+    n_agents: int
+    sigma: float
+    tolerance: float
+    max_iterations: int
+    mode: str
+
+    @property
+    def label(self) -> str:
+        return (f"N{self.n_agents}_sigma{self.sigma:g}_eps{self.tolerance:g}_P{self.max_iterations}_"
+                f"{self.mode}")
+
+
+@dataclass(frozen=True)
+class Study:
+    """What `nbsdmpc convergence` was asked to do."""
+
+    scenario: str  # a built-in name or a file
+    agents: tuple[int, ...]
+    sigmas: tuple[float, ...]
+    tolerances: tuple[float, ...]
+    max_iterations: tuple[int, ...]
+    modes: tuple[str, ...]
+    steps: int | None  # closed-loop steps per run (None: the scenario's duration)
+    sensitivity_agents: int
+    samples: int = 5  # sampled steps for the figures and the optimality comparison
+    optimality_max_agents: int = 10
+    seed: int | None = None
+    workers: int = 0  # configurations run at once; 0 = one per core
+    command: str = ""
+
+    def baseline(self, n: int) -> Config:
+        """The scenario's own [planner.nbs] settings (defaults where it has none) at N = n."""
+        sc = scenario_mod.load(self.scenario, n_agents=n, seed=self.seed)
+        planner = NBSDMPC()
+        planner.configure(sc)
+        return Config("scaling", n, planner.settings.sigma, planner.bargain.tolerance,
+                      planner.bargain.max_iterations, planner.bargain.mode)
+
+    def configs(self) -> list[Config]:
+        """Scaling runs, then the one-at-a-time sensitivity runs (the baseline is not run twice)."""
+        out = [self.baseline(n) for n in self.agents]
+        base = self.baseline(self.sensitivity_agents)
+        if self.sensitivity_agents not in self.agents:
+            out.append(base)
+        for group, key, values in (("sigma", "sigma", self.sigmas), ("tolerance", "tolerance", self.tolerances),
+                                   ("max_iterations", "max_iterations", self.max_iterations),
+                                   ("mode", "mode", self.modes)):
+            for value in values:
+                if value != getattr(base, key):
+                    out.append(replace(base, group=group, **{key: value}))
+        return out
+
+
+# ---------------------------------------------------------------- one run (in a worker process)
+
+@dataclass(frozen=True)
+class StepRecord:
+    """What the optimality comparison needs of one conflict step."""
+
+    k: int
+    states: np.ndarray
+    u_prev: np.ndarray
+    problems: list
+    profiles: object  # bargaining.StepProfiles
+
+
+class RecordingNBS(NBSDMPC):
+    """NBS-DMPC that keeps the joint profiles of its conflict steps (for N <= optimality_max_agents)."""
+
+    def __init__(self, record: bool, **overrides):
+        super().__init__(**overrides)
+        self.record = record
+        self.records: list[StepRecord] = []
+        self.shape = None
+
+    def step(self, k, states, u_prev):
+        inputs, info = super().step(k, states, u_prev)
+        log = info.log
+        conflict = np.any(log[log[:, C["iteration"]] == 0, C["P"]] > 1e-9)
+        if self.record and conflict:
+            fleet, last = self.fleet, self.last_step
+            sigma_inv = np.full(fleet.n, 1 / self.settings.sigma)
+            positions = np.array([s.positions for s in last.final])
+            problems = fleet.problems(k, states, u_prev, positions, last.neighbors, sigma_inv, False)
+            self.records.append(StepRecord(k, states.copy(), u_prev.copy(), problems, last))
+            self.shape = fleet.shape
+        return inputs, info
+
+
+@dataclass
+class RunOutput:
+    """Everything one configuration measured (picklable, returned to the parent)."""
+
+    config: Config
+    steps: list[dict]  # one row per control step
+    iterations: list[dict]  # one row per (sampled step, p)
+    sigmas: list[dict]  # one row per (sampled step, player, p)
+    optimality: list[dict]  # one row per sampled conflict step (N <= optimality_max_agents)
+    summary: dict
+    wall_s: float
+    error: str = ""
+    notes: list[str] = field(default_factory=list)
+
+
+def run_config(study: Study, config: Config, out: Path) -> RunOutput:
+    """One closed-loop run, its run directory under out/runs/<label>/ and its convergence figures."""
+    start = time.perf_counter()
+    sc = scenario_mod.load(study.scenario, n_agents=config.n_agents, seed=study.seed)
+    record = config.group == "scaling" and config.n_agents <= study.optimality_max_agents
+    planner = RecordingNBS(record, sigma=config.sigma, tolerance=config.tolerance,
+                           max_iterations=config.max_iterations, mode=config.mode, workers=1)
+    result = simulate(sc, planner, n_steps=study.steps, progress=False)
+    values, _ = rundir.write(result, out / "runs" / config.label)
+    log = np.vstack([i.log for i in result.infos])
+    times = np.array([i.compute_time_s for i in result.infos])
+    steps = step_rows(log, times, config)
+    sampled = sample_steps(steps, study.samples)
+    optimality = []
+    if record and planner.records:
+        optimality = compare_optimality(sc, planner, study.samples)
+    out_ = RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
+                     optimality, {}, 0.0)
+    out_.summary = summarize(steps, values, config, len(result.infos))
+    out_.wall_s = time.perf_counter() - start
+    return out_
+
+
+def _step_series(log: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows of step k as (iterations p, agents) arrays: Jhat, d, P, sigma (sorted by p then agent)."""
+    rows = log[log[:, C["step"]] == k]
+    rows = rows[np.lexsort((rows[:, C["agent"]], rows[:, C["iteration"]]))]
+    n = int(rows[:, C["agent"]].max()) + 1
+    return rows.reshape(-1, n, len(COLUMNS)), n, rows
+
+
+def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
+    """Per control step: iterations, conflict, G trajectory figures, Nash product and rationality."""
+    out = []
+    for k in np.unique(log[:, C["step"]]).astype(int):
+        grid, n, _ = _step_series(log, k)  # (p, agent, column)
+        G = grid[:, 0, C["G"]]
+        rise = np.diff(G)
+        allowed = REL_TOL * np.maximum(1.0, np.abs(G[:-1]))
+        bad = rise > allowed
+        d, jhat, P0 = grid[0, :, C["d"]], grid[-1, :, C["Jhat"]], grid[0, :, C["P"]]
+        B = P0 > 1e-9
+        rational = jhat <= d + REL_TOL * np.maximum(1.0, np.abs(d))
+        out.append({
+            "config": config.label, "step": k, "iterations": int(grid.shape[0] - 1),
+            "conflict": bool(B.any()), "players": int(B.sum()),
+            "G_0": float(G[0]), "G_final": float(G[-1]), "G_min": float(G.min()),
+            "monotone": bool(not bad.any()), "G_increases": int(bad.sum()),
+            "G_max_increase": float(rise.max()) if len(rise) else 0.0,
+            "G_max_increase_rel": float((rise / np.maximum(1.0, np.abs(G[:-1]))).max()) if len(rise) else 0.0,
+            "rational_share": float(rational.mean()),
+            "players_rational_share": float(rational[B].mean()) if B.any() else float("nan"),
+            "nash_players_final": _nash(d, jhat, B),
+            "compute_time_s": float(times[k]) if k < len(times) else float("nan"),
+        })
+    return out
+
+
+def _nash(d: np.ndarray, jhat: np.ndarray, B: np.ndarray) -> float:
+    """sum over the players of log max(d_i - Jhat_i, 1e-3) (the planner's gain floor), nan without players."""
+    if not B.any():
+        return float("nan")
+    return float(np.log(np.maximum(d[B] - jhat[B], 1e-3)).sum())
+
+
+def sample_steps(steps: list[dict], samples: int) -> list[int]:
+    """Up to `samples` conflict steps, evenly spread (every step if none had a conflict)."""
+    pool = [r["step"] for r in steps if r["conflict"]] or [r["step"] for r in steps]
+    if len(pool) <= samples:
+        return pool
+    return [pool[int(i)] for i in np.linspace(0, len(pool) - 1, samples).round()]
+
+
+def iteration_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict]:
+    out = []
+    for k in sampled:
+        grid, n, _ = _step_series(log, k)
+        B = grid[0, :, C["P"]] > 1e-9
+        d = grid[0, :, C["d"]]
+        for p in range(grid.shape[0]):
+            jhat = grid[p, :, C["Jhat"]]
+            out.append({"config": config.label, "step": k, "iteration": p, "G": float(grid[p, 0, C["G"]]),
+                        "nash_players": _nash(d, jhat, B), "players": int(B.sum()),
+                        "rational_share": float(np.mean(jhat <= d + REL_TOL * np.maximum(1.0, np.abs(d))))})
+    return out
+
+
+def sigma_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict]:
+    out = []
+    for k in sampled:
+        grid, n, _ = _step_series(log, k)
+        B = np.flatnonzero(grid[0, :, C["P"]] > 1e-9)
+        for i in (B if len(B) else [0]):
+            for p in range(grid.shape[0]):
+                out.append({"config": config.label, "step": k, "agent": int(i), "iteration": p,
+                            "sigma": float(grid[p, i, C["sigma"]]), "gain": float(grid[p, i, C["gain"]])})
+    return out
+
+
+def compare_optimality(sc, planner: RecordingNBS, samples: int) -> list[dict]:
+    """At sampled conflict steps: the distributed result against the centralized NBS and centralized MPC."""
+    from baselines.centralized import CentralizedMPC  # only here: the core does not import baselines up front
+    model = sc.make_model()
+    reference = build_reference(sc)
+    picks = [planner.records[int(i)] for i in
+             np.unique(np.linspace(0, len(planner.records) - 1, min(samples, len(planner.records))).round())]
+    sigma_inv = 1 / planner.settings.sigma
+    out = []
+    for rec in picks:
+        prof = rec.profiles
+        costs = nash.JointCosts(model, planner.shape, rec.problems, prof.neighbors)
+        Jd, Pd = costs(np.array([s.states for s in prof.disagreement]), np.array([s.inputs for s in prof.disagreement]))
+        d = Jd + sigma_inv * Pd
+        fs, fi = np.array([s.states for s in prof.final]), np.array([s.inputs for s in prof.final])
+        Jf, Pf = costs(fs, fi)
+        jhat_f = Jf + sigma_inv * Pf
+        B = nash.players(Pd)
+        central = nash.solve(costs, d, sigma_inv, B, fs, fi)
+        mpc = CentralizedMPC()
+        mpc.reset(sc, reference, np.random.default_rng(sc.seed))
+        t0 = time.perf_counter()
+        mpc.step(rec.k, rec.states, rec.u_prev)
+        mpc_s = time.perf_counter() - t0
+        ms = np.array([_rollout(model, x, u) for x, u in zip(rec.states, mpc.plans.inputs)])
+        Jm, Pm = costs(ms, mpc.plans.inputs)
+        out.append({
+            "config": "", "step": rec.k, "players": len(B), "central_nbs_success": central.success,
+            "central_nbs_status": central.status, "central_nbs_time_s": central.solve_time_s,
+            "log_nash_distributed": nash.log_product(d, jhat_f, B),
+            "log_nash_central_nbs": central.log_product,
+            "log_nash_central_mpc": nash.log_product(d, Jm + sigma_inv * Pm, B),
+            "players_gaining_distributed": int(np.sum(d[B] - jhat_f[B] > 0)),
+            "central_nbs_max_excess": float(np.max(central.Jhat - d)),
+            "sum_J_disagreement": float(Jd.sum()), "sum_J_distributed": float(Jf.sum()),
+            "sum_J_central_nbs": float(central.J.sum()), "sum_J_central_mpc": float(Jm.sum()),
+            "sum_P_distributed": float(Pf.sum()), "sum_P_central_nbs": float(central.P.sum()),
+            "sum_P_central_mpc": float(Pm.sum()), "central_mpc_time_s": mpc_s,
+        })
+    return out
+
+
+def _rollout(model, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    states = [np.asarray(x0, float)]
+    for u in inputs:
+        states.append(model.step(states[-1][None], u[None])[0])
+    return np.vstack(states)
+
+
+def summarize(steps: list[dict], values: dict, config: Config, n_steps: int) -> dict:
+    """The figures of one configuration for the report's tables."""
+    it = np.array([r["iterations"] for r in steps])
+    conflict = np.array([r["conflict"] for r in steps])
+    mono = np.array([r["monotone"] for r in steps])
+    inc = np.array([r["G_max_increase"] for r in steps])
+    rel = np.array([r["G_max_increase_rel"] for r in steps])
+    ir = np.array([r["rational_share"] for r in steps])
+    pir = np.array([r["players_rational_share"] for r in steps])
+
+    def share(x, mask=None):
+        x = x if mask is None else x[mask]
+        return float(np.mean(x)) if len(x) else float("nan")
+
+    return {
+        **asdict(config), "label": config.label, "steps": n_steps, "conflict_steps": int(conflict.sum()),
+        "player_steps": int(sum(r["players"] for r in steps)),
+        "iterations_mean": share(it), "iterations_median": float(np.median(it)), "iterations_max": int(it.max()),
+        "iterations_mean_conflict": share(it, conflict),
+        "iterations_median_conflict": float(np.median(it[conflict])) if conflict.any() else float("nan"),
+        "at_cap_share_conflict": share(it == config.max_iterations, conflict),
+        "monotone_share": share(mono), "monotone_share_conflict": share(mono, conflict),
+        "violating_steps": int((~mono).sum()),
+        "max_increase": float(inc.max()) if len(inc) else 0.0,
+        "max_increase_rel": float(rel.max()) if len(rel) else 0.0,
+        "median_increase_rel_violations": float(np.median(rel[~mono])) if (~mono).any() else float("nan"),
+        "rational_share": share(ir), "players_rational_share": float(np.nanmean(pir)) if conflict.any() else float("nan"),
+        "compute_time_per_step_s": values["compute_time_per_step_s"],
+        "min_separation_m": values["min_separation_m"], "collision_rate_pct": values["collision_rate_pct"],
+        "safety_violations": values["safety_violations"], "tracking_error_m": values["tracking_error_m"],
+        "control_effort_mean": values["control_effort_mean"], "solver_failures": values["solver_failures"],
+    }
+
+
+# ---------------------------------------------------------------- the study (parent process)
+
+def run(study: Study, out: Path, progress: bool | None = None) -> dict:
+    """Run every configuration in parallel processes; write the CSVs, figures and convergence.md."""
+    out = Path(out)
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    configs = study.configs()
+    started, t0 = time.strftime("%Y-%m-%d %H:%M:%S %Z"), time.perf_counter()
+    workers = study.workers or os.cpu_count() or 1
+    show = sys.stderr.isatty() if progress is None else progress
+    order = sorted(configs, key=lambda c: -c.n_agents)  # the longest runs first
+    results: dict[Config, RunOutput] = {}
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=ctx) as pool, \
+            tqdm(total=len(configs), desc="convergence", unit="run", disable=not show) as bar:
+        futures = {pool.submit(run_config, study, c, out): c for c in order}
+        for future in as_completed(futures):
+            results[futures[future]] = future.result()
+            bar.update()
+    runs = [results[c] for c in configs]
+    wall = time.perf_counter() - t0
+    write_tables(runs, out)
+    figures = make_figures(runs, study, out)
+    text = markdown(study, runs, figures, started, wall)
+    with atomic_open(out / "convergence.md") as fh:
+        fh.write(text)
+    return {"wall_s": wall, "runs": [r.summary for r in runs]}
+
+
+def _csv_text(rows: list[dict]) -> str:
+    if not rows:
+        return ""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    writer.writeheader()
+    writer.writerows(rows)
+    return buf.getvalue()
+
+
+def write_tables(runs: list[RunOutput], out: Path) -> None:
+    """steps.csv, iterations.csv, sigma.csv, optimality.csv, summary.csv and summary.json."""
+    tables = {
+        "steps.csv": [r for run in runs for r in run.steps],
+        "iterations.csv": [r for run in runs for r in run.iterations],
+        "sigma.csv": [r for run in runs for r in run.sigmas],
+        "optimality.csv": [{**r, "config": run.config.label} for run in runs for r in run.optimality],
+        "summary.csv": [{**run.summary, "wall_s": run.wall_s} for run in runs],
+    }
+    for name, rows in tables.items():
+        with atomic_open(out / name) as fh:
+            fh.write(_csv_text(rows))
+    rundir.write_json(out / "summary.json", [{**run.summary, "wall_s": run.wall_s} for run in runs])
+
+
+def make_figures(runs: list[RunOutput], study: Study, out: Path) -> dict[str, str]:
+    """The PNG figures; returns name -> file."""
+    from . import convergence_plots as plots
+    scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
+    sens = sensitivity_runs(runs, study)
+    made = {
+        "iterations_histogram": plots.iterations_histogram({r.config.n_agents: r.steps for r in scaling},
+                                                           out / "iterations_histogram.png"),
+        "iterations_vs_n": plots.iterations_vs_n([r.summary for r in scaling], out / "iterations_vs_n.png"),
+        "g_vs_iteration": plots.per_iteration([x for r in scaling for x in r.iterations], "G",
+                                              "G(U^p) / G(U^0)", out / "g_vs_iteration.png", relative=True),
+        "nash_vs_iteration": plots.per_iteration([x for r in scaling for x in r.iterations], "nash_players",
+                                                 "Σ_B log max(d_i − Ĵ_i^p, 1e-3)", out / "nash_vs_iteration.png"),
+        "sigma": plots.sigma_trajectories([x for r in scaling for x in r.sigmas], out / "sigma.png"),
+        "sensitivity": plots.sensitivity([{**r.summary, "setting": setting(r.config, study)} for r in sens],
+                                         out / "sensitivity.png"),
+    }
+    return {k: v.name for k, v in made.items()}
+
+
+def sensitivity_runs(runs: list[RunOutput], study: Study) -> list[RunOutput]:
+    """The baseline at N = sensitivity_agents, then the one-at-a-time changes."""
+    n = study.sensitivity_agents
+    return ([r for r in runs if r.config.group == "scaling" and r.config.n_agents == n]
+            + [r for r in runs if r.config.group != "scaling"])
+
+
+def setting(config: Config, study: Study) -> str:
+    """What a sensitivity run changed, e.g. "σ = 0.003"."""
+    names = {"sigma": ("σ", config.sigma), "tolerance": ("ε", config.tolerance),
+             "max_iterations": ("P_max", config.max_iterations), "mode": ("mode", config.mode)}
+    if config.group == "scaling":
+        return "baseline"
+    name, value = names[config.group]
+    return f"{name} = {value:g}" if isinstance(value, float) else f"{name} = {value}"
+
+
+def _f(value, pattern: str = "{:.3g}") -> str:
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return "–"
+    return pattern.format(value)
+
+
+def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, wall: float) -> str:
+    """convergence.md: what was run, then one section per question of issue 7, every number measured."""
+    info = rundir.versions()
+    scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
+    base = scaling[0].config if scaling else runs[0].config
+    sc = scenario_mod.load(study.scenario, n_agents=base.n_agents, seed=study.seed)
+    lines = [
+        f"# Convergence of the NBS-DMPC bargaining: {sc.name}", "",
+        "## What was run", "",
+        f"- command: `{study.command}`" if study.command else "- command: (library call)",
+        f"- scenario `{sc.name}` ({sc.source}), model `{sc.model_name}`, seed {sc.seed}, dt = {sc.dt:g} s, "
+        f"H = {sc.horizon}, d_safe = {sc.d_safe:g} m",
+        f"- closed-loop steps per run: {runs[0].summary['steps']} (of {sc.n_steps} in the scenario)",
+        f"- baseline NBS settings: σ = {base.sigma:g}, ε = {base.tolerance:g} (relative), "
+        f"P_max = {base.max_iterations}, mode {base.mode}; other settings from [planner.nbs] "
+        f"{sc.planner_settings('nbs') or '(defaults)'}",
+        f"- {len(runs)} runs, {min(study.workers or os.cpu_count() or 1, len(runs))} at a time in worker "
+        f"processes (each run serial inside), wall time {wall / 60:.1f} min; started {started}",
+        f"- machine: {info['platform']}, {info['cpu_count']} cores, shared with other jobs: compute times "
+        "are indicative only; versions: nbsdmpc {nbsdmpc}, CasADi {casadi}, NumPy {numpy}".format(**info),
+        "- run directories (trajectory.csv, bargaining.csv, safety.json) are in `runs/<config>/`; "
+        "`nbsdmpc check runs/<config>` re-checks safety",
+        "- a *conflict step* has a drone with a positive penalty P_i at the disagreement point; its "
+        "*players* B are those drones. Without a conflict every drone flies its own optimum and the "
+        "bargaining stops after p = 1 (nothing changed).", "",
+    ]
+    lines += _section_interaction(scaling)
+    lines += _section_iterations(scaling, figures)
+    lines += _section_monotone(scaling, figures)
+    lines += _section_nash(scaling, figures)
+    lines += _section_optimality(scaling, study)
+    lines += _section_sensitivity(sensitivity_runs(runs, study), study, figures)
+    return "\n".join(lines) + "\n"
+
+
+def _table(header: list[str], rows: list[list[str]]) -> list[str]:
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(r) + " |" for r in rows] + [""])
+
+
+def _section_interaction(scaling: list[RunOutput]) -> list[str]:
+    rows = [[str(r.config.n_agents), str(s["steps"]), str(s["conflict_steps"]),
+             _f(100 * s["conflict_steps"] / max(s["steps"], 1), "{:.1f} %"), str(s["player_steps"])]
+            for r in scaling for s in [r.summary]]
+    return ["## How often the drones interact", ""] + _table(
+        ["N", "steps", "conflict steps", "share", "player-steps (Σ |B|)"], rows)
+
+
+def _section_iterations(scaling: list[RunOutput], figures: dict) -> list[str]:
+    rows = [[str(r.config.n_agents), _f(s["iterations_mean"], "{:.2f}"), _f(s["iterations_median"], "{:g}"),
+             str(s["iterations_max"]), _f(s["iterations_mean_conflict"], "{:.2f}"),
+             _f(s["iterations_median_conflict"], "{:g}"), _f(100 * s["at_cap_share_conflict"], "{:.1f} %"),
+             _f(s["compute_time_per_step_s"], "{:.3f}")]
+            for r in scaling for s in [r.summary]]
+    lines = ["## Iterations to converge per control step", "",
+             f"Seed 003: 5–10 iterations per step for 100 drones. Converged means max_i |Ĵ_i^p − Ĵ_i^(p−1)| ≤ ε "
+             f"max(1, |Ĵ_i^(p−1)|); a step that reaches P_max stops there unconverged (or converged at P_max).", ""]
+    lines += _table(["N", "mean", "median", "max", "mean (conflict)", "median (conflict)",
+                     "at P_max (conflict)", "s / step"], rows)
+    lines += [f"![iterations]({figures['iterations_histogram']})", "",
+              f"![iterations vs N]({figures['iterations_vs_n']})", ""]
+    return lines
+
+
+def _section_monotone(scaling: list[RunOutput], figures: dict) -> list[str]:
+    rows = [[str(r.config.n_agents), _f(100 * s["monotone_share"], "{:.1f} %"),
+             _f(100 * s["monotone_share_conflict"], "{:.1f} %"), str(s["violating_steps"]),
+             _f(s["max_increase"], "{:.4g}"), _f(100 * s["max_increase_rel"], "{:.3g} %"),
+             _f(100 * s["median_increase_rel_violations"], "{:.3g} %")]
+            for r in scaling for s in [r.summary]]
+    lines = ["## Is G(U^p) = Σ_i Ĵ_i^p monotonically non-increasing?", "",
+             "Seed 003 claims G(U^(p+1)) ≤ G(U^p) − η Σ_i ‖u_i^(p+1) − u_i^p‖² (Lyapunov argument). Measured "
+             "over iterations 0..last of every step, with a rounding tolerance of 1e-9 relative; an increase "
+             "is any rise of G from one iteration to the next, its relative size is against max(1, G^(p−1)).", ""]
+    lines += _table(["N", "monotone (all steps)", "monotone (conflict steps)", "steps with an increase",
+                     "largest increase", "largest increase (relative)", "median relative increase (violating)"],
+                    rows)
+    lines += [f"![G vs p]({figures['g_vs_iteration']})", "", "G(U^p)/G(U^0) at sampled conflict steps.", ""]
+    return lines
+
+
+def _section_nash(scaling: list[RunOutput], figures: dict) -> list[str]:
+    rows = [[str(r.config.n_agents), _f(100 * s["rational_share"], "{:.2f} %"),
+             _f(100 * s["players_rational_share"], "{:.2f} %")] for r in scaling for s in [r.summary]]
+    lines = ["## Nash log-product, individual rationality, σ_i", "",
+             "Individual rationality: the final Ĵ_i ≤ d_i (up to 1e-9 relative), over all drone-steps and over "
+             "the players of conflict steps (mean of per-step shares).", ""]
+    lines += _table(["N", "Ĵ_i ≤ d_i (all drone-steps)", "Ĵ_i ≤ d_i (players, conflict steps)"], rows)
+    lines += [f"![Nash product]({figures['nash_vs_iteration']})", "",
+              "Nash log-product of the players Σ_{i∈B} log max(d_i − Ĵ_i^p, 1e-3) (the planner's gain floor) "
+              "at the sampled steps; at p = 0 every gain is zero.", "",
+              f"![sigma]({figures['sigma']})", "", "σ_i^p of the players at the sampled steps.", ""]
+    return lines
+
+
+def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
+    lines = ["## Optimality against the centralized NBS and centralized MPC", "",
+             "At sampled conflict steps of the runs with N ≤ "
+             f"{study.optimality_max_agents}: from the same closed-loop state, (a) the centralized NBS "
+             "max Σ_{i∈B} log(d_i − Ĵ_i) over all drones' inputs (one Ipopt NLP, `nbsdmpc/nash.py`: same "
+             "dynamics, limits, neighbour sets, penalties and σ; drones outside B may not lose), and (b) "
+             "the centralized MPC of `baselines/centralized.py` (hard collision constraints at d_safe·1.05, "
+             "cold start). All costs are evaluated by one joint function (neighbours from the profile, no "
+             "right-hand shift), so d and Ĵ differ slightly from the planner's log. Nash gap = "
+             "log NP(central NBS) − log NP(distributed) (0: the distributed result is the NBS); Pareto gap = "
+             "(Σ J_i distributed − Σ J_i centralized MPC) / Σ J_i centralized MPC.", ""]
+    rows = [(r.config.n_agents, o) for r in scaling for o in r.optimality]
+    if not rows:
+        small = [r.config.n_agents for r in scaling if r.config.n_agents <= study.optimality_max_agents]
+        why = ("no N ≤ {} in --agents".format(study.optimality_max_agents) if not small
+               else f"no conflict step in the runs with N = {', '.join(map(str, small))}: nothing to bargain")
+        return lines + [f"Not measured here: {why}.", ""]
+    table = []
+    for n, o in rows:
+        gap = o["log_nash_central_nbs"] - o["log_nash_distributed"]
+        pareto = (o["sum_J_distributed"] - o["sum_J_central_mpc"]) / max(abs(o["sum_J_central_mpc"]), 1e-12)
+        table.append([str(n), str(o["step"]), str(o["players"]), f"{o['players_gaining_distributed']}/{o['players']}",
+                      _f(o["log_nash_distributed"], "{:.3f}"), _f(o["log_nash_central_nbs"], "{:.3f}"),
+                      _f(gap, "{:.3f}"), _f(o["log_nash_central_mpc"], "{:.3f}"),
+                      _f(o["sum_J_disagreement"], "{:.1f}"), _f(o["sum_J_distributed"], "{:.1f}"),
+                      _f(o["sum_J_central_nbs"], "{:.1f}"), _f(o["sum_J_central_mpc"], "{:.1f}"),
+                      _f(100 * pareto, "{:+.2f} %"), o["central_nbs_status"],
+                      _f(o["central_nbs_time_s"], "{:.2f}")])
+    lines += _table(["N", "step", "|B|", "players gaining (distr.)", "log NP distr.", "log NP central NBS",
+                     "Nash gap", "log NP central MPC", "Σ J disagr.", "Σ J distr.", "Σ J central NBS",
+                     "Σ J central MPC", "Pareto gap", "central NBS status", "central NBS s"], table)
+    finite = [o["log_nash_central_nbs"] - o["log_nash_distributed"] for _, o in rows
+              if np.isfinite(o["log_nash_central_nbs"]) and np.isfinite(o["log_nash_distributed"])]
+    paretos = [(o["sum_J_distributed"] - o["sum_J_central_mpc"]) / max(abs(o["sum_J_central_mpc"]), 1e-12)
+               for _, o in rows]
+    lines.append(f"- {len(rows)} sampled steps; Nash gap finite in {len(finite)} (the distributed product is −∞ "
+                 "when a player does not gain)" + (f", median {np.median(finite):.3f}, i.e. the distributed "
+                                                    f"Nash product is {np.exp(-np.median(finite)):.3g}× the "
+                                                    "centralized NBS's" if finite else "") + ".")
+    lines.append(f"- Pareto gap of Σ J_i to centralized MPC: median {100 * np.median(paretos):+.2f} %, range "
+                 f"{100 * min(paretos):+.2f} % … {100 * max(paretos):+.2f} % (the MPCs differ in their collision "
+                 "model: penalty at d_safe·1.2 against hard constraints at d_safe·1.05).")
+    return lines + [""]
+
+
+def _section_sensitivity(sens: list[RunOutput], study: Study, figures: dict) -> list[str]:
+    rows = [[setting(r.config, study), str(s["conflict_steps"]), _f(s["iterations_mean_conflict"], "{:.2f}"),
+             str(s["iterations_max"]), _f(100 * s["at_cap_share_conflict"], "{:.1f} %"),
+             _f(100 * s["monotone_share_conflict"], "{:.1f} %"), _f(100 * s["players_rational_share"], "{:.1f} %"),
+             _f(s["tracking_error_m"], "{:.3f}"), _f(s["control_effort_mean"], "{:.2f}"),
+             _f(s["min_separation_m"], "{:.2f}"), _f(s["collision_rate_pct"], "{:.1f}"), str(s["safety_violations"]),
+             str(s["solver_failures"]), _f(s["compute_time_per_step_s"], "{:.3f}")]
+            for r in sens for s in [r.summary]]
+    lines = [f"## Sensitivity to σ, ε, P_max and Jacobi / Gauss-Seidel (N = {study.sensitivity_agents})", "",
+             "One setting changed at a time from the baseline. Safety (min separation, collision rate, "
+             "violations) from the continuous-time checker on each run's trajectory.", ""]
+    lines += _table(["setting", "conflict steps", "mean iterations (conflict)", "max iterations",
+                     "at P_max (conflict)", "G monotone (conflict)", "players IR", "tracking error (m)",
+                     "control effort", "min separation (m)", "collisions (%)", "violations", "solver failures",
+                     "s / step"], rows)
+    lines += [f"![sensitivity]({figures['sensitivity']})", ""]
+    return lines

@@ -1,0 +1,85 @@
+"""The convergence study end to end on a tiny scenario, and the centralized NBS solver on 3 drones."""
+
+import csv
+
+import numpy as np
+
+from nbsdmpc import nash, scenario
+from nbsdmpc.cli import main
+from nbsdmpc.convergence import RecordingNBS
+from nbsdmpc.simulate import simulate
+
+from .conftest import TINY_UNICYCLE, write
+
+THREE = TINY_UNICYCLE.replace("count = 2", "count = 3").replace(
+    "[[-20.0, 0.0, 100.0], [20.0, 0.0, 100.0]]",
+    "[[-20.0, 0.0, 100.0], [10.0, 17.32, 100.0], [10.0, -17.32, 100.0]]").replace(
+    "[[20.0, 0.0, 100.0], [-20.0, 0.0, 100.0]]",
+    "[[20.0, 0.0, 100.0], [-10.0, -17.32, 100.0], [-10.0, 17.32, 100.0]]") + "\n[planner.nbs]\nworkers = 1\n"
+
+
+def read(path):
+    with open(path) as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_study_end_to_end_on_tiny_scenario(tmp_path):
+    path = write(tmp_path, TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n")
+    out = tmp_path / "study"
+    code = main(["convergence", str(path), "--steps", "45", "--sigma", "0.01,0.03", "--tolerance", "1e-3",
+                 "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--out", str(out),
+                 "--workers", "2"])
+    assert code == 0
+    text = (out / "convergence.md").read_text()
+    for heading in ("Iterations to converge", "monotonically non-increasing", "individual rationality",
+                    "centralized NBS", "Sensitivity"):
+        assert heading in text
+    for figure in ("iterations_histogram", "iterations_vs_n", "g_vs_iteration", "nash_vs_iteration", "sigma",
+                   "sensitivity"):
+        assert (out / f"{figure}.png").stat().st_size > 1000
+    summary = read(out / "summary.csv")
+    assert [r["group"] for r in summary] == ["scaling", "sigma", "mode"]  # baseline, sigma 0.03, gauss-seidel
+    steps = read(out / "steps.csv")
+    assert len(steps) == 3 * 45
+    base = [r for r in steps if r["config"] == summary[0]["label"]]
+    conflict = [r for r in base if r["conflict"] == "True"]
+    assert conflict and max(int(r["iterations"]) for r in conflict) >= 2  # the swap made them bargain
+    # G rises are counted exactly where the logged G rises
+    log = np.loadtxt(out / "runs" / summary[0]["label"] / "bargaining.csv", delimiter=",", skiprows=1)
+    for r in conflict:
+        rows = log[(log[:, 0] == int(r["step"])) & (log[:, 2] == 0)]
+        g = rows[np.argsort(rows[:, 1]), 9]
+        assert (r["monotone"] == "True") == bool(np.all(np.diff(g) <= 1e-9 * np.maximum(1, np.abs(g[:-1]))))
+    optimality = read(out / "optimality.csv")
+    assert optimality and all(float(o["central_nbs_max_excess"]) <= 1e-4 for o in optimality)
+    assert "Not measured" not in text
+
+
+def test_central_nbs_is_individually_rational_on_three_drones(tmp_path):
+    sc = scenario.load(write(tmp_path, THREE))
+    planner = RecordingNBS(True, workers=1)
+    simulate(sc, planner, n_steps=40, progress=False)
+    assert planner.records, "the three drones never came into conflict"
+    rec = planner.records[len(planner.records) // 2]
+    model, sigma_inv = sc.make_model(), 1 / planner.settings.sigma
+    costs = nash.JointCosts(model, planner.shape, rec.problems, rec.profiles.neighbors)
+    dis = rec.profiles.disagreement
+    Jd, Pd = costs(np.array([s.states for s in dis]), np.array([s.inputs for s in dis]))
+    d = Jd + sigma_inv * Pd
+    B = nash.players(Pd)
+    assert len(B) >= 2
+    final = rec.profiles.final
+    result = nash.solve(costs, d, sigma_inv, B, np.array([s.states for s in final]),
+                        np.array([s.inputs for s in final]))
+    assert result.success, result.status
+    assert np.all(result.Jhat <= d + 1e-6 * np.maximum(1, np.abs(d)))
+    assert np.all(d[B] - result.Jhat[B] > 0) and np.isfinite(result.log_product)
+    # the plans satisfy the dynamics: re-simulated inputs reproduce the states
+    for x, u in zip(result.states, result.inputs):
+        xs = [x[0]]
+        for ui in u:
+            xs.append(model.step(xs[-1][None], ui[None])[0])
+        assert np.allclose(np.vstack(xs), x, atol=1e-6)
+    # and it is at least as good a bargain as the distributed outcome, evaluated the same way
+    Jf, Pf = costs(np.array([s.states for s in final]), np.array([s.inputs for s in final]))
+    assert result.log_product >= nash.log_product(d, Jf + sigma_inv * Pf, B) - 1e-6
