@@ -32,8 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import nash, rundir, scenario as scenario_mod
-from .bargaining import COLUMNS, MODES, NBSDMPC
-from .errors import InputError
+from .bargaining import COLUMNS, NBSDMPC, StepProfiles
 from .files import atomic_open
 from .reference import build as build_reference
 from .simulate import simulate
@@ -110,8 +109,8 @@ class StepRecord:
     k: int
     states: np.ndarray
     u_prev: np.ndarray
-    problems: list
-    profiles: object  # bargaining.StepProfiles
+    problems: list  # LocalProblem per drone (references, obstacles, limits of the step)
+    profiles: StepProfiles
 
 
 class RecordingNBS(NBSDMPC):
@@ -167,7 +166,7 @@ def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     sampled = sample_steps(steps, study.samples)
     optimality = []
     if record and planner.records:
-        optimality = compare_optimality(sc, planner, study.samples)
+        optimality = compare_optimality(sc, planner, study.samples, config.label)
     out_ = RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
                      optimality, {}, 0.0)
     out_.summary = summarize(steps, values, config, len(result.infos))
@@ -175,19 +174,19 @@ def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     return out_
 
 
-def _step_series(log: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Rows of step k as (iterations p, agents) arrays: Jhat, d, P, sigma (sorted by p then agent)."""
+def _step_series(log: np.ndarray, k: int) -> np.ndarray:
+    """The log rows of step k as a (iteration p, agent, column) array."""
     rows = log[log[:, C["step"]] == k]
     rows = rows[np.lexsort((rows[:, C["agent"]], rows[:, C["iteration"]]))]
     n = int(rows[:, C["agent"]].max()) + 1
-    return rows.reshape(-1, n, len(COLUMNS)), n, rows
+    return rows.reshape(-1, n, len(COLUMNS))
 
 
 def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
     """Per control step: iterations, conflict, G trajectory figures, Nash product and rationality."""
     out = []
     for k in np.unique(log[:, C["step"]]).astype(int):
-        grid, n, _ = _step_series(log, k)  # (p, agent, column)
+        grid = _step_series(log, k)  # (p, agent, column)
         G = grid[:, 0, C["G"]]
         rise = np.diff(G)
         allowed = REL_TOL * np.maximum(1.0, np.abs(G[:-1]))
@@ -228,7 +227,7 @@ def sample_steps(steps: list[dict], samples: int) -> list[int]:
 def iteration_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict]:
     out = []
     for k in sampled:
-        grid, n, _ = _step_series(log, k)
+        grid = _step_series(log, k)
         B = grid[0, :, C["P"]] > 1e-9
         d = grid[0, :, C["d"]]
         for p in range(grid.shape[0]):
@@ -242,7 +241,7 @@ def iteration_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[
 def sigma_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict]:
     out = []
     for k in sampled:
-        grid, n, _ = _step_series(log, k)
+        grid = _step_series(log, k)
         B = np.flatnonzero(grid[0, :, C["P"]] > 1e-9)
         for i in (B if len(B) else [0]):
             for p in range(grid.shape[0]):
@@ -251,7 +250,7 @@ def sigma_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict
     return out
 
 
-def compare_optimality(sc, planner: RecordingNBS, samples: int) -> list[dict]:
+def compare_optimality(sc, planner: RecordingNBS, samples: int, label: str) -> list[dict]:
     """At sampled conflict steps: the distributed result against the centralized NBS and centralized MPC."""
     from baselines.centralized import CentralizedMPC  # only here: the core does not import baselines up front
     model = sc.make_model()
@@ -273,12 +272,12 @@ def compare_optimality(sc, planner: RecordingNBS, samples: int) -> list[dict]:
         mpc = CentralizedMPC()
         mpc.reset(sc, reference, np.random.default_rng(sc.seed))
         t0 = time.perf_counter()
-        mpc.step(rec.k, rec.states, rec.u_prev)
+        _, mpc_info = mpc.step(rec.k, rec.states, rec.u_prev)
         mpc_s = time.perf_counter() - t0
         ms = np.array([_rollout(model, x, u) for x, u in zip(rec.states, mpc.plans.inputs)])
         Jm, Pm = costs(ms, mpc.plans.inputs)
         out.append({
-            "config": "", "step": rec.k, "players": len(B), "central_nbs_success": central.success,
+            "config": label, "step": rec.k, "players": len(B), "central_nbs_success": central.success,
             "central_nbs_status": central.status, "central_nbs_time_s": central.solve_time_s,
             "log_nash_distributed": nash.log_product(d, jhat_f, B),
             "log_nash_central_nbs": central.log_product,
@@ -288,7 +287,8 @@ def compare_optimality(sc, planner: RecordingNBS, samples: int) -> list[dict]:
             "sum_J_disagreement": float(Jd.sum()), "sum_J_distributed": float(Jf.sum()),
             "sum_J_central_nbs": float(central.J.sum()), "sum_J_central_mpc": float(Jm.sum()),
             "sum_P_distributed": float(Pf.sum()), "sum_P_central_nbs": float(central.P.sum()),
-            "sum_P_central_mpc": float(Pm.sum()), "central_mpc_time_s": mpc_s,
+            "sum_P_central_mpc": float(Pm.sum()), "central_mpc_success": mpc_info.failed_solves == 0,
+            "central_mpc_time_s": mpc_s,
         })
     return out
 
@@ -379,7 +379,7 @@ def write_tables(runs: list[RunOutput], out: Path) -> None:
         "steps.csv": [r for run in runs for r in run.steps],
         "iterations.csv": [r for run in runs for r in run.iterations],
         "sigma.csv": [r for run in runs for r in run.sigmas],
-        "optimality.csv": [{**r, "config": run.config.label} for run in runs for r in run.optimality],
+        "optimality.csv": [r for run in runs for r in run.optimality],
         "summary.csv": [{**run.summary, "wall_s": run.wall_s} for run in runs],
     }
     for name, rows in tables.items():
@@ -486,8 +486,8 @@ def _section_iterations(scaling: list[RunOutput], figures: dict) -> list[str]:
              _f(s["compute_time_per_step_s"], "{:.3f}")]
             for r in scaling for s in [r.summary]]
     lines = ["## Iterations to converge per control step", "",
-             f"Seed 003: 5–10 iterations per step for 100 drones. Converged means max_i |Ĵ_i^p − Ĵ_i^(p−1)| ≤ ε "
-             f"max(1, |Ĵ_i^(p−1)|); a step that reaches P_max stops there unconverged (or converged at P_max).", ""]
+             "Seed 003: 5–10 iterations per step for 100 drones. Converged means max_i |Ĵ_i^p − Ĵ_i^(p−1)| ≤ ε "
+             "max(1, |Ĵ_i^(p−1)|); a step that reaches P_max stops there unconverged (or converged at P_max).", ""]
     lines += _table(["N", "mean", "median", "max", "mean (conflict)", "median (conflict)",
                      "at P_max (conflict)", "s / step"], rows)
     lines += [f"![iterations]({figures['iterations_histogram']})", "",

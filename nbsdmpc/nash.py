@@ -135,10 +135,8 @@ def solve(costs: JointCosts, d: np.ndarray, sigma_inv: float, B: np.ndarray, sta
     states, inputs = costs.unpack(x[: n * costs.nw])
     J, P = costs(states, inputs)
     Jhat = J + sigma_inv * P
-    gain = d[B] - Jhat[B]
-    log_product = float(np.sum(np.log(gain))) if np.all(gain > 0) else -np.inf
     success = (bool(stats.get("success")) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(x)))
-    return NBSResult(success, status, states, inputs, J, P, Jhat, log_product, elapsed)
+    return NBSResult(success, status, states, inputs, J, P, Jhat, log_product(d, Jhat, B), elapsed)
 
 
 def log_product(d: np.ndarray, jhat: np.ndarray, B: np.ndarray) -> float:
