@@ -191,6 +191,10 @@ def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
         rise = np.diff(G)
         allowed = REL_TOL * np.maximum(1.0, np.abs(G[:-1]))
         bad = rise > allowed
+        # a rise splits into the sigma part sum_i P_i^(p-1) (1/sigma_i^p - 1/sigma_i^(p-1)) (the same plans
+        # weighed harder) and the plans part (new plans at the new sigma)
+        sigma_part = (grid[:-1, :, C["P"]] * (1 / grid[1:, :, C["sigma"]] - 1 / grid[:-1, :, C["sigma"]])).sum(axis=1)
+        plans_part = rise - sigma_part
         d, jhat, P0 = grid[0, :, C["d"]], grid[-1, :, C["Jhat"]], grid[0, :, C["P"]]
         B = P0 > 1e-9
         rational = jhat <= d + REL_TOL * np.maximum(1.0, np.abs(d))
@@ -199,6 +203,8 @@ def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
             "conflict": bool(B.any()), "players": int(B.sum()),
             "G_0": float(G[0]), "G_final": float(G[-1]), "G_min": float(G.min()),
             "monotone": bool(not bad.any()), "G_increases": int(bad.sum()),
+            "G_rises_from_plans": int((bad & (plans_part > allowed)).sum()),
+            "G_rise_sigma_part": float(sigma_part[bad].sum()), "G_rise_plans_part": float(plans_part[bad].sum()),
             "G_max_increase": float(rise.max()) if len(rise) else 0.0,
             "G_max_increase_rel": float((rise / np.maximum(1.0, np.abs(G[:-1]))).max()) if len(rise) else 0.0,
             "rational_share": float(rational.mean()),
@@ -322,7 +328,10 @@ def summarize(steps: list[dict], values: dict, config: Config, n_steps: int) -> 
         "iterations_median_conflict": float(np.median(it[conflict])) if conflict.any() else float("nan"),
         "at_cap_share_conflict": share(it == config.max_iterations, conflict),
         "monotone_share": share(mono), "monotone_share_conflict": share(mono, conflict),
-        "violating_steps": int((~mono).sum()),
+        "violating_steps": int((~mono).sum()), "G_rises": int(sum(r["G_increases"] for r in steps)),
+        "G_rises_from_plans": int(sum(r["G_rises_from_plans"] for r in steps)),
+        "G_rise_sigma_part": float(sum(r["G_rise_sigma_part"] for r in steps)),
+        "G_rise_plans_part": float(sum(r["G_rise_plans_part"] for r in steps)),
         "max_increase": float(inc.max()) if len(inc) else 0.0,
         "max_increase_rel": float(rel.max()) if len(rel) else 0.0,
         "median_increase_rel_violations": float(np.median(rel[~mono])) if (~mono).any() else float("nan"),
@@ -457,6 +466,7 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
         "*players* B are those drones. Without a conflict every drone flies its own optimum and the "
         "bargaining stops after p = 1 (nothing changed).", "",
     ]
+    lines += _section_reading(scaling, sensitivity_runs(runs, study), study)
     lines += _section_interaction(scaling)
     lines += _section_iterations(scaling, figures)
     lines += _section_monotone(scaling, figures)
@@ -499,15 +509,20 @@ def _section_monotone(scaling: list[RunOutput], figures: dict) -> list[str]:
     rows = [[str(r.config.n_agents), _f(100 * s["monotone_share"], "{:.1f} %"),
              _f(100 * s["monotone_share_conflict"], "{:.1f} %"), str(s["violating_steps"]),
              _f(s["max_increase"], "{:.4g}"), _f(100 * s["max_increase_rel"], "{:.3g} %"),
-             _f(100 * s["median_increase_rel_violations"], "{:.3g} %")]
+             _f(100 * s["median_increase_rel_violations"], "{:.3g} %"), str(s["G_rises"]),
+             str(s["G_rises_from_plans"]), _f(s["G_rise_sigma_part"], "{:.4g}"), _f(s["G_rise_plans_part"], "{:.4g}")]
             for r in scaling for s in [r.summary]]
     lines = ["## Is G(U^p) = Σ_i Ĵ_i^p monotonically non-increasing?", "",
              "Seed 003 claims G(U^(p+1)) ≤ G(U^p) − η Σ_i ‖u_i^(p+1) − u_i^p‖² (Lyapunov argument). Measured "
              "over iterations 0..last of every step, with a rounding tolerance of 1e-9 relative; an increase "
              "is any rise of G from one iteration to the next, its relative size is against max(1, G^(p−1)).", ""]
     lines += _table(["N", "monotone (all steps)", "monotone (conflict steps)", "steps with an increase",
-                     "largest increase", "largest increase (relative)", "median relative increase (violating)"],
+                     "largest increase", "largest increase (relative)", "median relative increase (violating)",
+                     "rises (iterations)", "rises not explained by σ alone", "Σ rise from σ", "Σ rise from plans"],
                     rows)
+    lines += ["A rise G^p − G^(p−1) splits into a σ part Σ_i P_i^(p−1) (1/σ_i^p − 1/σ_i^(p−1)) ≥ 0 (the same plans "
+              "weighed by the smaller σ) and a plans part (the new plans at the new σ); a rise is 'not explained "
+              "by σ alone' when its plans part is positive.", ""]
     lines += [f"![G vs p]({figures['g_vs_iteration']})", "", "G(U^p)/G(U^0) at sampled conflict steps.", ""]
     return lines
 
@@ -546,7 +561,7 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
     table = []
     for n, o in rows:
         gap = o["log_nash_central_nbs"] - o["log_nash_distributed"]
-        pareto = (o["sum_J_distributed"] - o["sum_J_central_mpc"]) / max(abs(o["sum_J_central_mpc"]), 1e-12)
+        pareto = _pareto(o)
         table.append([str(n), str(o["step"]), str(o["players"]), f"{o['players_gaining_distributed']}/{o['players']}",
                       _f(o["log_nash_distributed"], "{:.3f}"), _f(o["log_nash_central_nbs"], "{:.3f}"),
                       _f(gap, "{:.3f}"), _f(o["log_nash_central_mpc"], "{:.3f}"),
@@ -559,8 +574,7 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
                      "Σ J central MPC", "Pareto gap", "central NBS status", "central NBS s"], table)
     finite = [o["log_nash_central_nbs"] - o["log_nash_distributed"] for _, o in rows
               if np.isfinite(o["log_nash_central_nbs"]) and np.isfinite(o["log_nash_distributed"])]
-    paretos = [(o["sum_J_distributed"] - o["sum_J_central_mpc"]) / max(abs(o["sum_J_central_mpc"]), 1e-12)
-               for _, o in rows]
+    paretos = [_pareto(o) for _, o in rows]
     lines.append(f"- {len(rows)} sampled steps; Nash gap finite in {len(finite)} (the distributed product is −∞ "
                  "when a player does not gain)" + (f", median {np.median(finite):.3f}, i.e. the distributed "
                                                     f"Nash product is {np.exp(-np.median(finite)):.3g}× the "
@@ -588,3 +602,60 @@ def _section_sensitivity(sens: list[RunOutput], study: Study, figures: dict) -> 
                      "s / step"], rows)
     lines += [f"![sensitivity]({figures['sensitivity']})", ""]
     return lines
+
+
+def _section_reading(scaling: list[RunOutput], sens: list[RunOutput], study: Study) -> list[str]:
+    """A few plain sentences computed from the measured numbers."""
+    text = ["## Reading", ""]
+    for r in scaling:
+        s = r.summary
+        line = (f"- N = {s['n_agents']}: {s['conflict_steps']} of {s['steps']} steps had a conflict. ")
+        if s["conflict_steps"]:
+            line += (f"There the bargaining took {s['iterations_mean_conflict']:.2f} iterations on average "
+                     f"(max {s['iterations_max']}, {100 * s['at_cap_share_conflict']:.0f} % stopped at "
+                     f"P_max = {s['max_iterations']}; seed 003: 5–10 at N = 100); G was non-increasing in "
+                     f"{100 * s['monotone_share_conflict']:.1f} % of them, rose in {s['violating_steps']} steps "
+                     f"by up to {100 * s['max_increase_rel']:.3g} % (median rise "
+                     f"{_f(100 * s['median_increase_rel_violations'], '{:.3g}')} %); "
+                     f"{100 * s['players_rational_share']:.1f} % of the players ended with Ĵ_i ≤ d_i.")
+        else:
+            line += "Every step converged after one iteration with nothing to bargain; G is constant."
+        text.append(line)
+    violating = sum(r.summary["violating_steps"] for r in scaling)
+    conflicts = sum(r.summary["conflict_steps"] for r in scaling)
+    rises = sum(r.summary["G_rises"] for r in scaling)
+    from_plans = sum(r.summary["G_rises_from_plans"] for r in scaling)
+    sig = sum(r.summary["G_rise_sigma_part"] for r in scaling)
+    pl = sum(r.summary["G_rise_plans_part"] for r in scaling)
+    if conflicts:
+        text.append(f"- Seed 003's monotone decrease of G {'does not hold' if violating else 'held'} in these runs: "
+                    f"{violating} of {conflicts} conflict steps show a rise. Of the {rises} rises, {from_plans} "
+                    "have a positive plans part (the new joint plans cost more even at the new σ: proposals made "
+                    "against each other's previous plans), the others come from σ shrinking alone; over all "
+                    f"rises the σ part sums to {sig:.4g} and the plans part to {pl:.4g}.")
+    opt = [o for r in scaling for o in r.optimality]
+    gaps = [o["log_nash_central_nbs"] - o["log_nash_distributed"] for o in opt
+            if np.isfinite(o["log_nash_central_nbs"]) and np.isfinite(o["log_nash_distributed"])]
+    if gaps:
+        text.append(f"- Against the centralized NBS (N ≤ {study.optimality_max_agents}, {len(opt)} sampled steps): "
+                    f"median Nash log-gap {np.median(gaps):.3f} (product ratio {np.exp(-np.median(gaps)):.3g}); "
+                    f"Pareto gap of Σ J_i to centralized MPC median "
+                    f"{100 * np.median([_pareto(o) for o in opt]):+.2f} %.")
+    if len(sens) > 1 and sens[0].summary["conflict_steps"]:
+        base = sens[0].summary
+        for r in sens[1:]:
+            s = r.summary
+            text.append(f"- {setting(r.config, study)}: mean iterations (conflict) "
+                        f"{_f(s['iterations_mean_conflict'], '{:.2f}')} vs {_f(base['iterations_mean_conflict'], '{:.2f}')}, "
+                        f"time per step {s['compute_time_per_step_s']:.3f} vs {base['compute_time_per_step_s']:.3f} s, "
+                        f"min separation {_f(s['min_separation_m'], '{:.2f}')} m"
+                        f"{', UNSAFE (checker)' if s['collision_rate_pct'] > 0 else ''}.")
+    elif len(sens) > 1:
+        text.append(f"- Sensitivity at N = {study.sensitivity_agents}: no conflict step, so σ, ε, P_max and the "
+                    "mode cannot change the bargaining there (see the table).")
+    return text + [""]
+
+
+def _pareto(o: dict) -> float:
+    """(sum J distributed - sum J centralized MPC) / sum J centralized MPC."""
+    return (o["sum_J_distributed"] - o["sum_J_central_mpc"]) / max(abs(o["sum_J_central_mpc"]), 1e-12)
