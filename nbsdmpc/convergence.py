@@ -22,9 +22,9 @@ import csv
 import io
 import multiprocessing as mp
 import os
+import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -356,11 +356,11 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
     order = sorted(configs, key=lambda c: -c.n_agents)  # the longest runs first
     results: dict[Config, RunOutput] = {}
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(configs)), mp_context=ctx) as pool, \
+    # a Pool, not a ProcessPoolExecutor: leaving the block (also on Ctrl-C / SIGTERM) terminates the workers
+    with ctx.Pool(min(workers, len(configs)), initializer=_ignore_signals) as pool, \
             tqdm(total=len(configs), desc="convergence", unit="run", disable=not show) as bar:
-        futures = {pool.submit(run_config, study, c, out): c for c in order}
-        for future in as_completed(futures):
-            results[futures[future]] = future.result()
+        for config, output in pool.imap_unordered(_run_one, [(study, c, out) for c in order]):
+            results[config] = output
             bar.update()
     runs = [results[c] for c in configs]
     wall = time.perf_counter() - t0
@@ -370,6 +370,17 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
     with atomic_open(out / "convergence.md") as fh:
         fh.write(text)
     return {"wall_s": wall, "runs": [r.summary for r in runs]}
+
+
+def _ignore_signals() -> None:
+    """Workers leave SIGINT / SIGTERM to the parent, which terminates them."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run_one(job: tuple) -> tuple[Config, RunOutput]:
+    study, config, out = job
+    return config, run_config(study, config, out)
 
 
 def _csv_text(rows: list[dict]) -> str:
