@@ -25,7 +25,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -136,7 +136,7 @@ class RecordingNBS(NBSDMPC):
         return inputs, info
 
 
-@dataclass
+@dataclass(frozen=True)
 class RunOutput:
     """Everything one configuration measured (picklable, returned to the parent)."""
 
@@ -147,12 +147,10 @@ class RunOutput:
     optimality: list[dict]  # one row per sampled conflict step (N <= optimality_max_agents)
     summary: dict
     wall_s: float
-    error: str = ""
-    notes: list[str] = field(default_factory=list)
 
 
 def run_config(study: Study, config: Config, out: Path) -> RunOutput:
-    """One closed-loop run, its run directory under out/runs/<label>/ and its convergence figures."""
+    """One closed-loop run (its run directory goes to out/runs/<label>/) and what it measured."""
     start = time.perf_counter()
     sc = scenario_mod.load(study.scenario, n_agents=config.n_agents, seed=study.seed)
     record = config.group == "scaling" and config.n_agents <= study.optimality_max_agents
@@ -164,14 +162,10 @@ def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     times = np.array([i.compute_time_s for i in result.infos])
     steps = step_rows(log, times, config)
     sampled = sample_steps(steps, study.samples)
-    optimality = []
-    if record and planner.records:
-        optimality = compare_optimality(sc, planner, study.samples, config.label)
-    out_ = RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
-                     optimality, {}, 0.0)
-    out_.summary = summarize(steps, values, config, len(result.infos))
-    out_.wall_s = time.perf_counter() - start
-    return out_
+    optimality = compare_optimality(sc, planner, study.samples, config.label) if planner.records else []
+    return RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
+                     optimality, summarize(steps, values, config, len(result.infos)),
+                     time.perf_counter() - start)
 
 
 def _step_series(log: np.ndarray, k: int) -> np.ndarray:

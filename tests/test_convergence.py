@@ -26,7 +26,7 @@ def read(path):
 def test_study_end_to_end_on_tiny_scenario(tmp_path):
     path = write(tmp_path, TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n")
     out = tmp_path / "study"
-    code = main(["convergence", str(path), "--steps", "45", "--sigma", "0.01,0.03", "--tolerance", "1e-3",
+    code = main(["convergence", str(path), "--steps", "40", "--sigma", "0.01,0.03", "--tolerance", "1e-3",
                  "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--out", str(out),
                  "--workers", "2"])
     assert code == 0
@@ -40,7 +40,7 @@ def test_study_end_to_end_on_tiny_scenario(tmp_path):
     summary = read(out / "summary.csv")
     assert [r["group"] for r in summary] == ["scaling", "sigma", "mode"]  # baseline, sigma 0.03, gauss-seidel
     steps = read(out / "steps.csv")
-    assert len(steps) == 3 * 45
+    assert len(steps) == 3 * 40
     base = [r for r in steps if r["config"] == summary[0]["label"]]
     conflict = [r for r in base if r["conflict"] == "True"]
     assert conflict and max(int(r["iterations"]) for r in conflict) >= 2  # the swap made them bargain
@@ -83,3 +83,12 @@ def test_central_nbs_is_individually_rational_on_three_drones(tmp_path):
     # and it is at least as good a bargain as the distributed outcome, evaluated the same way
     Jf, Pf = costs(np.array([s.states for s in final]), np.array([s.inputs for s in final]))
     assert result.log_product >= nash.log_product(d, Jf + sigma_inv * Pf, B) - 1e-6
+
+
+def test_bad_options_exit_2_and_write_nothing(tmp_path, capsys):
+    path = write(tmp_path, TINY_UNICYCLE)
+    out = tmp_path / "study"
+    for bad in (["--mode", "jacobi,newton"], ["--sigma", "0.01,-1"], ["--agents", "3,3"]):
+        assert main(["convergence", str(path), "--out", str(out), *bad]) == 2
+        assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    assert not out.exists()
