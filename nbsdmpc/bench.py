@@ -14,7 +14,7 @@ from __future__ import annotations
 import platform
 import time
 import tomllib
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import matplotlib
@@ -33,6 +33,10 @@ BENCH_SCENARIO = "star_to_spiral"
 QP_SCENARIO = "random_transition"
 TAU_S = 0.1  # the control period the real-time goal refers to (seed 003)
 LENGTH_KEYS = ("radius", "spacing")
+ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or saves
+    ("one process (workers = 1)", {"workers": 1}),
+    ("Ipopt tol 1e-4 (default 1e-6)", {"tol": 1e-4}),
+)
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,7 @@ class BenchSettings:
     central_agents: tuple[int, ...] = (10, 25)  # centralized MPC (one NLP over all drones)
     qp_agents: tuple[int, ...] = (50, 100, 200)  # QP DMPC planners, full transitions
     steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
+    ablation_agents: int = 100  # N of the ABLATIONS runs (only when it is one of `agents`)
     workers: int | None = None  # worker processes per planner (None: each planner's default)
 
 
@@ -65,14 +70,13 @@ def scaled_show(n: int) -> Scenario:
     return from_dict(raw, source=f"{path} (scaled to N = {n})", n_agents=n)
 
 
-def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, workers: int | None) -> dict:
-    """Fly one planner, write its checked run directory, and summarize its compute times."""
-    options = {} if workers is None else {"workers": workers}
+def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, options: dict) -> dict:
+    """Fly one planner, write its checked run directory, and summarize its compute times and results."""
     result = simulate(scenario, make_planner(planner, **options), n_steps=steps)
     metrics, _ = rundir.write(result, out)
+    kept = ("collision_pairs", "min_separation_m", "solver_failures", "energy_kj", "tracking_error_m")
     return {"planner": planner, "n_agents": scenario.n_agents, "steps": metrics["steps"], **_times(result),
-            "collision_pairs": metrics["collision_pairs"], "min_separation_m": metrics["min_separation_m"],
-            "solver_failures": metrics["solver_failures"], "run_dir": str(out)}
+            **{k: metrics[k] for k in kept}, "run_dir": str(out)}
 
 
 def _times(result: Result) -> dict:
@@ -121,10 +125,13 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     rows: list[dict] = []
 
-    def run(planner: str, scenario: Scenario, steps: int | None, label: str) -> None:
-        progress(f"bench: {planner} N={scenario.n_agents} ({label})")
-        rows.append({"case": label, **timed_run(planner, scenario, steps, out / "runs" / f"{label}-{planner}-{scenario.n_agents}",
-                                                settings.workers)})
+    def run(planner: str, scenario: Scenario, steps: int | None, label: str, options: dict | None = None,
+            variant: str = "") -> None:
+        progress(f"bench: {planner} N={scenario.n_agents} ({label}{' ' + variant if variant else ''})")
+        options = {**({} if settings.workers is None else {"workers": settings.workers}), **(options or {})}
+        name = f"{label}{len([r for r in rows if r['case'] == label])}-{planner}-{scenario.n_agents}"
+        rows.append({"case": label, "variant": variant, **timed_run(planner, scenario, steps, out / "runs" / name,
+                                                                      options)})
 
     for n in sorted(set(settings.agents) | set(settings.central_agents)):
         show = scaled_show(n)
@@ -132,6 +139,9 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
         planners += ["central"] if n in settings.central_agents else []
         for planner in planners:
             run(planner, show, settings.steps, "show")
+    if settings.ablation_agents in settings.agents:
+        for variant, options in ABLATIONS:
+            run("nbs", scaled_show(settings.ablation_agents), settings.steps, "ablation", options, variant)
     qp = [p for p in ("qp-dmpc", "qp-dmpc-hard", "bvc") if p in planner_names()]
     for n in settings.qp_agents if qp else ():
         transition = load(QP_SCENARIO, n_agents=n)
@@ -147,8 +157,7 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
 
 
 def _settings_dict(s: BenchSettings) -> dict:
-    return {"agents": list(s.agents), "central_agents": list(s.central_agents), "qp_agents": list(s.qp_agents),
-            "steps": s.steps, "workers": s.workers, "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO}
+    return {**asdict(s), "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO, "ablations": ABLATIONS}
 
 
 def _select(rows: list[dict], case: str, planner: str, agents=None) -> list[dict]:
@@ -226,6 +235,18 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
         lines += ["## Centralized MPC against NBS-DMPC at equal N (same run)", "",
                   "| N | centralized median (s) | NBS-DMPC median (s) | ratio |", "|---|---|---|---|", *ratios,
                   "", "Seed 003 reports 12.5 s / 1.2 s ≈ 10× for 50–200 drones.", ""]
+    ablations = [r for r in rows if r["case"] == "ablation"]
+    if ablations:
+        base = [r for r in _select(rows, "show", "nbs") if r["n_agents"] == settings.ablation_agents][0]
+        lines += [f"## What each choice buys: NBS-DMPC at N = {settings.ablation_agents} with one setting changed "
+                  "(same run)", "",
+                  "| variant | step median (s) | vs default | local solve median (ms) | iterations mean | energy (kJ) "
+                  "| tracking (m) | collisions |", "|---|---|---|---|---|---|---|---|"]
+        for r in [{**base, "variant": "default (one worker per core, tol 1e-6)"}, *ablations]:
+            lines.append(f"| {r['variant']} | {r['step_median_s']:.3f} | {r['step_median_s'] / base['step_median_s']:.2f}× | "
+                         f"{r['agent_solve_median_ms']:.2f} | {r['iterations_mean']:.2f} | {r['energy_kj']:.1f} | "
+                         f"{r['tracking_error_m']:.3f} | {r['collision_pairs']} |")
+        lines.append("")
     transitions = [r for r in rows if r["case"] == "transition"]
     if transitions:
         lines += [f"## QP DMPC planners on full `{QP_SCENARIO}` transitions", "",

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from nbsdmpc.bench import BenchSettings, bench, parse_agents, scaled_show, scaling_exponent
+from nbsdmpc.bench import ABLATIONS, BenchSettings, bench, parse_agents, scaled_show, scaling_exponent
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
 
@@ -17,7 +17,8 @@ def test_scaled_show_keeps_slot_spacing_and_speed():
 
 
 def test_bench_writes_report_with_measured_rows(tmp_path):
-    settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), steps=3, workers=1)
+    settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), steps=3, workers=1,
+                             ablation_agents=10)
     result = bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
@@ -26,10 +27,12 @@ def test_bench_writes_report_with_measured_rows(tmp_path):
     for row in result["rows"]:
         assert row["steps"] == 3 or row["case"] == "transition"
         assert row["step_median_s"] > 0 and row["collision_pairs"] == 0
-        assert (tmp_path / "runs" / f"{row['case']}-{row['planner']}-{row['n_agents']}" / "trajectory.csv").is_file()
+        assert (tmp_path / "runs" / row["run_dir"].split("/")[-1] / "trajectory.csv").is_file()
+    assert [r["variant"] for r in result["rows"] if r["case"] == "ablation"] == [v for v, _ in ABLATIONS]
+    assert {r["planner"] for r in result["rows"] if r["case"] == "transition"} == {"qp-dmpc", "qp-dmpc-hard", "bvc"}
     assert result["nbs_scaling_exponent"] is not None
     text = (tmp_path / "bench.md").read_text()
-    assert "scaling exponent" in text and "Centralized MPC against NBS-DMPC" in text
+    assert "scaling exponent" in text and "Centralized MPC against NBS-DMPC" in text and "What each choice buys" in text
     assert (tmp_path / "time_vs_n.png").stat().st_size > 1000
 
 
