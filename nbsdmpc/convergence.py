@@ -3,7 +3,9 @@
 One closed-loop NBS-DMPC run per configuration, the configurations run in parallel worker processes:
   - scaling: the scenario's own settings at every N of `agents`;
   - sensitivity: at N = `sensitivity_agents`, one setting at a time changed (sigma, tolerance epsilon,
-    P_max, Jacobi / Gauss-Seidel).
+    P_max, Jacobi / Gauss-Seidel). Without `sensitivity_agents` the scaling runs go first and the
+    sensitivity runs use the smallest N whose scaling run had a conflict step (there is nothing to
+    bargain, so nothing to vary, elsewhere); the smallest N if none had one.
 From each run's bargaining log it measures the iterations per step, G(U^p) = sum_i Jhat_i^p against p
 (monotone or not, and by how much it rises), the Nash log-product of the bargaining players against p,
 individual rationality and sigma_i^p; safety comes from the continuous-time checker (`rundir.write`).
@@ -70,7 +72,7 @@ class Study:
     max_iterations: tuple[int, ...]
     modes: tuple[str, ...]
     steps: int | None  # closed-loop steps per run (None: the scenario's duration)
-    sensitivity_agents: int
+    sensitivity_agents: int | None  # None: the smallest N of `agents` whose scaling run had a conflict step
     samples: int = 5  # sampled steps for the figures and the optimality comparison
     optimality_max_agents: int = 10
     seed: int | None = None
@@ -85,12 +87,14 @@ class Study:
         return Config("scaling", n, planner.settings.sigma, planner.bargain.tolerance,
                       planner.bargain.max_iterations, planner.bargain.mode)
 
-    def configs(self) -> list[Config]:
-        """Scaling runs, then the one-at-a-time sensitivity runs (the baseline is not run twice)."""
-        out = [self.baseline(n) for n in self.agents]
-        base = self.baseline(self.sensitivity_agents)
-        if self.sensitivity_agents not in self.agents:
-            out.append(base)
+    def scaling_configs(self) -> list[Config]:
+        """The scenario's own settings at every N of `agents`."""
+        return [self.baseline(n) for n in self.agents]
+
+    def sensitivity_configs(self, n: int) -> list[Config]:
+        """The one-at-a-time sensitivity runs at N = n (the baseline only if no scaling run has it)."""
+        base = self.baseline(n)
+        out = [] if n in self.agents else [base]
         for group, key, values in (("sigma", "sigma", self.sigmas), ("tolerance", "tolerance", self.tolerances),
                                    ("max_iterations", "max_iterations", self.max_iterations),
                                    ("mode", "mode", self.modes)):
@@ -339,28 +343,53 @@ def summarize(steps: list[dict], values: dict, config: Config, n_steps: int) -> 
 
 # ---------------------------------------------------------------- the study (parent process)
 
+def pick_sensitivity_agents(summaries: list[dict]) -> tuple[int, str]:
+    """The smallest N whose scaling run had a conflict step (else the smallest N), and why, for the report."""
+    by_n = sorted(summaries, key=lambda s: s["n_agents"])
+    with_conflict = [s for s in by_n if s["conflict_steps"] > 0]
+    if with_conflict:
+        s = with_conflict[0]
+        return s["n_agents"], (f"N = {s['n_agents']}: the smallest N of --agents whose scaling run had a conflict "
+                                f"step ({s['conflict_steps']} of {s['steps']}), chosen after the scaling runs")
+    n = by_n[0]["n_agents"]
+    return n, (f"N = {n}: no scaling run had a conflict step, so the smallest N; σ, ε, P_max and the mode "
+               "cannot change the bargaining there")
+
+
 def run(study: Study, out: Path, progress: bool | None = None) -> dict:
-    """Run every configuration in parallel processes; write the CSVs, figures and convergence.md."""
+    """Run every configuration in parallel processes; write the CSVs, figures and convergence.md.
+
+    Two phases of one pool: the scaling runs (and, with an explicit `sensitivity_agents`, the sensitivity
+    runs), then, without one, the sensitivity runs at the N that `pick_sensitivity_agents` chooses.
+    """
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
-    configs = study.configs()
     started, t0 = time.strftime("%Y-%m-%d %H:%M:%S %Z"), time.perf_counter()
     workers = study.workers or os.cpu_count() or 1
     show = sys.stderr.isatty() if progress is None else progress
-    order = sorted(configs, key=lambda c: -c.n_agents)  # the longest runs first
-    results: dict[Config, RunOutput] = {}
+    first = study.scaling_configs()
+    if study.sensitivity_agents is not None:
+        first += study.sensitivity_configs(study.sensitivity_agents)
+        why = f"N = {study.sensitivity_agents}, as passed in `sensitivity_agents` (--sensitivity-agents)"
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     # a Pool, not a ProcessPoolExecutor: leaving the block (also on Ctrl-C / SIGTERM) terminates the workers
-    with ctx.Pool(min(workers, len(configs)), initializer=_ignore_signals) as pool, \
-            tqdm(total=len(configs), desc="convergence", unit="run", disable=not show) as bar:
-        for config, output in pool.imap_unordered(_run_one, [(study, c, out) for c in order]):
-            results[config] = output
-            bar.update()
+    with ctx.Pool(workers, initializer=_ignore_signals) as pool, \
+            tqdm(total=len(first), desc="convergence", unit="run", disable=not show) as bar:
+        results = _run_all(pool, study, first, out, bar)
+        configs = first
+        if study.sensitivity_agents is None:
+            n, why = pick_sensitivity_agents([results[c].summary for c in first])
+            study = replace(study, sensitivity_agents=n)
+            second = study.sensitivity_configs(n)
+            bar.total += len(second)
+            bar.refresh()
+            results |= _run_all(pool, study, second, out, bar)
+            configs = first + second
     runs = [results[c] for c in configs]
     wall = time.perf_counter() - t0
     write_tables(runs, out)
     figures = make_figures(runs, study, out)
-    text = markdown(study, runs, figures, started, wall)
+    text = markdown(study, runs, figures, started, wall, why)
     with atomic_open(out / "convergence.md") as fh:
         fh.write(text)
     return {"wall_s": wall, "runs": [r.summary for r in runs]}
@@ -370,6 +399,16 @@ def _ignore_signals() -> None:
     """Workers leave SIGINT / SIGTERM to the parent, which terminates them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
+def _run_all(pool, study: Study, configs: list[Config], out: Path, bar) -> dict[Config, RunOutput]:
+    """Run configs in the pool, the longest (largest N) first."""
+    results = {}
+    order = sorted(configs, key=lambda c: -c.n_agents)
+    for config, output in pool.imap_unordered(_run_one, [(study, c, out) for c in order]):
+        results[config] = output
+        bar.update()
+    return results
 
 
 def _run_one(job: tuple) -> tuple[Config, RunOutput]:
@@ -445,7 +484,8 @@ def _f(value, pattern: str = "{:.3g}") -> str:
     return pattern.format(value)
 
 
-def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, wall: float) -> str:
+def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, wall: float,
+             why: str = "") -> str:
     """convergence.md: what was run, then one section per question of issue 7, every number measured."""
     info = rundir.versions()
     scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
@@ -463,6 +503,7 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
         f"{sc.planner_settings('nbs') or '(defaults)'}",
         f"- {len(runs)} runs, {min(study.workers or os.cpu_count() or 1, len(runs))} at a time in worker "
         f"processes (each run serial inside), wall time {wall / 60:.1f} min; started {started}",
+        f"- sensitivity runs at {why or f'N = {study.sensitivity_agents}'}",
         f"- machine: {info['platform']}, {info['cpu_count']} cores, shared with other jobs: compute times "
         "are indicative only; versions: nbsdmpc {nbsdmpc}, CasADi {casadi}, NumPy {numpy}".format(**info),
         "- run directories (trajectory.csv, bargaining.csv, safety.json) are in `runs/<config>/`; "
@@ -477,7 +518,7 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
     lines += _section_monotone(scaling, figures)
     lines += _section_nash(scaling, figures)
     lines += _section_optimality(scaling, study)
-    lines += _section_sensitivity(sensitivity_runs(runs, study), study, figures)
+    lines += _section_sensitivity(sensitivity_runs(runs, study), study, figures, why)
     return "\n".join(lines) + "\n"
 
 
@@ -559,10 +600,7 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
              "(Σ J_i distributed − Σ J_i centralized MPC) / Σ J_i centralized MPC.", ""]
     rows = [(r.config.n_agents, o) for r in scaling for o in r.optimality]
     if not rows:
-        small = [r.config.n_agents for r in scaling if r.config.n_agents <= study.optimality_max_agents]
-        why = ("no N ≤ {} in --agents".format(study.optimality_max_agents) if not small
-               else f"no conflict step in the runs with N = {', '.join(map(str, small))}: nothing to bargain")
-        return lines + [f"Not measured here: {why}.", ""]
+        return lines + [_no_optimality(scaling, study), ""]
     table = []
     for n, o in rows:
         gap = o["log_nash_central_nbs"] - o["log_nash_distributed"]
@@ -590,7 +628,26 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
     return lines + [""]
 
 
-def _section_sensitivity(sens: list[RunOutput], study: Study, figures: dict) -> list[str]:
+def _no_optimality(scaling: list[RunOutput], study: Study) -> str:
+    """Why the optimality section is empty, plainly, and where it is measured instead."""
+    m = study.optimality_max_agents
+    small = [r.summary for r in scaling if r.config.n_agents <= m]
+    text = (f"Not measured here. The centralized NBS is one NLP over all drones' inputs and is solved only for "
+            f"N ≤ {m}; ")
+    if not small:
+        text += f"--agents has no N ≤ {m}."
+    else:
+        text += (f"in the runs with N = {', '.join(str(s['n_agents']) for s in small)} no step had a conflict "
+                 "(no drone had a positive collision penalty at the disagreement point; closest approach "
+                 f"{', '.join(_f(s['min_separation_m'], '{:.1f}') for s in small)} m), so there was no bargaining "
+                 "problem to compare, and the distributed result is every drone's own optimum.")
+    if Path(str(study.scenario)).stem != "antipodal_circle":
+        text += (" The comparison is measured in `reports/convergence_antipodal_circle/`, where every drone meets "
+                 "every other one in the middle already at N = 6 and 10.")
+    return text
+
+
+def _section_sensitivity(sens: list[RunOutput], study: Study, figures: dict, why: str = "") -> list[str]:
     rows = [[setting(r.config, study), str(s["conflict_steps"]), _f(s["iterations_mean_conflict"], "{:.2f}"),
              str(s["iterations_max"]), _f(100 * s["at_cap_share_conflict"], "{:.1f} %"),
              _f(100 * s["monotone_share_conflict"], "{:.1f} %"), _f(100 * s["players_rational_share"], "{:.1f} %"),
@@ -599,7 +656,8 @@ def _section_sensitivity(sens: list[RunOutput], study: Study, figures: dict) -> 
              str(s["solver_failures"]), _f(s["compute_time_per_step_s"], "{:.3f}")]
             for r in sens for s in [r.summary]]
     lines = [f"## Sensitivity to σ, ε, P_max and Jacobi / Gauss-Seidel (N = {study.sensitivity_agents})", "",
-             "One setting changed at a time from the baseline. Safety (min separation, collision rate, "
+             (f"Sensitivity runs at {why}. " if why else "")
+             + "One setting changed at a time from the baseline. Safety (min separation, collision rate, "
              "violations) from the continuous-time checker on each run's trajectory.", ""]
     lines += _table(["setting", "conflict steps", "mean iterations (conflict)", "max iterations",
                      "at P_max (conflict)", "G monotone (conflict)", "players IR", "tracking error (m)",

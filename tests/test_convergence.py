@@ -4,9 +4,9 @@ import csv
 
 import numpy as np
 
-from nbsdmpc import nash, scenario
+from nbsdmpc import convergence, nash, scenario
 from nbsdmpc.cli import main
-from nbsdmpc.convergence import RecordingNBS
+from nbsdmpc.convergence import RecordingNBS, pick_sensitivity_agents
 from nbsdmpc.simulate import simulate
 
 from .conftest import TINY_UNICYCLE, write
@@ -16,6 +16,12 @@ THREE = TINY_UNICYCLE.replace("count = 2", "count = 3").replace(
     "[[-20.0, 0.0, 100.0], [10.0, 17.32, 100.0], [10.0, -17.32, 100.0]]").replace(
     "[[20.0, 0.0, 100.0], [-20.0, 0.0, 100.0]]",
     "[[20.0, 0.0, 100.0], [-10.0, -17.32, 100.0], [-10.0, 17.32, 100.0]]") + "\n[planner.nbs]\nworkers = 1\n"
+
+
+LANES = TINY_UNICYCLE.replace(
+    "[[-20.0, 0.0, 100.0], [20.0, 0.0, 100.0]]", "[[-20.0, -15.0, 100.0], [-20.0, 15.0, 100.0]]").replace(
+    "[[20.0, 0.0, 100.0], [-20.0, 0.0, 100.0]]", "[[20.0, -15.0, 100.0], [20.0, 15.0, 100.0]]") + \
+    "\n[planner.nbs]\nworkers = 1\n"  # two drones on parallel lanes 30 m apart: they never interact
 
 
 def read(path):
@@ -92,3 +98,28 @@ def test_bad_options_exit_2_and_write_nothing(tmp_path, capsys):
         assert main(["convergence", str(path), "--out", str(out), *bad]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_sensitivity_agents_default_is_smallest_n_with_a_conflict():
+    rows = [{"n_agents": 50, "conflict_steps": 0, "steps": 300}, {"n_agents": 100, "conflict_steps": 101, "steps": 300},
+            {"n_agents": 10, "conflict_steps": 0, "steps": 300}, {"n_agents": 200, "conflict_steps": 250, "steps": 300}]
+    n, why = pick_sensitivity_agents(rows)
+    assert n == 100 and "conflict step (101 of 300)" in why
+    n, why = pick_sensitivity_agents([{**r, "conflict_steps": 0} for r in rows])
+    assert n == 10 and "no scaling run had a conflict step" in why
+
+
+def test_study_without_sensitivity_agents_runs_it_after_the_scaling_runs(tmp_path):
+    path = write(tmp_path, LANES)
+    study = convergence.Study(scenario=str(path), agents=(2,), sigmas=(0.01, 0.03), tolerances=(1e-3,),
+                              max_iterations=(10,), modes=("jacobi",), steps=20, sensitivity_agents=None,
+                              samples=2, workers=2)
+    out = tmp_path / "study"
+    convergence.run(study, out, progress=False)
+    summary = read(out / "summary.csv")
+    assert [(r["group"], r["n_agents"], r["sigma"]) for r in summary] == [("scaling", "2", "0.01"),
+                                                                         ("sigma", "2", "0.03")]
+    assert all(r["conflict_steps"] == "0" for r in summary)
+    text = (out / "convergence.md").read_text()
+    assert "Sensitivity runs at N = 2: no scaling run had a conflict step, so the smallest N" in text
+    assert "Not measured here. The centralized NBS" in text and "reports/convergence_antipodal_circle/" in text
