@@ -142,7 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--mode", type=_list(_mode), default="jacobi,gauss-seidel", help="modes to compare")
     conv.add_argument("--steps", type=_integer(1), default=300,
                       help="closed-loop steps per run (default 300, capped at the scenario's duration)")
-    conv.add_argument("--sensitivity-agents", type=_integer(2), help="N of the sensitivity runs (default: smallest)")
+    conv.add_argument("--sensitivity-agents", type=_integer(2), help="N of the sensitivity runs (default: the smallest N whose base run had a conflict step)")
     conv.add_argument("--samples", type=_integer(1), default=5, help="sampled steps for figures and optimality")
     conv.add_argument("--out", type=Path, help="report directory (default reports/convergence_<scenario>)")
     conv.add_argument("--seed", type=_seed, help="override the scenario's seed")
@@ -243,7 +243,7 @@ def cmd_convergence(args) -> int:
     study = convergence.Study(
         scenario=args.scenario, agents=agents, sigmas=args.sigma, tolerances=args.tolerance,
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
-        sensitivity_agents=args.sensitivity_agents or min(agents), samples=args.samples, seed=args.seed,
+        sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed,
         workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
