@@ -52,6 +52,7 @@ class FormationEnv(ParallelEnv):
         if scenario == DEFAULT_SCENARIO and n_agents is None:
             n_agents = DEFAULT_AGENTS
         _check_args(n_agents, seed, max_cycles, k_neighbors, k_obstacles, collision_penalty, render_mode)
+        _check_kinds(scenario, terminate_on_collision=terminate_on_collision, terminate_on_exit=terminate_on_exit)
         self._source, self._n_override = scenario, n_agents
         self.scenario = self._load(seed)
         self.model = self.scenario.make_model()
@@ -248,14 +249,26 @@ def _check_args(n_agents, seed, max_cycles, k_neighbors, k_obstacles, collision_
             raise InputError(f"FormationEnv: {name}: expected an integer >= {low}, got {value!r}")
     integer("n_agents", n_agents, 1)
     integer("seed", seed, 0)
+    if seed is not None and seed >= 2**32:
+        raise InputError(f"FormationEnv: seed: expected an integer < 2^32, got {seed!r}")
     integer("max_cycles", max_cycles, 1)
     integer("k_neighbors", k_neighbors, 0)
     integer("k_obstacles", k_obstacles, 0)
-    if isinstance(collision_penalty, bool) or not isinstance(collision_penalty, (int, float)) or collision_penalty < 0:
-        raise InputError(f"FormationEnv: collision_penalty: expected a number >= 0, got {collision_penalty!r}")
+    if (isinstance(collision_penalty, bool) or not isinstance(collision_penalty, (int, float))
+            or not 0 <= collision_penalty < float("inf")):
+        raise InputError(f"FormationEnv: collision_penalty: expected a finite number >= 0, got {collision_penalty!r}")
     if render_mode is not None and render_mode not in RENDER_MODES:
         raise InputError(f"FormationEnv: render_mode: expected one of {', '.join(RENDER_MODES)} or None, "
                          f"got {render_mode!r}")
+
+
+def _check_kinds(scenario, **flags: object) -> None:
+    """The scenario is a path, a name or a Scenario; the switches are booleans."""
+    if not isinstance(scenario, (str, Path, Scenario)):
+        raise InputError(f"FormationEnv: scenario: expected a file, a built-in name or a Scenario, got {scenario!r}")
+    for name, value in flags.items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise InputError(f"FormationEnv: {name}: expected True or False, got {value!r}")
 
 
 def raw_env(**kwargs) -> FormationEnv:

@@ -18,6 +18,7 @@ import numpy as np
 
 from . import patterns
 from .assignment import METHODS as ASSIGNMENT_METHODS
+from .disturbance import Wind
 from .errors import InputError, did_you_mean
 from .models import MODELS, Model, make_model
 
@@ -30,6 +31,8 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 PROFILES = ("smooth", "linear", "step")
 OBSTACLE_SHAPES = ("sphere", "cylinder")
 DEFAULT_R = {"unicycle": (0.1, 1.0), "double_integrator": (1.0, 1.0, 1.0)}
+MAX_HORIZON = 500  # the NLP is built with H copies of the dynamics: beyond this, minutes just to build
+MAX_STEPS = 200_000  # duration / dt: beyond this a run would not finish in any reasonable time
 
 
 @dataclass(frozen=True)
@@ -92,6 +95,7 @@ class Scenario:
     beta: float  # temporal alignment with the show's schedule (seed 003), 0 = off
     goal_tolerance: float  # m: a drone has arrived when this close to its reference
     planner: dict = field(default_factory=dict)  # raw [planner.NAME] tables, validated by each planner
+    wind: Wind | None = None  # [wind]: disturbance on the plant (nbsdmpc/disturbance.py), None = calm
 
     @property
     def n_agents(self) -> int:
@@ -152,7 +156,8 @@ def from_dict(raw: dict, *, source: str = "<scenario>", n_agents: int | None = N
 # ---------------------------------------------------------------- validation
 
 TOP_KEYS = ("name", "description", "model", "dt", "horizon", "duration", "seed", "goal_tolerance", "limits",
-            "safety", "workspace", "agents", "show", "assignment", "obstacles", "energy", "cost", "planner")
+            "safety", "workspace", "agents", "show", "assignment", "obstacles", "energy", "cost", "planner",
+            "wind")
 
 
 class _Reader:
@@ -255,8 +260,11 @@ class _Reader:
         description = self.string(raw, "description", "", default="")
         model_name = self.string(raw, "model", "", choices=tuple(MODELS))
         dt = self.number(raw, "dt", "", low=0.0, high=60.0, strict=True)
-        horizon = self.integer(raw, "horizon", "", low=1, high=10_000)
+        horizon = self.integer(raw, "horizon", "", low=1, high=MAX_HORIZON)
         duration = self.number(raw, "duration", "", low=dt, high=1e6)
+        if duration / dt > MAX_STEPS:
+            raise self.fail("duration", f"{duration:g} s at dt {dt:g} s is {duration / dt:.3g} control steps; "
+                            f"expected at most {MAX_STEPS}")
         seed = seed_override if seed_override is not None else self.integer(raw, "seed", "", default=0,
                                                                             high=2**32 - 1)
         limits = self.limits(raw, model_name)
@@ -298,7 +306,7 @@ class _Reader:
             horizon=horizon, duration=duration, seed=seed, limits=model.limits, d_safe=d_safe,
             downwash=downwash, workspace_min=ws_min, workspace_max=ws_max, starts=starts, show=show,
             assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, q_formation=q_formation, beta=beta, goal_tolerance=goal_tolerance,
-            planner=planner,
+            planner=planner, wind=self.wind(raw, model),
         )
         _Consistency(self, scenario, model).check()
         return scenario
@@ -406,6 +414,27 @@ class _Reader:
         q_formation = self.number(table, "formation", "cost.", default=0.0, low=0.0)
         beta = self.number(table, "temporal", "cost.", default=0.0, low=0.0)
         return q, tuple(float(v) for v in r), q_formation, beta
+
+
+    def wind(self, raw: dict, model: Model) -> Wind | None:
+        """The [wind] table: mean `speed` [x, y, z], `gust` std, `gust_time`, `max` |w| below v_max."""
+        if "wind" not in raw:
+            return None
+        table = self.table(raw, "wind", "", ("speed", "gust", "gust_time", "max"))
+        top = self.number(table, "max", "wind.", default=Wind.max, low=0.0, high=50.0, strict=True)
+        speed = self.vector(table, "speed", "wind.", default=Wind.speed)
+        if model.planar and speed[2] != 0:
+            raise self.fail("wind.speed", f"the {model.name} flies at a fixed altitude; expected a vertical "
+                            f"component 0, got {speed[2]:g}")
+        if np.linalg.norm(speed) > top:
+            raise self.fail("wind.speed", f"|speed| {np.linalg.norm(speed):.3g} m/s exceeds wind.max {top:g} m/s")
+        if top >= model.v_max:
+            raise self.fail("wind.max", f"expected less than limits.v_max {model.v_max:g} m/s (the drones "
+                            f"must be able to hold position), got {top:g}")
+        return Wind(speed=tuple(float(v) for v in speed),
+                    gust=self.number(table, "gust", "wind.", default=0.0, low=0.0, high=top),
+                    gust_time=self.number(table, "gust_time", "wind.", default=Wind.gust_time, low=0.0,
+                                          high=1e4, strict=True), max=top)
 
 
 @dataclass(frozen=True)
