@@ -38,7 +38,7 @@ class DecentralizedMPC:
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
         return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(), failed_solves=failures,
-                                detours=fleet.detouring(k))
+                                detours=fleet.detouring(k), info_age=fleet.info_age())
 
     def close(self) -> None:
         if self.fleet is not None:

@@ -140,7 +140,7 @@ class NBSDMPC:
         inputs, failures = fleet.accept(states, current)
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
-                                log=np.vstack(rows))
+                                log=np.vstack(rows), info_age=fleet.info_age())
 
     # ---- pieces
     @staticmethod

@@ -93,11 +93,12 @@ def cmd_run(args) -> int:
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         result = simulate(sc, planner, n_steps=args.steps)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     values, report = rundir.write(result, out)
     _print_metrics(values, out)
     if not result.complete:
@@ -123,11 +124,12 @@ def cmd_compare(args) -> int:
     out = args.out or Path("reports") / sc.name
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGTERM, signal.SIGINT)}
     try:
         rows = report.compare(sc, planners, out, workers=args.workers)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, handler in previous.items():
+            signal.signal(s, handler)
     print(f"wrote {out}/report.md")
     for name, row in rows.items():
         if "error" in row:
@@ -173,6 +175,9 @@ def _print_metrics(values: dict, out: Path) -> None:
 
 
 def _interrupt(signum, frame):
+    """Stop the run: the flag ends the loop even when a solver swallows the KeyboardInterrupt (CasADi does)."""
+    from .simulate import request_stop
+    request_stop()
     raise KeyboardInterrupt
 
 

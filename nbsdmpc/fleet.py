@@ -16,6 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError, did_you_mean
+from .faults import Links
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
 from .plans import Detours, Plans
@@ -36,6 +37,8 @@ class LocalSettings:
     max_iter: int = 200  # Ipopt iterations per local solve
     tol: float = 1e-6  # Ipopt tolerance
     workers: int = 0  # worker processes; 0 = one per core, 1 = serial in this process
+    wind_estimate: bool = False  # predict with an estimate of the drift the wind causes (seed 003)
+    wind_gain: float = 0.3  # per step, the estimate moves this fraction of the way to the latest residual
 
     @classmethod
     def from_table(cls, table: dict, where: str, extra: dict | None = None) -> tuple["LocalSettings", dict]:
@@ -52,6 +55,8 @@ class LocalSettings:
         for key, value in positive.items():
             if not value > 0:
                 raise InputError(f"{where}.{key}: expected a number > 0, got {value:g}")
+        if not 0 < self.wind_gain <= 1:
+            raise InputError(f"{where}.wind_gain: expected a number > 0 and <= 1, got {self.wind_gain:g}")
         for key in ("margin", "right_hand_bias"):
             if getattr(self, key) < 0:
                 raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
@@ -113,12 +118,39 @@ class Fleet:
         self.altitude = scenario.starts[:, 2].copy()
         self.plans = Plans(self.model, self.H, self.altitude)
         self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
+        faults = scenario.faults
+        self.links = Links(faults, self.n, self.H, scenario.seed) if faults.comm_loss > 0 else None
+        self.stale_scale = 1.0 + faults.stale_margin / (1.0 + settings.margin)
+        self.drift = np.zeros((self.n, 3))  # the wind estimate, m/s
+        self.dropped = np.zeros(self.n, bool)
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
-        """Shifted predictions and neighbours for step k; starts detours for stuck drones."""
+        """Shifted predictions and neighbours for step k (as each drone's radio delivered them);
+        updates the wind estimate and the dropped drones; starts detours for stuck drones."""
+        self.dropped = self.scenario.faults.dropped(k * self.scenario.dt, self.n)
+        if self.settings.wind_estimate:
+            self._estimate_drift(states)
         predictions = self.plans.shifted(states)
         self.detours.update(k, predictions[:, 0], self.plans.positions)
-        return predictions, self.neighbors(predictions[:, 0], predictions)
+        neighbors = self.neighbors(predictions[:, 0], predictions)
+        if self.links is not None:
+            self.links.exchange(predictions, neighbors)
+        return predictions, neighbors
+
+    def _estimate_drift(self, states: np.ndarray) -> None:
+        """Move the drift estimate toward (measured - predicted position) / dt of the last fresh plans."""
+        if self.plans.positions is None:
+            return
+        here = self.model.positions(states, self.altitude)
+        residual = (here - self.plans.positions[:, 1]) / self.scenario.dt
+        fresh = (self.plans.used == 0)[:, None]
+        self.drift = np.where(fresh, self.drift + self.settings.wind_gain * residual, self.drift)
+        norm = np.linalg.norm(self.drift, axis=1, keepdims=True)
+        self.drift *= np.minimum(1.0, self.model.v_max / np.maximum(norm, 1e-12))
+
+    def info_age(self) -> tuple[float, int, float] | None:
+        """This step's age of information (mean, max over the neighbour links) and % of messages lost."""
+        return self.links.log[-1] if self.links is not None and self.links.log else None
 
     def detouring(self, k: int) -> int:
         """How many drones fly a detour (deadlock rule) in step k."""
@@ -183,13 +215,17 @@ class Fleet:
             nbr = np.zeros((self.M, self.H, 3))
             mask = np.zeros(self.M)
             ids = neighbors[i]
-            nbr[: len(ids)] = self._biased(predictions[i, 1:], predictions[ids, 1:])
+            seen = predictions[ids] if self.links is None else self.links.seen(i, ids, predictions)
+            nbr[: len(ids)] = self._biased(predictions[i, 1:], seen[:, 1:])
             mask[: len(ids)] = 1.0
+            scale = np.ones(self.M)
+            if self.links is not None:
+                scale[: len(ids)] = np.where(self.links.stale(i, ids), self.stale_scale, 1.0)
             offset = None
             if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
                 offset = np.zeros((self.M, self.H, 3))
                 offset[: len(ids)] = (true_refs[:, i][None] - true_refs[:, ids].transpose(1, 0, 2)
-                                      - (nbr[: len(ids)] - predictions[ids, 1:]))
+                                      - (nbr[: len(ids)] - seen[:, 1:]))
             out.append(LocalProblem(
                 agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
                 p_ref=refs[:, i], neighbors=nbr, neighbor_mask=mask,
@@ -197,11 +233,32 @@ class Fleet:
                 obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
                 obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=offset,
                 waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
+                neighbor_scale=scale, drift=self.drift[i] if self.settings.wind_estimate else None,
             ))
         return out
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
-        return self.executor.solve(problems)
+        """Solve the problems; dropped drones do not plan: their 'solution' is braking to a hover."""
+        if not self.dropped.any():
+            return self.executor.solve(problems)
+        flying = [p for p in problems if not self.dropped[p.agent]]
+        solved = iter(self.executor.solve(flying) if flying else [])
+        return [self._braking(p) if self.dropped[p.agent] else next(solved) for p in problems]
+
+    def _braking(self, prob: LocalProblem) -> LocalSolution:
+        """The plan of a dropped drone: the model's braking input from its state (what the plant flies)."""
+        x, u = np.asarray(prob.x0, float)[None], np.asarray(prob.u_prev, float)[None]
+        states, inputs = [x[0]], []
+        for _ in range(self.H):
+            u = self.model.brake(x, u)
+            x = self.model.step(x, u)
+            inputs.append(u[0])
+            states.append(x[0])
+        states = np.vstack(states)
+        positions = self.model.positions(states, np.full(len(states), prob.altitude))
+        return LocalSolution(agent=prob.agent, success=True, status="dropped", states=states,
+                             inputs=np.vstack(inputs), positions=positions, J=0.0, P=0.0, Jhat=0.0,
+                             solve_time_s=0.0, iterations=0)
 
     def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int]:
         """Adopt the solutions as the new plans (fallback for failed ones); inputs to apply and failures."""

@@ -40,9 +40,14 @@ def tracking_errors(result: Result) -> np.ndarray:
     return np.linalg.norm(result.positions - result.references, axis=2)
 
 
+def in_show(result: Result) -> np.ndarray:
+    """(K+1, N) bool: the drones that have not dropped out (faults.py), whose tracking counts."""
+    return np.ones(result.positions.shape[:2], bool) if result.active is None else result.active
+
+
 def mission_time(result: Result) -> float | None:
     """First time >= the last arrival from which all drones stay within goal_tolerance; None if never."""
-    arrived = tracking_errors(result).max(axis=1) <= result.scenario.goal_tolerance
+    arrived = np.where(in_show(result), tracking_errors(result), 0.0).max(axis=1) <= result.scenario.goal_tolerance
     eligible = result.t >= result.reference.final_arrival - 1e-9
     ok = arrived & eligible
     if not ok[-1]:
@@ -71,7 +76,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
     effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt if len(result.inputs) else np.zeros(s.n_agents)
     metrics = {
         "energy_kj": float(energy.sum() / 1e3),
-        "tracking_error_m": float(errors.mean()),
+        "tracking_error_m": float(errors[in_show(result)].mean()),
         "collision_rate_pct": float(safety.collision_rate_pct),
         "min_separation_m": _finite(safety.min_separation_m),
         "compute_time_per_step_s": _mean(step_times),
@@ -88,12 +93,21 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "collision_pairs": int(safety.n_collision_pairs),
         "min_obstacle_clearance_m": _finite(safety.min_obstacle_clearance_m),
         "safety_violations": len(safety.violations),
-        "final_tracking_error_max_m": float(errors[-1].max()),
+        "final_tracking_error_max_m": float(errors[-1][in_show(result)[-1]].max()),
         "energy_per_drone_kj_mean": float(energy.mean() / 1e3),
         "control_effort_mean": float(effort.mean()),
         "compute_time_per_step_p95_s": _pct(step_times, 95),
         "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
     }
+    if result.active is not None:
+        metrics["dropped_drones"] = int((~result.active[-1]).sum())
+    if result.winds is not None:
+        speed = np.linalg.norm(result.winds, axis=2)
+        metrics.update(wind_speed_mean_m_s=float(speed.mean()), wind_speed_max_m_s=float(speed.max()))
+    ages = np.array([i.info_age for i in infos if i.info_age is not None])
+    if len(ages):
+        metrics.update(info_age_mean_steps=float(ages[:, 0].mean()), info_age_max_steps=int(ages[:, 1].max()),
+                       messages_lost_pct=float(ages[:, 2].mean()))
     logs = [i.log for i in infos if i.log is not None]
     if logs:
         from .bargaining import summarize

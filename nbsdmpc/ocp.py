@@ -74,6 +74,8 @@ class LocalProblem:
     neighbor_offset: np.ndarray | None = None  # (M, H, 3) desired p_i - neighbor parameter (formation term)
     waypoint: np.ndarray | None = None  # (H, 3) the slot this leg heads for (temporal term)
     new_step: bool = True  # True: shift the warm start by one control step; False: same step again
+    neighbor_scale: np.ndarray | None = None  # (M,) factor on the planning distance (stale plans), default 1
+    drift: np.ndarray | None = None  # (3,) m/s disturbance estimate moving the position (wind), default 0
 
 
 @dataclass(frozen=True)
@@ -125,8 +127,11 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
     g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
     du = m.du_max
     rate_rows = np.flatnonzero(np.isfinite(du)).tolist()
+    rows = [m.state_names.index(a) for a in ("x", "y", "z") if a in m.state_names]
+    carry = ca.SX.zeros(nx)
+    carry[rows] = p["drift"][: len(rows)] * m.dt  # the estimated disturbance moves the position
     for h in range(H):
-        g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]))
+        g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]) - carry)
         lbg.append(np.zeros(nx))
         ubg.append(np.zeros(nx))
         prev = p["u_prev"] if h == 0 else U[:, h - 1]
@@ -145,7 +150,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
         for j in range(M):
             rel = theta_inv * (pos - p["nbr"][j][:, h])
             dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
-            P += p["nbr_mask"][j] * ca.fmax(0, d_plan - dist) ** 2
+            P += p["nbr_mask"][j] * ca.fmax(0, d_plan * p["nbr_scale"][j] - dist) ** 2
             gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
             P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
             if s.q_formation > 0:
@@ -234,12 +239,16 @@ class LocalOCP:
              guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         start = time.perf_counter()
-        sol = self.solver(
-            x0=guess["x"], lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=pvec,
-            lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
-        )
+        try:
+            sol = self.solver(
+                x0=guess["x"], lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=pvec,
+                lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+            )
+            stats = self.solver.stats()
+        except RuntimeError as exc:  # CasADi raises when the solver cannot run at all: a failed solve
+            sol = {"x": guess["x"], "lam_x": guess["lam_x"], "lam_g": guess["lam_g"]}
+            stats = {"success": False, "return_status": f"error: {str(exc).splitlines()[0][:80]}"}
         elapsed = time.perf_counter() - start
-        stats = self.solver.stats()
         w = np.asarray(sol["x"]).ravel()
         status = str(stats.get("return_status", "unknown"))
         success = (bool(stats.get("success", False)) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(w)))
@@ -307,6 +316,7 @@ class _Params:
         self.sizes = {
             "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
             "conn_mask": M, "nbr_off": 3 * H * M, "waypoint": 3 * H, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
+            "nbr_scale": M, "drift": 3,
         }
         self.vector = ca.SX.sym("p", sum(self.sizes.values()))
         self.symbols: dict = {}
@@ -332,4 +342,6 @@ class _Params:
             (prob.p_ref if prob.waypoint is None else np.asarray(prob.waypoint, float)).ravel(),
             np.asarray(prob.obstacles, float).reshape(self.O, self.H, 3).ravel(),
             prob.obstacle_radius, prob.obstacle_cylinder, prob.obstacle_mask, [prob.sigma_inv],
+            np.ones(self.M) if prob.neighbor_scale is None else prob.neighbor_scale,
+            np.zeros(3) if prob.drift is None else prob.drift,
         ])

@@ -40,6 +40,7 @@ class StepInfo:
     failed_solves: int = 0  # local solves that failed in this step, whether or not a fallback flew
     detours: int = 0  # drones flying a detour of the deadlock rule in this step
     log: np.ndarray | None = None  # NBS: rows of bargaining.csv (columns nbsdmpc.bargaining.COLUMNS)
+    info_age: tuple[float, int, float] | None = None  # comm. loss: mean, max age (steps) of neighbour plans, % lost
 
 
 class Planner(Protocol):

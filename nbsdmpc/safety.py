@@ -1,7 +1,8 @@
 """Independent continuous-time safety check of a trajectory: collisions, obstacles, workspace, limits.
 
 Between samples k and k+1 each agent follows its model's exact motion (double integrator: constant
-acceleration; unicycle: constant speed and turn rate, an arc; other models: cubic Hermite through the
+acceleration; unicycle: constant speed and turn rate, an arc, plus a constant drift where the logged
+ground velocity differs from the airspeed vector, i.e. wind; other models: cubic Hermite through the
 sampled positions and velocities), evaluated at `substeps` sub-times. Between sub-times the closest
 approach of the straight segment is taken, so a near miss between sub-samples is not lost. The checker
 shares no code with the models or planners, so it catches their mistakes instead of repeating them.
@@ -253,7 +254,10 @@ def interval_positions(traj: Trajectory, model: str, dt: float, k: int, s: np.nd
         half = turn * s / 2.0
         arc = speed * s * np.sinc(half / np.pi)
         mid = heading + half
-        return np.concatenate([p[..., :1] + arc * np.cos(mid), p[..., 1:2] + arc * np.sin(mid),
+        # wind: the logged (ground) velocity minus the airspeed vector is a drift, constant over the step
+        drift = v[..., :2] - speed * np.concatenate([np.cos(heading), np.sin(heading)], axis=-1)
+        return np.concatenate([p[..., :1] + arc * np.cos(mid) + drift[..., :1] * s,
+                               p[..., 1:2] + arc * np.sin(mid) + drift[..., 1:2] * s,
                                np.broadcast_to(p[..., 2:], arc.shape)], axis=-1)
     return _hermite(p, v, traj.positions[k + 1][None], traj.velocities[k + 1][None], s / dt, dt)
 

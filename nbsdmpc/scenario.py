@@ -19,6 +19,7 @@ import numpy as np
 from . import patterns
 from .assignment import METHODS as ASSIGNMENT_METHODS
 from .disturbance import Wind
+from .faults import Dropout, Faults
 from .errors import InputError, did_you_mean
 from .models import MODELS, Model, make_model
 
@@ -96,6 +97,7 @@ class Scenario:
     goal_tolerance: float  # m: a drone has arrived when this close to its reference
     planner: dict = field(default_factory=dict)  # raw [planner.NAME] tables, validated by each planner
     wind: Wind | None = None  # [wind]: disturbance on the plant (nbsdmpc/disturbance.py), None = calm
+    faults: Faults = Faults()  # [faults]: dropouts and communication loss (nbsdmpc/faults.py)
 
     @property
     def n_agents(self) -> int:
@@ -157,7 +159,7 @@ def from_dict(raw: dict, *, source: str = "<scenario>", n_agents: int | None = N
 
 TOP_KEYS = ("name", "description", "model", "dt", "horizon", "duration", "seed", "goal_tolerance", "limits",
             "safety", "workspace", "agents", "show", "assignment", "obstacles", "energy", "cost", "planner",
-            "wind")
+            "wind", "faults")
 
 
 class _Reader:
@@ -306,7 +308,7 @@ class _Reader:
             horizon=horizon, duration=duration, seed=seed, limits=model.limits, d_safe=d_safe,
             downwash=downwash, workspace_min=ws_min, workspace_max=ws_max, starts=starts, show=show,
             assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, q_formation=q_formation, beta=beta, goal_tolerance=goal_tolerance,
-            planner=planner, wind=self.wind(raw, model),
+            planner=planner, wind=self.wind(raw, model), faults=self.faults(raw, n, duration),
         )
         _Consistency(self, scenario, model).check()
         return scenario
@@ -436,6 +438,28 @@ class _Reader:
                     gust_time=self.number(table, "gust_time", "wind.", default=Wind.gust_time, low=0.0,
                                           high=1e4, strict=True), max=top)
 
+
+    def faults(self, raw: dict, n: int, duration: float) -> Faults:
+        """The [faults] table: `dropout` [{ agent, at }], `comm_loss`, `stale_after`, `stale_margin`."""
+        table = self.table(raw, "faults", "", ("dropout", "comm_loss", "stale_after", "stale_margin"))
+        entries = table.get("dropout", [])
+        if not isinstance(entries, list):
+            raise self.fail("faults.dropout", f"expected a list of {{ agent, at }} tables, got {_show(entries)}")
+        dropouts = []
+        for index, entry in enumerate(entries):
+            where = f"faults.dropout[{index}]."
+            if not isinstance(entry, dict):
+                raise self.fail(where[:-1], f"expected a table {{ agent, at }}, got {_show(entry)}")
+            self.keys(entry, ("agent", "at"), where)
+            dropouts.append(Dropout(agent=self.integer(entry, "agent", where, high=n - 1),
+                                    at=self.number(entry, "at", where, low=0.0, high=duration)))
+        if len({d.agent for d in dropouts}) != len(dropouts):
+            raise self.fail("faults.dropout", "expected each agent at most once")
+        return Faults(dropouts=tuple(dropouts),
+                      comm_loss=self.number(table, "comm_loss", "faults.", default=0.0, low=0.0, high=1.0),
+                      stale_after=self.integer(table, "stale_after", "faults.", default=Faults.stale_after),
+                      stale_margin=self.number(table, "stale_margin", "faults.", default=Faults.stale_margin,
+                                               low=0.0, high=10.0))
 
 @dataclass(frozen=True)
 class _PatternContext:

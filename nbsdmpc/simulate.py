@@ -1,6 +1,7 @@
 """Closed-loop receding-horizon simulation: plan, apply the first input to the plant, log, repeat.
 
-The plant is the model's exact discrete map. Inputs a planner returns are checked: non-finite inputs
+The plant is the model's exact discrete map, plus the drift of the scenario's wind (`disturbance.py`);
+drones that dropped out (`faults.py`) fly the model's braking input whatever the planner says. Inputs a planner returns are checked: non-finite inputs
 are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
 the input box. SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
 """
@@ -14,9 +15,19 @@ import numpy as np
 from tqdm import tqdm
 
 from . import reference as reference_mod
+from .disturbance import WindField, drifted
 from .planning import Planner, StepInfo
 from .reference import Reference
 from .scenario import Scenario
+
+
+_stop = {"requested": False}
+
+
+def request_stop() -> None:
+    """Ask the running simulation to stop after the current step (signal handlers call this: CasADi
+    catches a KeyboardInterrupt raised during a solve and only reports a failed solve)."""
+    _stop["requested"] = True
 
 
 @dataclass(frozen=True)
@@ -35,6 +46,8 @@ class Result:
     infos: tuple[StepInfo, ...]
     complete: bool  # False when interrupted before the scenario's duration
     invalid_inputs: int  # planner outputs replaced because they were not finite
+    winds: np.ndarray | None = None  # (K, N, 3) wind over each step (None: calm)
+    active: np.ndarray | None = None  # (K+1, N) drones still in the show (None: all, no dropout)
 
 
 def initial_conditions(scenario: Scenario, model, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
@@ -63,17 +76,28 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     reference = reference_mod.build(scenario)
     n_steps = scenario.n_steps if n_steps is None else n_steps
     x, u_prev = initial_conditions(scenario, model, reference)
-    states, inputs, infos, invalid = [x], [], [], 0
+    states, inputs, infos, invalid, winds = [x], [], [], 0, []
+    field = (WindField(scenario.wind, scenario.dt, scenario.n_agents, scenario.seed, model.planar)
+             if scenario.wind is not None else None)
     planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
     show = sys.stderr.isatty() if progress is None else progress
     complete = True
+    _stop["requested"] = False
     try:
         for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
                       unit="step", leave=False):
             u, info = planner.step(k, x, u_prev)
+            if _stop["requested"]:
+                raise KeyboardInterrupt
             u, bad = plant_inputs(model, x, u_prev, u)
             invalid += bad
+            dropped = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
+            if dropped.any():
+                u[dropped] = model.brake(x[dropped], u_prev[dropped])
             x = model.step(x, u)
+            if field is not None:
+                winds.append(field.next())
+                x = drifted(model, x, winds[-1])
             states.append(x)
             inputs.append(u)
             infos.append(info)
@@ -82,18 +106,24 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
         complete = False
     finally:
         planner.close()
-    return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid)
+    return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid, winds)
 
 
-def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid) -> Result:
+def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid, winds) -> Result:
     states = np.asarray(states)
     inputs = np.asarray(inputs).reshape(len(states) - 1, scenario.n_agents, model.nu)
     altitude = scenario.starts[:, 2]
     held = np.concatenate([inputs, inputs[-1:]]) if len(inputs) else model.rest_inputs(scenario.n_agents)[None]
     t = np.arange(len(states)) * scenario.dt
+    velocities = np.stack([model.velocities(s, u) for s, u in zip(states, held)])
+    wind = None
+    if winds:  # logged velocities are ground velocities: the model's plus the wind's
+        wind = np.asarray(winds)
+        velocities = velocities + np.concatenate([wind, wind[-1:]])
     return Result(
         scenario=scenario, planner=name, reference=reference, t=t, states=states, inputs=inputs,
         positions=np.stack([model.positions(s, altitude) for s in states]),
-        velocities=np.stack([model.velocities(s, u) for s, u in zip(states, held)]),
-        references=reference.positions(t), infos=tuple(infos), complete=complete, invalid_inputs=invalid,
+        velocities=velocities, references=reference.positions(t), infos=tuple(infos), complete=complete,
+        invalid_inputs=invalid, winds=wind,
+        active=scenario.faults.active(t, scenario.n_agents) if scenario.faults.dropouts else None,
     )

@@ -169,7 +169,7 @@ def test_loader_accepts_or_rejects_perturbed_scenarios_cleanly(raw):
     (["run", "antipodal_circle", "--frobnicate"], "unrecognized arguments"),
     (["compare", "antipodal_circle", "--planners", "nbs,nbs"], "--planners: expected distinct"),
     (["compare", "antipodal_circle", "--planners", "nbs,centrl"], 'did you mean "central"'),
-    (["run", "antipodal_circl"], 'did you mean "antipodal_circle"'),
+    (["run", "wind_gust"], 'did you mean "wind_gusts"'),
 ])
 def test_cli_bad_arguments_one_line(args, fragment, capsys):
     assert main(args) == 2
