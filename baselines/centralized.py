@@ -151,7 +151,7 @@ class CentralizedMPC:
             self.last_w = None
         times = (k + np.arange(1, H + 1)) * dt
         refs = self.detours.apply(k, self.reference.positions(times))  # (H, N, 3)
-        obs = np.array([o.center + np.outer(times, o.velocity) for o in self.scenario.obstacles]).reshape(
+        obs = np.array([o.at(times) for o in self.scenario.obstacles]).reshape(
             len(self.scenario.obstacles), 3 * H)
         params = np.concatenate([states.ravel(), u_prev.ravel(), self.altitude,
                                  refs.transpose(1, 0, 2).reshape(n, 3 * H).ravel(),

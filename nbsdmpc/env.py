@@ -156,7 +156,7 @@ class FormationEnv(ParallelEnv):
             hit[i] = hit[j] = True
         t = self.k * s.dt
         for o in s.obstacles:
-            rel = after - (o.center + o.velocity * t)
+            rel = after - o.at(t)[0]
             if o.shape == "cylinder":
                 rel[:, 2] = 0.0
             hit |= np.linalg.norm(rel, axis=1) < o.radius
@@ -180,7 +180,7 @@ class FormationEnv(ParallelEnv):
         ob_mask = np.zeros((n, k_ob))
         if s.obstacles and k_ob > 0:
             t = self.k * s.dt
-            centers = np.array([o.center + o.velocity * t for o in s.obstacles])
+            centers = np.array([o.at(t)[0] for o in s.obstacles])
             radius = np.array([o.radius for o in s.obstacles])
             rel = centers[None] - p[:, None]
             order = np.argsort(np.linalg.norm(rel, axis=2), axis=1)[:, :k_ob]

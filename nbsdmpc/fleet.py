@@ -194,7 +194,7 @@ class Fleet:
     def obstacle_tracks(self, k: int) -> np.ndarray:
         """(O, H, 3) obstacle centres at times k+1..k+H."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
-        return np.array([o.center + np.outer(times, o.velocity) for o in self.scenario.obstacles]).reshape(
+        return np.array([o.at(times) for o in self.scenario.obstacles]).reshape(
             self.O, self.H, 3)
 
     # ---- problems and solutions

@@ -41,7 +41,8 @@ class CheckSpec:
     downwash: float  # c in Theta = diag(1, 1, c); ellipsoidal distance ||Theta^-1 (p_i - p_j)||
     workspace_min: tuple[float, float, float]
     workspace_max: tuple[float, float, float]
-    obstacles: tuple[dict, ...] = ()  # {"shape", "center", "radius", "velocity"}; cylinders vertical, infinite in z
+    obstacles: tuple[dict, ...] = ()  # {"shape", "center", "radius", "velocity"} or a "path" of [t, x, y, z] rows
+    # (linear between rows, held outside them) instead of center + velocity t; cylinders vertical, infinite in z
     v_max: float | None = None  # unicycle: |speed|; double_integrator: per axis |v|; other models: ||v||
     a_max: float | None = None  # double_integrator: per axis |a|
     substeps: int = 20  # sub-times per interval, both ends included
@@ -158,6 +159,13 @@ class _Obstacle:
     center: np.ndarray
     radius: float
     velocity: np.ndarray
+    path: np.ndarray | None = None  # (P, 4) [t, x, y, z]
+
+    def centers(self, times: np.ndarray) -> np.ndarray:
+        """(T, 3) the centre at the given times."""
+        if self.path is None:
+            return self.center + self.velocity * times[:, None]
+        return np.column_stack([np.interp(times, self.path[:, 0], self.path[:, a]) for a in (1, 2, 3)])
 
     @staticmethod
     def from_dict(d: dict, where: str) -> _Obstacle:
@@ -170,7 +178,11 @@ class _Obstacle:
         radius = float(d.get("radius", np.nan))
         if center.shape != (3,) or velocity.shape != (3,) or not math.isfinite(radius) or radius < 0:
             raise ValueError(f"{where} needs center [x, y, z], velocity [vx, vy, vz] and radius >= 0, got {d}")
-        return _Obstacle(shape, center, radius, velocity)
+        path = None if d.get("path") is None else np.asarray(d["path"], dtype=float)
+        if path is not None and (path.ndim != 2 or path.shape[1] != 4 or len(path) == 0
+                                 or not np.all(np.isfinite(path)) or np.any(np.diff(path[:, 0]) <= 0)):
+            raise ValueError(f"{where}.path must be rows [t, x, y, z] with increasing t, got {d['path']}")
+        return _Obstacle(shape, center, radius, velocity, path)
 
     @property
     def label(self) -> str:
@@ -297,7 +309,7 @@ def _pieces(traj: Trajectory, spec: CheckSpec):
 def _update_obstacles(worst: _WorstPerAgent, obstacles: list[_Obstacle], pos: np.ndarray, times: np.ndarray) -> None:
     """Clearance of every agent to every obstacle surface over one piece (moving centres included)."""
     for idx, ob in enumerate(obstacles):
-        rel = pos - (ob.center + ob.velocity * times[:, None])[:, None, :]
+        rel = pos - ob.centers(times)[:, None, :]
         if ob.shape == "cylinder":
             rel = rel[..., :2]  # vertical axis, infinite in z: only the horizontal distance counts
         dist, when = _closest_approach(rel, times)
@@ -521,8 +533,16 @@ def _obstacles(path: Path, data: dict) -> tuple[dict, ...]:
         radius = item.get("radius")
         if not (_is_number(radius) and radius >= 0):
             raise InputError(_key_message(path, "radius", item, "a number >= 0", f"{name}.radius"))
-        parsed.append({"shape": item["shape"], "center": list(center), "radius": float(radius),
-                       "velocity": list(velocity)})
+        entry = {"shape": item["shape"], "center": list(center), "radius": float(radius), "velocity": list(velocity)}
+        if "path" in item:
+            rows = item["path"]
+            ok = isinstance(rows, list) and rows and all(
+                isinstance(r, list) and len(r) == 4 and all(_is_number(x) for x in r) for r in rows)
+            if not ok or any(b[0] <= a[0] for a, b in zip(rows, rows[1:])):
+                raise InputError(_key_message(path, "path", item, "rows [t, x, y, z] with increasing t",
+                                              f"{name}.path"))
+            entry["path"] = [[float(x) for x in r] for r in rows]
+        parsed.append(entry)
     return tuple(parsed)
 
 

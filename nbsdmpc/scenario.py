@@ -52,13 +52,23 @@ class Keyframe:
 @dataclass(frozen=True)
 class Obstacle:
     shape: str  # sphere | cylinder (vertical, infinite in z)
-    center: np.ndarray
+    center: np.ndarray  # at t = 0
     radius: float
     velocity: np.ndarray
+    path: np.ndarray | None = None  # (P, 4) rows [t, x, y, z]: a scripted path, linear between rows
+
+    def at(self, times) -> np.ndarray:
+        """(T, 3) centre at the given times: on the path (held before its first and after its last
+        row), else center + velocity t."""
+        times = np.atleast_1d(np.asarray(times, float))
+        if self.path is None:
+            return self.center + np.outer(times, self.velocity)
+        return np.column_stack([np.interp(times, self.path[:, 0], self.path[:, a]) for a in (1, 2, 3)])
 
     def to_dict(self) -> dict:
-        return {"shape": self.shape, "center": self.center.tolist(), "radius": self.radius,
-                "velocity": self.velocity.tolist()}
+        out = {"shape": self.shape, "center": self.center.tolist(), "radius": self.radius,
+               "velocity": self.velocity.tolist()}
+        return out if self.path is None else {**out, "path": self.path.tolist()}
 
 
 @dataclass(frozen=True)
@@ -390,14 +400,32 @@ class _Reader:
             where = f"obstacles[{index}]."
             if not isinstance(entry, dict):
                 raise self.fail(f"obstacles[{index}]", f"expected a table, got {_show(entry)}")
-            self.keys(entry, ("shape", "center", "radius", "velocity"), where)
+            self.keys(entry, ("shape", "center", "radius", "velocity", "path"), where)
+            path = self.path(entry, where)
             result.append(Obstacle(
                 shape=self.string(entry, "shape", where, default="sphere", choices=OBSTACLE_SHAPES),
-                center=self.vector(entry, "center", where),
+                center=path[0, 1:] if path is not None else self.vector(entry, "center", where),
                 radius=self.number(entry, "radius", where, low=0.0, strict=True),
                 velocity=self.vector(entry, "velocity", where, default=(0.0, 0.0, 0.0)),
+                path=path,
             ))
         return tuple(result)
+
+    def path(self, entry: dict, where: str) -> np.ndarray | None:
+        """An obstacle's scripted path: rows [t, x, y, z] with increasing t, instead of center/velocity."""
+        if "path" not in entry:
+            return None
+        for key in ("center", "velocity"):
+            if key in entry:
+                raise self.fail(f"{where}{key}", "expected either path or center (+ velocity), not both")
+        rows = entry["path"]
+        if not isinstance(rows, list) or not rows:
+            raise self.fail(f"{where}path", f"expected a list of [t, x, y, z] rows, got {_show(rows)}")
+        path = np.array([self.vector({"row": row}, "row", f"{where}path[{i}].", length=4)
+                         for i, row in enumerate(rows)])
+        if np.any(np.diff(path[:, 0]) <= 0):
+            raise self.fail(f"{where}path", "expected the rows' times t to increase")
+        return path
 
     def energy(self, raw: dict) -> Energy:
         table = self.table(raw, "energy", "", ("mass", "hover_power", "drag"))
@@ -534,7 +562,7 @@ class _Consistency:
                             f"{altitudes.tolist()}")
 
     def starts_clear_of(self, obstacle: Obstacle, key: str) -> None:
-        rel = self.s.starts - obstacle.center
+        rel = self.s.starts - obstacle.at(0.0)[0]
         if obstacle.shape == "cylinder":
             rel[:, 2] = 0.0
         inside = np.linalg.norm(rel, axis=1) < obstacle.radius

@@ -193,3 +193,49 @@ def test_faults_table_is_validated(tmp_path):
         with pytest.raises(InputError, match=fragment.replace("[", r"\[").replace("]", r"\]")):
             scenario.load(write(tmp_path, TINY_UNICYCLE + f"\n[faults]\n{table}\n"))
     assert dataclasses.asdict(scenario.load(write(tmp_path, TINY_UNICYCLE)).faults)["comm_loss"] == 0.0
+
+
+# ---------------------------------------------------------------- obstacles on scripted paths
+
+PATH_OBSTACLE = {"shape": "sphere", "center": [-2.0, 0.0, 1.5], "radius": 0.3, "velocity": [0.0, 0.0, 0.0],
+                 "path": [[0.0, -2.0, 0.0, 1.5], [2.0, 2.0, 0.0, 1.5]]}
+
+
+def test_checker_finds_a_drone_hit_by_an_obstacle_on_its_path():
+    from nbsdmpc.safety import CheckSpec, check
+    from nbsdmpc.trajectory import Trajectory
+    t = np.arange(31) * 0.1
+    positions = np.tile([0.0, 0.5, 1.5], (31, 1, 1))  # a drone hovering 0.5 m beside the path
+    traj = Trajectory(t=t, positions=positions, velocities=np.zeros_like(positions),
+                      extra=np.zeros((31, 1, 3)), extra_columns=("ax", "ay", "az"))
+    spec = dict(model="double_integrator", dt=0.1, d_safe=0.4, downwash=1.0, workspace_min=(-5, -5, 0),
+                workspace_max=(5, 5, 3))
+    assert check(traj, CheckSpec(**spec, obstacles=(PATH_OBSTACLE,))).ok  # 0.5 m > 0.3 m
+    wide = dict(PATH_OBSTACLE, radius=0.6)
+    report = check(traj, CheckSpec(**spec, obstacles=(wide,)))
+    (violation,) = report.violations
+    assert violation.kind == "obstacle" and abs(violation.t - 1.0) < 0.06 and abs(violation.value + 0.1) < 1e-6
+
+
+def test_scripted_path_is_linear_between_rows_and_held_outside(tmp_path):
+    text = TINY_UNICYCLE.replace("[planner.decentral]", "[[obstacles]]\nshape = \"cylinder\"\nradius = 2.0\n"
+                                 "path = [[1.0, 0.0, 30.0, 0.0], [3.0, 10.0, 30.0, 0.0]]\n[planner.decentral]")
+    sc = scenario.load(write(tmp_path, text))
+    (ob,) = sc.obstacles
+    np.testing.assert_allclose(ob.at([0.0, 2.0, 9.0]), [[0, 30, 0], [5, 30, 0], [10, 30, 0]])
+    assert ob.to_dict()["path"][1] == [3.0, 10.0, 30.0, 0.0]
+    from nbsdmpc.errors import InputError
+    for bad, fragment in [("path = [[1.0, 0.0, 30.0, 0.0], [1.0, 1.0, 30.0, 0.0]]", "path: expected the rows' times"),
+                          ("path = [[1.0, 0.0, 30.0]]", r"path\[0\].row: expected a list of 4 numbers"),
+                          ("center = [0.0, 30.0, 0.0]\npath = [[1.0, 0.0, 30.0, 0.0]]", "center: expected either")]:
+        with pytest.raises(InputError, match=fragment):
+            scenario.load(write(tmp_path, TINY_UNICYCLE.replace(
+                "[planner.decentral]", f"[[obstacles]]\nradius = 2.0\n{bad}\n[planner.decentral]")))
+
+
+def test_seed000_scenarios_have_poles_and_a_moving_obstacle():
+    for name, n in (("seed000_square_obstacles", 4), ("seed000_triangle_dynamic", 3)):
+        sc = scenario.load(name)
+        assert sc.n_agents == n and sc.model_name == "double_integrator" and sc.q_formation > 0
+        shapes = [o.shape for o in sc.obstacles]
+        assert shapes.count("cylinder") >= 2 and any(o.path is not None for o in sc.obstacles)
