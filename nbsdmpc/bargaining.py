@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from .disturbance import drifted
 from .errors import InputError
 from .fleet import Fleet, LocalSettings
 from .ocp import LocalCosts, LocalProblem, LocalSolution
@@ -184,7 +185,8 @@ class NBSDMPC:
         inputs = model.project_inputs(previous.inputs + self.bargain.relaxation * (new.inputs - previous.inputs))
         states = [prob.x0]
         for u in inputs:
-            states.append(model.step(states[-1], u)[0])
+            after = model.step(states[-1], u)
+            states.append((after if prob.drift is None else drifted(model, after, prob.drift[None]))[0])
         states = np.vstack(states)
         positions = model.positions(states, np.full(len(states), prob.altitude))
         return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))

@@ -6,6 +6,7 @@ metrics.json reports exactly what `nbsdmpc check DIR` finds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -60,11 +61,14 @@ def run_info(result: Result) -> dict:
         "goal_tolerance": s.goal_tolerance, "assignment": s.assignment,
         "show_arrivals": list(result.reference.arrivals),
         "planner_settings": s.planner_settings(result.planner),
+        "wind": dataclasses.asdict(s.wind) if s.wind is not None else None,
+        "faults": dataclasses.asdict(s.faults),
     }
 
 
 def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
-    """Write trajectory.csv, run.json, metrics.json, safety.json (+ bargaining.csv for NBS-DMPC)."""
+    """Write trajectory.csv, run.json, metrics.json, safety.json (+ bargaining.csv for NBS-DMPC, comm.csv
+    under communication loss)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "trajectory.csv", trajectory_of(result))
@@ -74,6 +78,10 @@ def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
     logs = [i.log for i in result.infos if i.log is not None]
     if logs:
         write_bargaining_csv(out / "bargaining.csv", np.vstack(logs))
+    ages = [(k, i.info_age) for k, i in enumerate(result.infos) if i.info_age is not None]
+    if ages:  # age of information of the neighbour plans, per step
+        atomic_write_text(out / "comm.csv", "step,info_age_mean_steps,info_age_max_steps,lost_pct\n" + "".join(
+            f"{k},{a:.4g},{m},{lost:.4g}\n" for k, (a, m, lost) in ages))
     values = metrics.compute(result, report)
     write_json(out / "metrics.json", values)
     write_json(out / "safety.json", report.to_dict())

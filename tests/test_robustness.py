@@ -2,6 +2,7 @@
 fail; the run keeps going, counts what happened, and the checker still sees the true motion."""
 
 import dataclasses
+import json
 import signal
 import subprocess
 import sys
@@ -58,20 +59,36 @@ def test_windy_run_is_reconstructed_exactly_by_the_checker(tmp_path):
     assert values["wind_speed_max_m_s"] <= 5.0 and check_run(tmp_path / "run").ok == report.ok
 
 
-def test_wind_estimate_learns_the_wind_and_tracks_better(tmp_path):
+@pytest.mark.parametrize("planner", ["decentral", "nbs"])
+def test_wind_estimate_learns_the_wind_and_tracks_better(tmp_path, planner):
     """One drone holding its slot in a steady 4 m/s wind: the estimate converges to the wind, and
     predicting with it cuts the tracking error."""
     text = TINY_UNICYCLE.replace("count = 2", "count = 1").replace(
         "[[-20.0, 0.0, 100.0], [20.0, 0.0, 100.0]]", "[[0.0, 0.0, 100.0]]").replace(
         "[[20.0, 0.0, 100.0], [-20.0, 0.0, 100.0]]", "[[10.0, 0.0, 100.0]]") + "\n[wind]\nspeed = [0.0, 4.0, 0.0]\n"
     sc = scenario.load(write(tmp_path, text))
+
+    class Spy:  # records the fleet's wind estimate after every step
+        def __init__(self, inner):
+            self.inner, self.name, self.drift = inner, inner.name, None
+
+        def reset(self, *args):
+            self.inner.reset(*args)
+
+        def step(self, k, x, u):
+            out = self.inner.step(k, x, u)
+            self.drift = self.inner.fleet.drift.copy()
+            return out
+
+        def close(self):
+            self.inner.close()
+
     errors = {}
     for estimate in (False, True):
-        planner = make_planner("decentral", wind_estimate=estimate)
-        result = simulate(sc, planner, progress=False, n_steps=80)
+        spy = Spy(make_planner(planner, wind_estimate=estimate, workers=1))
+        result = simulate(sc, spy, progress=False, n_steps=80)
         errors[estimate] = float(np.linalg.norm(result.positions - result.references, axis=2)[60:].mean())
-        if estimate:
-            planner.reset(sc, result.reference, np.random.default_rng(0))
+    np.testing.assert_allclose(spy.drift[0], [0.0, 4.0, 0.0], atol=0.2)
     assert errors[True] < 0.5 * errors[False], errors
 
 
@@ -111,6 +128,9 @@ def test_comm_loss_run_logs_age_of_information(tmp_path):
     values, _ = rundir.write(result, tmp_path / "run")
     assert 15 < values["messages_lost_pct"] < 45
     assert values["info_age_mean_steps"] > 0.1 and values["info_age_max_steps"] >= 2
+    rows = (tmp_path / "run" / "comm.csv").read_text().splitlines()
+    assert rows[0] == "step,info_age_mean_steps,info_age_max_steps,lost_pct" and len(rows) == 41
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["faults"]["comm_loss"] == 0.3
 
 
 # ---------------------------------------------------------------- solver faults
