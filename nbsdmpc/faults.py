@@ -7,11 +7,12 @@ others (they see it). Metrics leave a dropped drone out of tracking error and mi
 
 Communication loss: every step, each directed link j -> i independently loses j's new plan with
 probability `comm_loss`. The receiver then uses the last plan it received from j, shifted by its age
-(the steps since it was received; past that plan's end the last point is held). The age of
+(the steps since it was received; past that plan's end the last point is held) and moved so that it
+starts at j's measured position (a radio-independent range sensor is assumed, as for picking the
+neighbours, which uses the true positions). The age of
 information is logged per step (mean and max over the neighbour links used). A neighbour whose plan is
 older than `stale_after` steps is avoided with the planning margin widened by `stale_margin`
-(d_safe (1 + margin + stale_margin) instead of d_safe (1 + margin)). Neighbours are still chosen from
-the true positions (a radio-independent range sensor is assumed for that).
+(d_safe (1 + margin + stale_margin) instead of d_safe (1 + margin)).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ class Faults:
 
     dropouts: tuple[Dropout, ...] = ()
     comm_loss: float = 0.0  # probability per directed link per step
-    stale_after: int = 5  # steps
+    stale_after: int = 3  # steps
     stale_margin: float = 0.5  # added to the planning margin for stale neighbours
 
     def dropped(self, t: float, n: int) -> np.ndarray:
@@ -74,7 +75,8 @@ class Links:
 
     def seen(self, i: int, ids: np.ndarray, fresh: np.ndarray) -> np.ndarray:
         """(len(ids), H+1, 3) what receiver i knows of drones `ids`: `fresh` where the link delivered this
-        step, else the last received plan shifted by its age (last point held past its end)."""
+        step, else the last received plan shifted by its age (last point held past its end) and moved to
+        start at j's measured position, fresh[j, 0]."""
         out = fresh[ids].copy()
         for row, j in enumerate(ids):
             age = int(self.age[i, j])
@@ -82,7 +84,8 @@ class Links:
                 continue
             old = self.history[min(age, len(self.history) - 1)][j]
             shift = min(age, self.H)
-            out[row] = np.concatenate([old[shift:], np.repeat(old[-1:], shift, axis=0)])
+            stale = np.concatenate([old[shift:], np.repeat(old[-1:], shift, axis=0)])
+            out[row] = stale + (fresh[j, 0] - stale[0])
         return out
 
     def stale(self, i: int, ids: np.ndarray) -> np.ndarray:

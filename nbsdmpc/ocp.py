@@ -266,7 +266,8 @@ class LocalOCP:
 
     def _stalled(self, prob: LocalProblem, sol: LocalSolution) -> bool:
         gap = float(np.linalg.norm(prob.p_ref[-1] - sol.positions[0]))
-        moved = float(np.linalg.norm(sol.positions[-1] - sol.positions[0]))
+        carried = 0.0 if prob.drift is None else np.asarray(prob.drift) * self.shape.horizon * self.model.dt
+        moved = float(np.linalg.norm(sol.positions[-1] - sol.positions[0] - carried))  # by its own inputs
         return gap > self.shape.d_safe / 2 and moved < 0.05 * gap
 
     def _pursuit_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:

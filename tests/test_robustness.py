@@ -117,7 +117,8 @@ def test_links_lose_messages_and_shift_the_last_received_plan():
         links.exchange(plan + 100 * step, nb)
     assert np.all(links.age[~np.eye(n, dtype=bool)] == 2)
     seen = links.seen(0, np.array([1]), plan + 200)[0]
-    np.testing.assert_array_equal(seen, np.concatenate([plan[1, 2:], plan[1, -1:], plan[1, -1:]]))
+    stale = np.concatenate([plan[1, 2:], plan[1, -1:], plan[1, -1:]])  # shifted by its age 2, end held
+    np.testing.assert_array_equal(seen, stale + (plan[1, 0] + 200 - stale[0]))  # from the measured position
     assert links.stale(0, np.array([1, 2])).all()
     assert links.log[-1][:2] == (2.0, 2) and links.log[-1][2] == 100.0
 

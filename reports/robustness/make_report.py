@@ -102,13 +102,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("reports/robustness"))
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--studies", default="wind,dropout,comm",
+                        help="studies to run; the others are read from OUT/results.json")
     args = parser.parse_args()
     runs = args.out / "runs"
-    wind = wind_study(runs, args.workers)
-    drop = dropout_study(runs, args.workers)
-    comm = comm_study(runs, args.workers)
-    with atomic_open(args.out / "results.json") as fh:
-        json.dump({"wind": wind, "dropout": drop, "comm": comm}, fh, indent=2)
+    studies = {"wind": wind_study, "dropout": dropout_study, "comm": comm_study}
+    saved = args.out / "results.json"
+    results = json.loads(saved.read_text()) if saved.is_file() else {}
+    for name in args.studies.split(","):
+        results[name] = studies[name](runs, args.workers)
+    with atomic_open(saved) as fh:
+        json.dump(results, fh, indent=2)
+    wind, drop, comm = results["wind"], results["dropout"], results["comm"]
     iters = [("bargaining it. mean", "bargaining_iterations_mean", ".2f"), ("it. max", "bargaining_iterations_max", "d")]
     text = f"""# Robustness: wind, dropout, communication loss
 
@@ -141,7 +146,8 @@ to the hovering drones (they stay in trajectory.csv).
                       ("lost (%)", "messages_lost_pct", ".1f")])}
 
 Each directed link loses each step's plan with the given probability; the receiver flies against the
-last plan it received, shifted by its age, and widens the margin for plans older than 5 steps.
+last plan it received, shifted by its age and moved to start at the neighbour's measured position, and
+widens the margin by 50 % of d_safe for plans older than 3 steps.
 """
     with atomic_open(args.out / "report.md") as fh:
         fh.write(text)
