@@ -50,6 +50,7 @@ def wind_study(out: Path, workers: int) -> list[dict]:
     for label, sc, planner, options in [
         ("calm", calm, "nbs", {}), ("wind", windy, "nbs", {}), ("wind, no estimate", windy, "nbs", {"wind_estimate": False}),
         ("calm", calm, "decentral", {}), ("wind", windy, "decentral", {}),
+        ("wind, with estimate", windy, "decentral", {"wind_estimate": True}),
     ]:
         name = f"wind_gusts-{planner}-{label.replace(', ', '-').replace(' ', '_')}"
         rows.append({"case": label, "planner": planner, **run(sc, planner, out / name, workers, **options)})
@@ -109,11 +110,15 @@ def main() -> None:
     studies = {"wind": wind_study, "dropout": dropout_study, "comm": comm_study}
     saved = args.out / "results.json"
     results = json.loads(saved.read_text()) if saved.is_file() else {}
-    for name in args.studies.split(","):
+    for name in [n for n in args.studies.split(",") if n]:  # --studies "" only rewrites report.md
         results[name] = studies[name](runs, args.workers)
     with atomic_open(saved) as fh:
         json.dump(results, fh, indent=2)
     wind, drop, comm = results["wind"], results["dropout"], results["comm"]
+    nbs = [r for r in wind + drop + comm if r["planner"] == "nbs"]
+    unsafe = [f"{r['case']} ({r['collision_rate_pct']:.3g} %)" for r in nbs if r["collision_rate_pct"] > 0]
+    verdict = ("NBS-DMPC: 0 collisions by the checker in every run above." if not unsafe else
+               f"NBS-DMPC collided (by the checker) in: {', '.join(unsafe)}.")
     iters = [("bargaining it. mean", "bargaining_iterations_mean", ".2f"), ("it. max", "bargaining_iterations_max", "d")]
     text = f"""# Robustness: wind, dropout, communication loss
 
@@ -122,6 +127,8 @@ continuous-time checker on the written trajectory.csv, as `nbsdmpc check reports
 Compute times are wall times per control step with {args.workers} worker processes on a shared 2-core machine:
 upper bounds.
 
+**{verdict}**
+
 ## Wind (`wind_gusts`: 12 unicycles, 3.2 m/s mean wind, gusts σ = 1.5 m/s per axis, τ = 2 s, |w| ≤ 5 m/s)
 
 {table(wind, [("mean wind (m/s)", "wind_speed_mean_m_s", ".2f"), ("max wind (m/s)", "wind_speed_max_m_s", ".2f")])}
@@ -129,8 +136,9 @@ upper bounds.
 Tracking error added by the wind: NBS-DMPC with its wind estimate **{delta(wind, "nbs", "wind"):+.3f} m**,
 NBS-DMPC without the estimate {delta(wind, "nbs", "wind, no estimate"):+.3f} m, decentralized MPC
 **{delta(wind, "decentral", "wind"):+.3f} m** (seed 003 reports +0.05 m for NBS-DMPC and +0.2 m for
-decentralized MPC). The estimate is not NBS-specific: `wind_estimate = true` gives decentralized MPC the
-same predictor; here only NBS-DMPC uses it, as in seed 003.
+decentralized MPC). The gain is the estimate's, not the bargaining's: decentralized MPC with the same
+predictor (`wind_estimate = true`) adds {delta(wind, "decentral", "wind, with estimate"):+.3f} m. The
+scenario gives the estimate to NBS-DMPC only, as seed 003 describes.
 
 ## Dropout (`dropout`: 12 unicycles, drone 0 lost at 5 s, drone 6 at 16 s; both brake and hover)
 
