@@ -5,6 +5,7 @@
 Runs, each a full run directory under OUT/runs/ checked by the continuous-time checker (nbsdmpc check):
   - wind_gusts: NBS-DMPC (with its wind estimate, as the scenario says, and without) and decentralized
     MPC, in the scenario's wind and in calm air (the same scenario with [wind] removed);
+  - antipodal_circle with 8 drones, calm and in the same wind: both planners, with the wind estimate;
   - dropout: NBS-DMPC and decentralized MPC, two drones lost mid-show;
   - antipodal_circle with 8 drones at 0 %, 10 %, 30 % packet loss per link per step: NBS-DMPC (and
     decentralized MPC at 0 % and 30 %).
@@ -57,6 +58,19 @@ def wind_study(out: Path, workers: int) -> list[dict]:
     return rows
 
 
+def crossing_study(out: Path, workers: int) -> list[dict]:
+    """8 drones crossing the centre (antipodal_circle) in calm air and in wind_gusts' wind, both planners
+    with the wind estimate: here the drones interact, so bargaining matters."""
+    calm = scenario.load("antipodal_circle", n_agents=8)
+    windy = dataclasses.replace(calm, wind=scenario.load("wind_gusts").wind)
+    rows = []
+    for label, sc in (("calm", calm), ("wind", windy)):
+        for p in ("nbs", "decentral"):
+            rows.append({"case": label, "planner": p,
+                         **run(sc, p, out / f"crossing-{label}-{p}", workers, wind_estimate=True)})
+    return rows
+
+
 def dropout_study(out: Path, workers: int) -> list[dict]:
     sc = scenario.load("dropout")
     return [{"case": "2 of 12 drop out", "planner": p, **run(sc, p, out / f"dropout-{p}", workers)}
@@ -103,19 +117,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("reports/robustness"))
     parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--studies", default="wind,dropout,comm",
+    parser.add_argument("--studies", default="wind,crossing,dropout,comm",
                         help="studies to run; the others are read from OUT/results.json")
     args = parser.parse_args()
     runs = args.out / "runs"
-    studies = {"wind": wind_study, "dropout": dropout_study, "comm": comm_study}
+    studies = {"wind": wind_study, "crossing": crossing_study, "dropout": dropout_study, "comm": comm_study}
     saved = args.out / "results.json"
     results = json.loads(saved.read_text()) if saved.is_file() else {}
     for name in [n for n in args.studies.split(",") if n]:  # --studies "" only rewrites report.md
         results[name] = studies[name](runs, args.workers)
     with atomic_open(saved) as fh:
         json.dump(results, fh, indent=2)
-    wind, drop, comm = results["wind"], results["dropout"], results["comm"]
-    nbs = [r for r in wind + drop + comm if r["planner"] == "nbs"]
+    wind, cross, drop, comm = (results[k] for k in ("wind", "crossing", "dropout", "comm"))
+    nbs = [r for r in wind + cross + drop + comm if r["planner"] == "nbs"]
     unsafe = [f"{r['case']} ({r['collision_rate_pct']:.3g} %)" for r in nbs if r["collision_rate_pct"] > 0]
     verdict = ("NBS-DMPC: 0 collisions by the checker in every run above." if not unsafe else
                f"NBS-DMPC collided (by the checker) in: {', '.join(unsafe)}.")
@@ -140,6 +154,21 @@ decentralized MPC). The gain is the estimate's, not the bargaining's: decentrali
 predictor (`wind_estimate = true`) adds {delta(wind, "decentral", "wind, with estimate"):+.3f} m. The
 scenario gives the estimate to NBS-DMPC only, as seed 003 describes.
 
+In `wind_gusts` the drones never come within the collision penalty's reach of each other, so
+NBS-DMPC's bargaining leaves every plan as it is and it flies exactly like decentralized MPC.
+No `wind_gusts` run has a mission time (every drone within 1 m of its slot to the end). In calm air,
+drone 0 stops 2.4 m from its slot and stays there. A unicycle at V = 0 with the wrong heading sits on
+a stationary point of its NLP, and the stall rule in `ocp.py` only acts beyond d_safe / 2 = 2.5 m.
+In wind, the gusts keep the final errors above 1 m.
+
+## Wind while crossing (`antipodal_circle`, 8 drones, the same wind; both planners with the estimate)
+
+{table(cross, iters + [("mean wind (m/s)", "wind_speed_mean_m_s", ".2f")])}
+
+Tracking error added by the wind: NBS-DMPC **{delta(cross, "nbs", "wind"):+.3f} m**, decentralized MPC
+**{delta(cross, "decentral", "wind"):+.3f} m**. Tracking error here mostly measures the detours around
+the centre.
+
 ## Dropout (`dropout`: 12 unicycles, drone 0 lost at 5 s, drone 6 at 16 s; both brake and hover)
 
 {table(drop, [("dropped", "dropped_drones", "d")])}
@@ -155,7 +184,9 @@ to the hovering drones (they stay in trajectory.csv).
 
 Each directed link loses each step's plan with the given probability; the receiver flies against the
 last plan it received, shifted by its age and moved to start at the neighbour's measured position, and
-widens the margin by 50 % of d_safe for plans older than 3 steps.
+widens the margin by 50 % of d_safe for plans older than 3 steps. At 0 % loss, NBS-DMPC's tracking
+error comes mostly from its detours in the symmetric standoff at the centre. The losses break that
+symmetry, so its error falls. This is one seed, not a trend.
 """
     with atomic_open(args.out / "report.md") as fh:
         fh.write(text)
