@@ -35,6 +35,7 @@ from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
+from .disturbance import drifted
 from .errors import InputError
 from .fleet import Fleet, LocalSettings
 from .ocp import LocalCosts, LocalProblem, LocalSolution
@@ -157,7 +158,7 @@ class NBSDMPC:
         self.last_step = StepProfiles(neighbors, disagreement, list(current))
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
-                                log=np.vstack(rows))
+                                log=np.vstack(rows), info_age=fleet.info_age())
 
     # ---- pieces
     @staticmethod
@@ -201,7 +202,8 @@ class NBSDMPC:
         inputs = model.project_inputs(previous.inputs + self.bargain.relaxation * (new.inputs - previous.inputs))
         states = [prob.x0]
         for u in inputs:
-            states.append(model.step(states[-1], u)[0])
+            after = model.step(states[-1], u)
+            states.append((after if prob.drift is None else drifted(model, after, prob.drift[None]))[0])
         states = np.vstack(states)
         positions = model.positions(states, np.full(len(states), prob.altitude))
         return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))

@@ -18,6 +18,8 @@ import numpy as np
 
 from . import patterns
 from .assignment import METHODS as ASSIGNMENT_METHODS
+from .disturbance import Wind
+from .faults import Dropout, Faults
 from .errors import InputError, did_you_mean
 from .models import MODELS, Model, make_model
 
@@ -30,6 +32,8 @@ SCENARIO_DIR = Path(__file__).parent / "scenarios"
 PROFILES = ("smooth", "linear", "step")
 OBSTACLE_SHAPES = ("sphere", "cylinder")
 DEFAULT_R = {"unicycle": (0.1, 1.0), "double_integrator": (1.0, 1.0, 1.0)}
+MAX_HORIZON = 500  # the NLP is built with H copies of the dynamics: beyond this, minutes just to build
+MAX_STEPS = 200_000  # duration / dt: beyond this a run would not finish in any reasonable time
 
 
 @dataclass(frozen=True)
@@ -48,13 +52,23 @@ class Keyframe:
 @dataclass(frozen=True)
 class Obstacle:
     shape: str  # sphere | cylinder (vertical, infinite in z)
-    center: np.ndarray
+    center: np.ndarray  # at t = 0
     radius: float
     velocity: np.ndarray
+    path: np.ndarray | None = None  # (P, 4) rows [t, x, y, z]: a scripted path, linear between rows
+
+    def at(self, times) -> np.ndarray:
+        """(T, 3) centre at the given times: on the path (held before its first and after its last
+        row), else center + velocity t."""
+        times = np.atleast_1d(np.asarray(times, float))
+        if self.path is None:
+            return self.center + np.outer(times, self.velocity)
+        return np.column_stack([np.interp(times, self.path[:, 0], self.path[:, a]) for a in (1, 2, 3)])
 
     def to_dict(self) -> dict:
-        return {"shape": self.shape, "center": self.center.tolist(), "radius": self.radius,
-                "velocity": self.velocity.tolist()}
+        out = {"shape": self.shape, "center": self.center.tolist(), "radius": self.radius,
+               "velocity": self.velocity.tolist()}
+        return out if self.path is None else {**out, "path": self.path.tolist()}
 
 
 @dataclass(frozen=True)
@@ -92,6 +106,8 @@ class Scenario:
     beta: float  # temporal alignment with the show's schedule (seed 003), 0 = off
     goal_tolerance: float  # m: a drone has arrived when this close to its reference
     planner: dict = field(default_factory=dict)  # raw [planner.NAME] tables, validated by each planner
+    wind: Wind | None = None  # [wind]: disturbance on the plant (nbsdmpc/disturbance.py), None = calm
+    faults: Faults = Faults()  # [faults]: dropouts and communication loss (nbsdmpc/faults.py)
 
     @property
     def n_agents(self) -> int:
@@ -152,7 +168,8 @@ def from_dict(raw: dict, *, source: str = "<scenario>", n_agents: int | None = N
 # ---------------------------------------------------------------- validation
 
 TOP_KEYS = ("name", "description", "model", "dt", "horizon", "duration", "seed", "goal_tolerance", "limits",
-            "safety", "workspace", "agents", "show", "assignment", "obstacles", "energy", "cost", "planner")
+            "safety", "workspace", "agents", "show", "assignment", "obstacles", "energy", "cost", "planner",
+            "wind", "faults")
 
 
 class _Reader:
@@ -255,8 +272,11 @@ class _Reader:
         description = self.string(raw, "description", "", default="")
         model_name = self.string(raw, "model", "", choices=tuple(MODELS))
         dt = self.number(raw, "dt", "", low=0.0, high=60.0, strict=True)
-        horizon = self.integer(raw, "horizon", "", low=1, high=10_000)
+        horizon = self.integer(raw, "horizon", "", low=1, high=MAX_HORIZON)
         duration = self.number(raw, "duration", "", low=dt, high=1e6)
+        if duration / dt > MAX_STEPS:
+            raise self.fail("duration", f"{duration:g} s at dt {dt:g} s is {duration / dt:.3g} control steps; "
+                            f"expected at most {MAX_STEPS}")
         seed = seed_override if seed_override is not None else self.integer(raw, "seed", "", default=0,
                                                                             high=2**32 - 1)
         limits = self.limits(raw, model_name)
@@ -298,7 +318,7 @@ class _Reader:
             horizon=horizon, duration=duration, seed=seed, limits=model.limits, d_safe=d_safe,
             downwash=downwash, workspace_min=ws_min, workspace_max=ws_max, starts=starts, show=show,
             assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, q_formation=q_formation, beta=beta, goal_tolerance=goal_tolerance,
-            planner=planner,
+            planner=planner, wind=self.wind(raw, model), faults=self.faults(raw, n, duration),
         )
         _Consistency(self, scenario, model).check()
         return scenario
@@ -381,14 +401,32 @@ class _Reader:
             where = f"obstacles[{index}]."
             if not isinstance(entry, dict):
                 raise self.fail(f"obstacles[{index}]", f"expected a table, got {_show(entry)}")
-            self.keys(entry, ("shape", "center", "radius", "velocity"), where)
+            self.keys(entry, ("shape", "center", "radius", "velocity", "path"), where)
+            path = self.path(entry, where)
             result.append(Obstacle(
                 shape=self.string(entry, "shape", where, default="sphere", choices=OBSTACLE_SHAPES),
-                center=self.vector(entry, "center", where),
+                center=path[0, 1:] if path is not None else self.vector(entry, "center", where),
                 radius=self.number(entry, "radius", where, low=0.0, strict=True),
                 velocity=self.vector(entry, "velocity", where, default=(0.0, 0.0, 0.0)),
+                path=path,
             ))
         return tuple(result)
+
+    def path(self, entry: dict, where: str) -> np.ndarray | None:
+        """An obstacle's scripted path: rows [t, x, y, z] with increasing t, instead of center/velocity."""
+        if "path" not in entry:
+            return None
+        for key in ("center", "velocity"):
+            if key in entry:
+                raise self.fail(f"{where}{key}", "expected either path or center (+ velocity), not both")
+        rows = entry["path"]
+        if not isinstance(rows, list) or not rows:
+            raise self.fail(f"{where}path", f"expected a list of [t, x, y, z] rows, got {_show(rows)}")
+        path = np.array([self.vector({"row": row}, "row", f"{where}path[{i}].", length=4)
+                         for i, row in enumerate(rows)])
+        if np.any(np.diff(path[:, 0]) <= 0):
+            raise self.fail(f"{where}path", "expected the rows' times t to increase")
+        return path
 
     def energy(self, raw: dict) -> Energy:
         table = self.table(raw, "energy", "", ("mass", "hover_power", "drag"))
@@ -408,6 +446,49 @@ class _Reader:
         beta = self.number(table, "temporal", "cost.", default=0.0, low=0.0)
         return q, tuple(float(v) for v in r), q_formation, beta
 
+
+    def wind(self, raw: dict, model: Model) -> Wind | None:
+        """The [wind] table: mean `speed` [x, y, z], `gust` std, `gust_time`, `max` |w| below v_max."""
+        if "wind" not in raw:
+            return None
+        table = self.table(raw, "wind", "", ("speed", "gust", "gust_time", "max"))
+        top = self.number(table, "max", "wind.", default=Wind.max, low=0.0, high=50.0, strict=True)
+        speed = self.vector(table, "speed", "wind.", default=Wind.speed)
+        if model.planar and speed[2] != 0:
+            raise self.fail("wind.speed", f"the {model.name} flies at a fixed altitude; expected a vertical "
+                            f"component 0, got {speed[2]:g}")
+        if np.linalg.norm(speed) > top:
+            raise self.fail("wind.speed", f"|speed| {np.linalg.norm(speed):.3g} m/s exceeds wind.max {top:g} m/s")
+        if top >= model.v_max:
+            raise self.fail("wind.max", f"expected less than limits.v_max {model.v_max:g} m/s (the drones "
+                            f"must be able to hold position), got {top:g}")
+        return Wind(speed=tuple(float(v) for v in speed),
+                    gust=self.number(table, "gust", "wind.", default=0.0, low=0.0, high=top),
+                    gust_time=self.number(table, "gust_time", "wind.", default=Wind.gust_time, low=0.0,
+                                          high=1e4, strict=True), max=top)
+
+
+    def faults(self, raw: dict, n: int, duration: float) -> Faults:
+        """The [faults] table: `dropout` [{ agent, at }], `comm_loss`, `stale_after`, `stale_margin`."""
+        table = self.table(raw, "faults", "", ("dropout", "comm_loss", "stale_after", "stale_margin"))
+        entries = table.get("dropout", [])
+        if not isinstance(entries, list):
+            raise self.fail("faults.dropout", f"expected a list of {{ agent, at }} tables, got {_show(entries)}")
+        dropouts = []
+        for index, entry in enumerate(entries):
+            where = f"faults.dropout[{index}]."
+            if not isinstance(entry, dict):
+                raise self.fail(where[:-1], f"expected a table {{ agent, at }}, got {_show(entry)}")
+            self.keys(entry, ("agent", "at"), where)
+            dropouts.append(Dropout(agent=self.integer(entry, "agent", where, high=n - 1),
+                                    at=self.number(entry, "at", where, low=0.0, high=duration)))
+        if len({d.agent for d in dropouts}) != len(dropouts):
+            raise self.fail("faults.dropout", "expected each agent at most once")
+        return Faults(dropouts=tuple(dropouts),
+                      comm_loss=self.number(table, "comm_loss", "faults.", default=0.0, low=0.0, high=1.0),
+                      stale_after=self.integer(table, "stale_after", "faults.", default=Faults.stale_after),
+                      stale_margin=self.number(table, "stale_margin", "faults.", default=Faults.stale_margin,
+                                               low=0.0, high=10.0))
 
 @dataclass(frozen=True)
 class _PatternContext:
@@ -482,7 +563,7 @@ class _Consistency:
                             f"{altitudes.tolist()}")
 
     def starts_clear_of(self, obstacle: Obstacle, key: str) -> None:
-        rel = self.s.starts - obstacle.center
+        rel = self.s.starts - obstacle.at(0.0)[0]
         if obstacle.shape == "cylinder":
             rel[:, 2] = 0.0
         inside = np.linalg.norm(rel, axis=1) < obstacle.radius
