@@ -25,6 +25,8 @@ BUILTIN_PLANNERS = {
     "nbs": "nbsdmpc.bargaining:NBSDMPC",
     "decentral": "baselines.decentralized:DecentralizedMPC",
     "central": "baselines.centralized:CentralizedMPC",
+    "scp": "baselines.scp:CentralizedSCP",
+    "dec-scp": "baselines.scp:DecoupledSCP",
 }
 
 

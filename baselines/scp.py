@@ -1,0 +1,372 @@
+"""Sequential convex programming for point-to-point transitions of double integrators (seeds 002/004's
+offline baselines): centralized SCP (Augugliaro, Schoellig, D'Andrea 2012) and decoupled SCP (agents
+one after another against the trajectories already fixed, incremental as in Chen et al. 2015).
+
+Each agent's whole transition over [0, T] is planned at the scenario's dt (K = T / dt steps):
+
+    min  sum_k ||a_i[k]||^2
+    s.t. p[k+1] = p[k] + h v[k] + h^2/2 a[k],  v[k+1] = v[k] + h a[k]      (exact ZOH)
+         p[0] = start, v[0] = 0,  p[K] = goal, v[K] = 0
+         box limits on a, v (per axis) and p (the workspace)
+         ||Theta^-1 (p_i[k] - p_j[k])|| >= r_hard  for every pair and step      (Theta = diag(1, 1, c))
+
+The non-convex collision constraint is replaced, around the previous iterate q, by its supporting
+half-space n^T Theta^-1 (p_i - p_j) >= r_hard with n = Theta^-1 (q_i - q_j) / ||.||: the distance is
+convex, so the half-space lies inside the feasible set and every feasible QP iterate is collision-free
+at the samples. The QPs are solved through CasADi's conic interface (OSQP by default; qpOASES is dense
+and measured much slower on these sparse problems). Iteration 0 is the QP without collision
+constraints. All pairs are constrained, lazily: an iterate's QP holds every (pair, step) that came
+within r_hard + pair_buffer in any earlier iterate, and an iterate only counts as converged when no
+pair at any step is below r_hard - pair_tolerance, so pairs never near each other cost no rows.
+r_hard = d_safe (1 + margin) leaves room for the motion between samples.
+
+Converged = every position moved less than `tolerance` between two iterates and no pair is violated.
+A non-converged SCP (iteration limit or a failed QP) is a failed solve: the agents fly the last
+successful iterate (else they hold their start), counted in `failed_solves` and `solver_failures`.
+The plan is made at step 0 (its wall time is that step's compute time) and flown open loop; the plant
+is the model, so the flown trajectory is the planned one up to the QP's accuracy.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from nbsdmpc.errors import InputError
+from nbsdmpc.fleet import read_table
+from nbsdmpc.planning import StepInfo
+from nbsdmpc.reference import Reference
+from nbsdmpc.scenario import Scenario
+
+QP_SOLVERS = ("osqp", "qpoases")
+
+
+@dataclass(frozen=True)
+class SCPSettings:
+    margin: float = 0.1  # r_hard = d_safe (1 + margin): room for the motion between samples
+    max_iterations: int = 30
+    tolerance: float = 0.01  # m: converged when no position moved more than this between iterates
+    pair_buffer: float = 0.5  # m: (pair, step) rows for every pair that came within r_hard + this
+    pair_tolerance: float = 1e-3  # m: a pair below r_hard - this blocks convergence
+    slack_weight: float = 1e3  # price of one metre of violation of a linearized row
+    qp_solver: str = "osqp"
+    qp_accuracy: float = 1e-6  # OSQP eps_abs = eps_rel
+
+    def check(self, where: str) -> None:
+        if not (self.margin >= 0 and self.max_iterations >= 1 and self.tolerance > 0 and self.pair_buffer >= 0
+                and self.pair_tolerance >= 0 and self.slack_weight > 0 and self.qp_accuracy > 0):
+            raise InputError(f"{where}: expected margin >= 0, max_iterations >= 1, tolerance > 0, "
+                             "pair_buffer >= 0, pair_tolerance >= 0, slack_weight > 0, qp_accuracy > 0")
+        if self.qp_solver not in QP_SOLVERS:
+            raise InputError(f"{where}.qp_solver: expected one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
+
+
+@dataclass(frozen=True)
+class Transition:
+    """What every agent must do: start and goal at rest, K steps of h, limits, workspace, safety."""
+
+    starts: np.ndarray  # (N, 3)
+    goals: np.ndarray  # (N, 3)
+    K: int
+    h: float
+    a_max: float
+    v_max: float
+    lo: np.ndarray
+    hi: np.ndarray
+    scale: np.ndarray  # Theta^-1 diagonal (1, 1, 1/c)
+    r_hard: float
+
+
+@dataclass(frozen=True)
+class SCPResult:
+    """Positions (M, K+1, 3) and accelerations (M, K, 3) of the free agents, and how the SCP went."""
+
+    positions: np.ndarray
+    accelerations: np.ndarray
+    converged: bool
+    iterations: int
+    status: str
+
+
+# ---------------------------------------------------------------- the QP of one SCP iteration
+def _block_dynamics(K: int, h: float) -> sp.csc_matrix:
+    """Equality rows of one agent's ZOH dynamics over z = [p_0..p_K, v_0..v_K, a_0..a_{K-1}]."""
+    I3 = sp.identity(3, format="csc")
+    shift = sp.eye(K, K + 1, k=1) - sp.eye(K, K + 1)  # x[k+1] - x[k]
+    take = sp.eye(K, K + 1)  # x[k]
+    rows_p = sp.hstack([sp.kron(shift, I3), -h * sp.kron(take, I3), -0.5 * h**2 * sp.kron(sp.identity(K), I3)])
+    rows_v = sp.hstack([sp.csc_matrix((3 * K, 3 * (K + 1))), sp.kron(shift, I3), -h * sp.kron(sp.identity(K), I3)])
+    return sp.vstack([rows_p, rows_v]).tocsc()
+
+
+def _to_dm(matrix: sp.spmatrix) -> ca.DM:
+    m = sp.csc_matrix(matrix)
+    m.sort_indices()
+    sparsity = ca.Sparsity(m.shape[0], m.shape[1], m.indptr.tolist(), m.indices.tolist())
+    return ca.DM(sparsity, m.data.tolist())
+
+
+class SCP:
+    """SCP for M free agents against F fixed trajectories (centralized: F = 0; decoupled: M = 1)."""
+
+    def __init__(self, task: Transition, settings: SCPSettings, fixed: np.ndarray):
+        self.task, self.settings = task, settings
+        self.fixed = fixed  # (F, K+1, 3)
+        self.M, K = len(task.starts), task.K
+        self.nz = 9 * K + 6
+        self.lbz, self.ubz = self._bounds()
+        self.dynamics = sp.block_diag([_block_dynamics(K, task.h)] * self.M, format="csc")
+        cost = np.zeros(self.nz)
+        cost[6 * (K + 1):] = 2.0
+        self.H = sp.diags(np.tile(cost, self.M), format="csc")
+        self.rows: set[tuple[int, int, int]] = set()  # (free a, other b, step k); b >= M means fixed b - M
+        self.sidesteps: dict[tuple[int, int], np.ndarray] = {}
+
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        t, K = self.task, self.task.K
+        lb, ub = [], []
+        for s, g in zip(t.starts, t.goals):
+            p_lo, p_hi = np.tile(t.lo, (K + 1, 1)), np.tile(t.hi, (K + 1, 1))
+            p_lo[0], p_hi[0], p_lo[K], p_hi[K] = s, s, g, g
+            v_lo, v_hi = np.full((K + 1, 3), -t.v_max), np.full((K + 1, 3), t.v_max)
+            v_lo[[0, K]], v_hi[[0, K]] = 0.0, 0.0
+            lb.append(np.concatenate([p_lo.ravel(), v_lo.ravel(), np.full(3 * K, -t.a_max)]))
+            ub.append(np.concatenate([p_hi.ravel(), v_hi.ravel(), np.full(3 * K, t.a_max)]))
+        return np.concatenate(lb), np.concatenate(ub)
+
+    def _pos_index(self, agent: int, k: int) -> int:
+        return agent * self.nz + 3 * k
+
+    def _near(self, P: np.ndarray, radius: float) -> set[tuple[int, int, int]]:
+        """(a, b, k) of every free-free and free-fixed pair within `radius` (ellipsoidal) at step k."""
+        s = self.task.scale
+        free = P * s
+        found: set[tuple[int, int, int]] = set()
+        if self.M > 1:
+            diff = free[:, None] - free[None, :]  # (M, M, K+1, 3)
+            a, b, k = np.nonzero(np.triu(np.ones((self.M, self.M), bool), 1)[:, :, None]
+                                 & (np.linalg.norm(diff, axis=3) < radius))
+            found |= set(zip(a.tolist(), b.tolist(), k.tolist()))
+        if len(self.fixed):
+            d = np.linalg.norm(free[:, None] - (self.fixed * s)[None], axis=3)  # (M, F, K+1)
+            a, f, k = np.nonzero(d < radius)
+            found |= set(zip(a.tolist(), (f + self.M).tolist(), k.tolist()))
+        return found
+
+    def _position(self, P: np.ndarray, b: int, k: int) -> np.ndarray:
+        return P[b, k] if b < self.M else self.fixed[b - self.M, k]
+
+    def _collision_rows(self, P: np.ndarray, rng: np.random.Generator) -> tuple[sp.csc_matrix, np.ndarray]:
+        """The linearized rows n^T Theta^-1 (p_a - p_b) >= r_hard around the iterate P."""
+        s, r = self.task.scale, self.task.r_hard
+        rows = sorted(self.rows)
+        data, ri, ci, lower = [], [], [], np.full(len(rows), r)
+        for row, (a, b, k) in enumerate(rows):
+            q = (P[a, k] - self._position(P, b, k)) * s
+            if np.linalg.norm(q) < 1e-6:
+                q = self._sidestep(P, a, b, k, rng)
+            c = q / np.linalg.norm(q) * s
+            ia = self._pos_index(a, k)
+            data += c.tolist()
+            ri += [row] * 3
+            ci += list(range(ia, ia + 3))
+            if b < self.M:
+                ib = self._pos_index(b, k)
+                data += (-c).tolist()
+                ri += [row] * 3
+                ci += list(range(ib, ib + 3))
+            else:
+                lower[row] += c @ self.fixed[b - self.M, k]
+        A = sp.csc_matrix((data, (ri, ci)), shape=(len(rows), self.M * self.nz))
+        return A, lower
+
+    def _sidestep(self, P: np.ndarray, a: int, b: int, k: int, rng: np.random.Generator) -> np.ndarray:
+        """A direction for a coincident pair: fixed per pair and across its relative motion, so the
+        rows of neighbouring steps agree (random per row made the QP infeasible in a symmetric swap)."""
+        if (a, b) not in self.sidesteps:
+            self.sidesteps[(a, b)] = rng.normal(size=3)
+        kk = min(k, self.task.K - 1)
+        rel = (P[a, kk + 1] - P[a, kk]) - (self._position(P, b, kk + 1) - self._position(P, b, kk))
+        d = self.sidesteps[(a, b)]
+        if np.linalg.norm(rel) > 1e-9:
+            d = d - (d @ rel) / (rel @ rel) * rel
+        return d * self.task.scale
+
+    def _solve_qp(self, P: np.ndarray | None, z0: np.ndarray | None, rng: np.random.Generator):
+        """One QP: the dynamics, bounds and the linearized rows, each row with a slack s >= 0 priced
+        w (s + s^2) with w = slack_weight, so a linearization that cannot hold yet (a head-on pair,
+        whose rows flip sign at the crossing) still gives a solution to linearize again. (Without the
+        slack that QP was infeasible; with the L1 term alone OSQP hit its iteration limit.)"""
+        A_c, lower = (self._collision_rows(P, rng) if self.rows
+                      else (sp.csc_matrix((0, self.M * self.nz)), np.zeros(0)))
+        R, n_z, n_eq = len(lower), self.M * self.nz, self.dynamics.shape[0]
+        A = sp.bmat([[self.dynamics, None], [A_c, sp.identity(R)]], format="csc") if R else self.dynamics
+        H = sp.block_diag([self.H, sp.identity(R) * 2 * self.settings.slack_weight], format="csc")
+        lba = np.concatenate([np.zeros(n_eq), lower])
+        uba = np.concatenate([np.zeros(n_eq), np.full(R, np.inf)])
+        H_dm, A_dm = _to_dm(H), _to_dm(A)
+        solver = ca.conic("scp", self.settings.qp_solver, {"h": H_dm.sparsity(), "a": A_dm.sparsity()},
+                          self._qp_options())
+        args = {"h": H_dm, "g": np.concatenate([np.zeros(n_z), np.full(R, self.settings.slack_weight)]),
+                "a": A_dm, "lba": lba, "uba": uba, "lbx": np.concatenate([self.lbz, np.zeros(R)]),
+                "ubx": np.concatenate([self.ubz, np.full(R, np.inf)])}
+        if z0 is not None:
+            args["x0"] = np.concatenate([z0, np.zeros(R)])
+        sol = solver(**args)
+        stats = solver.stats()
+        x = np.asarray(sol["x"]).ravel()
+        ok = bool(stats.get("success")) and bool(np.all(np.isfinite(x)))
+        return x[:n_z], ok, str(stats.get("return_status", ""))
+
+    def _qp_options(self) -> dict:
+        eps = self.settings.qp_accuracy
+        if self.settings.qp_solver == "osqp":
+            return {"print_time": False, "error_on_fail": False,
+                    "osqp": {"verbose": False, "eps_abs": eps, "eps_rel": eps, "max_iter": 20000,
+                             "polish": True}, "warm_start_primal": True}
+        return {"print_time": False, "error_on_fail": False, "printLevel": "none", "sparse": True}
+
+    def _rollout(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Positions and accelerations the plant flies from the QP's accelerations (exact ZOH)."""
+        t, K = self.task, self.task.K
+        acc = np.clip(z.reshape(self.M, self.nz)[:, 6 * (K + 1):].reshape(self.M, K, 3), -t.a_max, t.a_max)
+        p, v = t.starts.copy(), np.zeros_like(t.starts)
+        P = [p]
+        for k in range(K):
+            p = p + t.h * v + 0.5 * t.h**2 * acc[:, k]
+            v = v + t.h * acc[:, k]
+            P.append(p)
+        return np.stack(P, axis=1), acc
+
+    def run(self, rng: np.random.Generator) -> SCPResult:
+        """Iterate the QPs until convergence or the iteration limit."""
+        st = self.settings
+        r = self.task.r_hard
+        z, ok, status = self._solve_qp(None, None, rng)
+        if not ok:
+            return self._hold(f"QP 0 failed: {status}")
+        P, acc = self._rollout(z)
+        for iteration in range(1, st.max_iterations + 1):
+            violated = self._near(P, r - st.pair_tolerance)
+            self.rows |= self._near(P, r + st.pair_buffer)
+            z_new, ok, status = self._solve_qp(P, z, rng)
+            if not ok:
+                return SCPResult(P, acc, False, iteration, f"QP {iteration} failed: {status}")
+            P_new, acc_new = self._rollout(z_new)
+            change = float(np.max(np.abs(P_new - P)))
+            z, P, acc = z_new, P_new, acc_new
+            if change < st.tolerance and not violated and not self._near(P, r - st.pair_tolerance):
+                return SCPResult(P, acc, True, iteration, "converged")
+        return SCPResult(P, acc, False, st.max_iterations, "iteration limit")
+
+    def _hold(self, status: str) -> SCPResult:
+        t = self.task
+        P = np.repeat(t.starts[:, None], t.K + 1, axis=1)
+        return SCPResult(P, np.zeros((self.M, t.K, 3)), False, 0, status)
+
+
+# ---------------------------------------------------------------- the planners
+class _OfflineSCP:
+    """Plans the whole transition at step 0, then flies it open loop (zero acceleration afterwards)."""
+
+    name = "scp"
+
+    def __init__(self, **overrides):
+        overrides.pop("workers", None)  # one process: the QPs are solved one after another
+        self.overrides = overrides
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        where = f"{scenario.source}: planner.{self.name}"
+        defaults = {f: getattr(SCPSettings, f) for f in SCPSettings.__dataclass_fields__}
+        table = {**scenario.planner_settings(self.name), **self.overrides}
+        table.pop("workers", None)
+        self.settings = SCPSettings(**read_table(table, defaults, where))
+        self.settings.check(where)
+        self.task = transition(scenario, reference, self.settings)
+        self.scenario, self.rng = scenario, rng
+        self.acc: np.ndarray | None = None
+        self.plan: np.ndarray | None = None
+
+    def close(self) -> None:
+        pass
+
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        start = time.perf_counter()
+        n, H = self.scenario.n_agents, self.scenario.horizon
+        agent_s, failures, failed = np.zeros(n), 0, 0
+        if self.acc is None:
+            self.plan, self.acc, agent_s, failures, failed = self._plan()
+        u = self.acc[:, k] if k < self.task.K else np.zeros((n, 3))
+        steps = np.minimum(np.arange(k, k + H + 1), self.task.K)
+        elapsed = time.perf_counter() - start
+        if k > 0:
+            agent_s = np.full(n, elapsed / n)
+        return u, StepInfo(elapsed, agent_s, failures, self.plan[:, steps].copy(), failed_solves=failed)
+
+    def _plan(self):
+        raise NotImplementedError
+
+
+class CentralizedSCP(_OfflineSCP):
+    """The planner `scp`: all agents' trajectories in one QP per iteration."""
+
+    name = "scp"
+
+    def _plan(self):
+        start = time.perf_counter()
+        result = SCP(self.task, self.settings, np.zeros((0, self.task.K + 1, 3))).run(self.rng)
+        n = len(self.task.starts)
+        self.iterations, self.status = result.iterations, result.status
+        failed = int(not result.converged)
+        elapsed = time.perf_counter() - start
+        return result.positions, result.accelerations, np.full(n, elapsed / n), n * failed, failed
+
+
+class DecoupledSCP(_OfflineSCP):
+    """The planner `dec-scp`: agent i's SCP against the fixed trajectories of agents 0..i-1."""
+
+    name = "dec-scp"
+
+    def _plan(self):
+        t = self.task
+        n = len(t.starts)
+        P, acc = np.zeros((n, t.K + 1, 3)), np.zeros((n, t.K, 3))
+        agent_s, failed, statuses = np.zeros(n), 0, []
+        for i in range(n):
+            start = time.perf_counter()
+            one = Transition(t.starts[i:i + 1], t.goals[i:i + 1], t.K, t.h, t.a_max, t.v_max, t.lo, t.hi,
+                             t.scale, t.r_hard)
+            result = SCP(one, self.settings, P[:i]).run(self.rng)
+            P[i], acc[i] = result.positions[0], result.accelerations[0]
+            failed += int(not result.converged)
+            statuses.append(result.status)
+            agent_s[i] = time.perf_counter() - start
+        self.status = statuses
+        return P, acc, agent_s, failed, failed
+
+
+def transition(scenario: Scenario, reference: Reference, settings: SCPSettings) -> Transition:
+    """The point-to-point task of a double-integrator scenario with one non-spinning keyframe.
+
+    T is the keyframe's arrival when its leg is timed (arrive > depart), else the scenario's duration
+    (a `step` leg: the goal is the reference from the start and the drones have the whole run)."""
+    where = f"{scenario.source}"
+    if scenario.model_name != "double_integrator":
+        raise InputError(f"{where}: model: SCP plans double integrators; expected model = \"double_integrator\"")
+    if len(reference.legs) != 1 or reference.legs[0].target.spin != 0:
+        raise InputError(f"{where}: show: SCP plans one point-to-point transition; expected one [[show]] "
+                         "keyframe without spin")
+    if scenario.obstacles:
+        raise InputError(f"{where}: obstacles: SCP here has no obstacle constraints; expected none")
+    leg = reference.legs[0]
+    horizon_t = leg.arrive if leg.arrive > leg.depart else scenario.duration
+    K = max(int(round(horizon_t / scenario.dt)), 1)
+    model = scenario.make_model()
+    goals = leg.target.at(np.array([leg.arrive]))[0]
+    return Transition(scenario.starts.copy(), goals, K, scenario.dt, float(model.limits["a_max"]),
+                      float(model.limits["v_max"]), scenario.workspace_min, scenario.workspace_max,
+                      np.array([1.0, 1.0, 1.0 / scenario.downwash]), scenario.d_safe * (1 + settings.margin))
