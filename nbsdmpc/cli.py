@@ -42,6 +42,17 @@ def _seed(text: str) -> int:
     return value
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    """An argparse type: comma-separated fleet sizes >= 1."""
+    try:
+        sizes = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        sizes = ()
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 1, got {text!r}")
+    return sizes
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nbsdmpc", description="Formation changes of drone swarms with NBS-DMPC.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -68,6 +79,18 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
 
+    sweep = sub.add_parser("sweep", help="success rate, computation time and length over fleet sizes and trials")
+    sweep.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
+    sweep.add_argument("--planner", default=DEFAULT_PLANNER, help=f"planner name (default {DEFAULT_PLANNER})")
+    sweep.add_argument("--agents", type=_sizes, help="comma-separated fleet sizes (default the scenario's)")
+    sweep.add_argument("--trials", type=_integer(1), default=10, help="trials per fleet size (default 10)")
+    sweep.add_argument("--executor", default="process", help="process (default), serial or ray")
+    sweep.add_argument("--address", help="Ray cluster address (default: a local Ray)")
+    sweep.add_argument("--out", type=Path, help="sweep directory (default runs/sweep-<scenario>-<planner>)")
+    sweep.add_argument("--seed", type=_seed, help="base seed (default the scenario's); trial t uses base + t")
+    sweep.add_argument("--workers", type=_integer(0), default=0, help="parallel trials (0 = one per core)")
+    sweep.add_argument("--keep-runs", action="store_true", help="keep every trial's run directory under runs/")
+
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
@@ -75,7 +98,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios}
+        commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios,
+                    "sweep": cmd_sweep}
         return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
@@ -137,6 +161,28 @@ def cmd_compare(args) -> int:
                   f"collisions {row['collision_rate_pct']:.1f} %, {row['compute_time_per_step_s']:.3f} s/step, "
                   f"success {row['success']}")
     return EXIT_OK if all(r.get("success") for r in rows.values()) else EXIT_FAILED
+
+
+def cmd_sweep(args) -> int:
+    from . import scenario
+    from .sweep import SweepConfig, sweep
+
+    agents = args.agents or (scenario.load(args.scenario, seed=args.seed).n_agents,)
+    name = Path(args.scenario).stem
+    out = args.out or Path("runs") / f"sweep-{name}-{args.planner}"
+    config = SweepConfig(args.scenario, args.planner, agents, args.trials, args.executor, args.address, out,
+                         args.seed, args.workers, args.keep_runs)
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        sweep(config)
+    except KeyboardInterrupt:
+        print(f"interrupted; {out}/sweep.csv holds the finished trials (run again to resume)", file=sys.stderr)
+        return EXIT_FAILED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    print(f"wrote {out}/sweep.md, sweep.csv, sweep.png")
+    print((out / "sweep.md").read_text())
+    return EXIT_OK
 
 
 def cmd_check(args) -> int:

@@ -1,0 +1,366 @@
+"""`nbsdmpc sweep`: success rate, computation time and path length over fleet sizes and random trials.
+
+Trial t of fleet size N runs the scenario with N drones and seed = base seed + t (so random starts and
+goals differ per trial and every trial is reproducible), through `simulate` and the run-directory
+writer, so its figures come from the continuous-time checker. Success is the seeds' definition (Luis &
+Schoellig's scripts): every drone within 5 cm of its goal at the end, no ellipsoidal distance below
+r_min - 0.05 m in continuous time, and no failed solve. Computation time is the planner's wall time
+summed over the whole transition. Rows go to sweep.csv as trials finish (the file is rewritten
+atomically, sorted by N and trial); a trial that raises is a failed row with its error. A sweep
+restarted on the same directory skips the trials its sweep.csv already holds.
+
+Executors: `process` (default; worker processes, never threads: Ipopt is not thread-safe), `serial`
+(in this process) and `ray` (Ray tasks; optional extra). Each trial runs its planner in one process
+(planner option workers = 1): the trials are the parallel unit.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from .errors import InputError, did_you_mean
+from .files import atomic_open
+
+EXECUTORS = ("process", "serial", "ray")
+GOAL_TOLERANCE_M = 0.05  # the seeds' "within 5 cm of its goal"
+SEPARATION_SLACK_M = 0.05  # the seeds' "no distance below r_min - 0.05"
+COLUMNS = ("scenario", "planner", "n_agents", "trial", "seed", "success", "arrived", "safe",
+           "failed_solves", "min_separation_m", "final_error_max_m", "total_length_m", "energy_kj",
+           "compute_time_s", "wall_time_s", "error")
+TIME_COLUMNS = ("compute_time_s", "wall_time_s")
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """One trial, picklable for worker processes and Ray tasks."""
+
+    scenario: str  # a file path or a built-in name
+    planner: str
+    n_agents: int
+    trial: int
+    seed: int
+    run_dir: str | None  # keep the run directory here; None: a temporary one, removed afterwards
+
+
+def run_trial(spec: TrialSpec) -> dict:
+    """Simulate, write and check one trial; any exception becomes a failed row carrying the error."""
+    from . import rundir, scenario
+    from .planning import make_planner
+    from .simulate import simulate
+
+    start = time.perf_counter()
+    row = {"scenario": spec.scenario, "planner": spec.planner, "n_agents": spec.n_agents, "trial": spec.trial,
+           "seed": spec.seed}
+    out = Path(spec.run_dir) if spec.run_dir else Path(tempfile.mkdtemp(prefix="nbsdmpc-trial-"))
+    try:
+        sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed)
+        result = simulate(sc, make_planner(spec.planner, workers=1), progress=False)
+        values, report = rundir.write(result, out)
+        row.update(_figures(sc, result, values, report))
+        row["error"] = ""
+    except Exception as exc:  # recorded, never lost: the sweep goes on
+        row.update(success=False, error=_one_line(exc))
+    finally:
+        if spec.run_dir is None:
+            shutil.rmtree(out, ignore_errors=True)
+    row["wall_time_s"] = time.perf_counter() - start
+    return _complete(row)
+
+
+def _figures(sc, result, values: dict, report) -> dict:
+    """The sweep's columns of one finished run."""
+    from .metrics import path_lengths
+
+    failed = int(values["failed_local_solves"]) + int(values["solver_failures"])
+    final = float(values["final_tracking_error_max_m"])
+    min_sep = report.min_separation_m
+    arrived = bool(result.complete and final <= GOAL_TOLERANCE_M)
+    safe = bool(min_sep >= sc.d_safe - SEPARATION_SLACK_M)
+    return {"success": arrived and safe and failed == 0, "arrived": arrived, "safe": safe,
+            "failed_solves": failed, "min_separation_m": float(min_sep) if math.isfinite(min_sep) else "",
+            "final_error_max_m": final, "total_length_m": float(path_lengths(result).sum()),
+            "energy_kj": float(values["energy_kj"]),
+            "compute_time_s": float(sum(i.compute_time_s for i in result.infos))}
+
+
+def _one_line(exc: BaseException) -> str:
+    last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+    where = f" at {Path(last[0].filename).name}:{last[0].lineno}" if last else ""
+    return f"{type(exc).__name__}: {exc}{where}".replace("\n", " ")
+
+
+def _complete(row: dict) -> dict:
+    return {c: row.get(c, "") for c in COLUMNS}
+
+
+# ---------------------------------------------------------------- the CSV: resume and atomic rewrites
+def read_rows(path: Path, scenario: str, planner: str) -> list[dict]:
+    """The rows of an earlier sweep in the same directory (same scenario and planner), else []."""
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        if tuple(reader.fieldnames or ()) != COLUMNS:
+            raise InputError(f"{path}: not a sweep.csv of this version; expected the header {','.join(COLUMNS)}")
+        rows = list(reader)
+    for row in rows:
+        if row["scenario"] != scenario or row["planner"] != planner:
+            raise InputError(f"{path}: holds a sweep of {row['scenario']} with {row['planner']}; expected "
+                             f"{scenario} with {planner} (use another --out)")
+        row["n_agents"], row["trial"] = int(row["n_agents"]), int(row["trial"])
+    return rows
+
+
+def write_rows(path: Path, rows: list[dict]) -> None:
+    with atomic_open(path) as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for row in sorted(rows, key=lambda r: (int(r["n_agents"]), int(r["trial"]))):
+            writer.writerow({c: _cell(row[c]) for c in COLUMNS})
+
+
+def _cell(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:.10g}"
+    return str(value)
+
+
+# ---------------------------------------------------------------- executors
+def _serial(specs: list[TrialSpec], workers: int, address: str | None):
+    for spec in specs:
+        yield run_trial(spec)
+
+
+def _process(specs: list[TrialSpec], workers: int, address: str | None):
+    """Worker processes (fork where available, like nbsdmpc.parallel); a worker that dies is a row."""
+    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        futures = {pool.submit(run_trial, spec): spec for spec in specs}
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except Exception as exc:  # BrokenProcessPool: the worker crashed (e.g. a solver segfault)
+                yield _crashed(futures[future], exc)
+
+
+def _ray(specs: list[TrialSpec], workers: int, address: str | None):
+    """Ray tasks, local by default or on the cluster at `address`; our packages ship as py_modules."""
+    try:
+        import ray
+    except ImportError:
+        raise InputError("--executor ray: Ray is not installed; expected `pip install \"nbsdmpc[ray]\"`") from None
+    import baselines
+
+    import nbsdmpc
+    started = not ray.is_initialized()
+    if started:
+        modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]
+        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                 log_to_driver=False, runtime_env={"py_modules": modules})
+    try:
+        task = ray.remote(num_cpus=1)(run_trial)
+        pending = {task.remote(spec): spec for spec in specs}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            spec = pending.pop(done[0])
+            try:
+                yield ray.get(done[0])
+            except Exception as exc:  # the task's worker died
+                yield _crashed(spec, exc)
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _crashed(spec: TrialSpec, exc: BaseException) -> dict:
+    row = {**asdict(spec), "success": False, "error": f"worker died: {_one_line(exc)}"}
+    return _complete(row)
+
+
+RUNNERS = {"serial": _serial, "process": _process, "ray": _ray}
+
+
+# ---------------------------------------------------------------- the sweep
+@dataclass(frozen=True)
+class SweepConfig:
+    scenario: str
+    planner: str
+    agents: tuple[int, ...]
+    trials: int
+    executor: str = "process"
+    address: str | None = None
+    out: Path = Path("runs/sweep")
+    seed: int | None = None  # base seed; None: the scenario file's
+    workers: int = 0  # parallel trials (0 = one per core)
+    keep_runs: bool = False  # keep every trial's run directory under out/runs/
+    progress: bool | None = None  # tqdm bar; None: on a TTY
+
+
+def sweep(config: SweepConfig) -> list[dict]:
+    """Run the trials not yet in out/sweep.csv, then write sweep.md and sweep.png; returns all rows."""
+    base_seed = _validate(config)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / "sweep.csv"
+    rows = read_rows(csv_path, config.scenario, config.planner)
+    done = {(r["n_agents"], r["trial"]) for r in rows}
+    specs = [TrialSpec(config.scenario, config.planner, n, t, base_seed + t,
+                       str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
+             for n in config.agents for t in range(config.trials) if (n, t) not in done]
+    workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
+    show = sys.stderr.isatty() if config.progress is None else config.progress
+    try:
+        with tqdm(total=len(specs), desc=f"sweep {config.planner}", unit="trial", disable=not show) as bar:
+            for row in RUNNERS[config.executor](specs, workers, config.address):
+                rows.append(row)
+                write_rows(csv_path, rows)
+                bar.update()
+    finally:
+        wanted = [r for r in rows if r["n_agents"] in config.agents and r["trial"] < config.trials]
+        summary = summarize(wanted, config.agents)
+        _write_report(out, config, base_seed, summary, wanted)
+    return wanted
+
+
+def _validate(config: SweepConfig) -> int:
+    """Bad input fails before any trial: scenario (at every N), planner, executor; returns the base seed."""
+    from . import scenario
+    from .planning import planner_names
+
+    if config.executor not in EXECUTORS:
+        raise InputError(f"--executor: unknown executor \"{config.executor}\""
+                         f"{did_you_mean(config.executor, EXECUTORS)}; expected one of {', '.join(EXECUTORS)}")
+    names = planner_names()
+    if config.planner not in names:
+        raise InputError(f"--planner: unknown planner \"{config.planner}\"{did_you_mean(config.planner, names)}; "
+                         f"expected one of {', '.join(names)}")
+    if not config.agents or len(set(config.agents)) != len(config.agents) or min(config.agents) < 1:
+        raise InputError(f"--agents: expected distinct fleet sizes >= 1, got {list(config.agents)}")
+    if config.trials < 1:
+        raise InputError(f"--trials: expected an integer >= 1, got {config.trials}")
+    if config.address and config.executor != "ray":
+        raise InputError("--address: only with --executor ray")
+    base = None
+    for n in config.agents:
+        sc = scenario.load(config.scenario, n_agents=n, seed=config.seed)
+        base = sc.seed
+    if base + config.trials > 2**32:
+        raise InputError(f"--seed: base seed {base} + {config.trials} trials exceeds 2^32")
+    out = Path(config.out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
+    return base
+
+
+# ---------------------------------------------------------------- summary, sweep.md, sweep.png
+def summarize(rows: list[dict], agents: tuple[int, ...]) -> list[dict]:
+    """Per fleet size: trials, success / arrived / safe rates, failed solves, errors, means."""
+    out = []
+    for n in agents:
+        group = [r for r in rows if r["n_agents"] == n]
+        if not group:
+            continue
+        ran = [r for r in group if not r["error"]]
+
+        def mean(key, rs=ran):
+            values = [float(r[key]) for r in rs if r[key] not in ("", None)]
+            return float(np.mean(values)) if values else None
+
+        out.append({
+            "n_agents": n, "trials": len(group), "errors": len(group) - len(ran),
+            "success_pct": 100.0 * sum(_true(r["success"]) for r in group) / len(group),
+            "arrived_pct": 100.0 * sum(_true(r["arrived"]) for r in group) / len(group),
+            "safe_pct": 100.0 * sum(_true(r["safe"]) for r in group) / len(group),
+            "failed_solve_trials": sum(int(r["failed_solves"] or 0) > 0 for r in ran),
+            "compute_time_s": mean("compute_time_s"),
+            "compute_time_std_s": float(np.std([float(r["compute_time_s"]) for r in ran])) if ran else None,
+            "total_length_m": mean("total_length_m"), "energy_kj": mean("energy_kj"),
+            "min_separation_m": mean("min_separation_m"),
+            "worst_separation_m": min((float(r["min_separation_m"]) for r in ran if r["min_separation_m"] != ""),
+                                      default=None),
+        })
+    return out
+
+
+def _true(value) -> bool:
+    return value is True or value == "true"
+
+
+def _fmt(value, pattern: str) -> str:
+    return "–" if value is None else pattern.format(value)
+
+
+def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[dict], rows: list[dict]) -> None:
+    from .rundir import atomic_write_text, versions
+
+    v = versions()
+    lines = [
+        f"# Sweep: {config.scenario} with {config.planner}", "",
+        f"- Fleet sizes {', '.join(map(str, config.agents))}; {config.trials} trials each, trial t with seed "
+        f"{base_seed} + t; executor `{config.executor}`; written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}.",
+        f"- Machine: {v['processor']}, {v['cpu_count']} cores, {v['platform']}; Python {v['python']}, "
+        f"CasADi {v['casadi']}, nbsdmpc {v['nbsdmpc']}.",
+        f"- Success (seeds 002/004): every drone within {GOAL_TOLERANCE_M * 100:.0f} cm of its goal at the end, "
+        f"no ellipsoidal distance below r_min − {SEPARATION_SLACK_M} m in continuous time (the checker), "
+        "and no failed solve. Computation time: the planner's wall time summed over the transition "
+        "(trials running in parallel share the cores, so it is an upper bound). Total length: Σ‖Δp‖ over "
+        "the fleet.", "",
+        "| N | trials | success (%) | arrived (%) | safe (%) | trials with failed solves | errors | "
+        "computation time (s) | total length (m) | energy (kJ) | min separation mean / worst (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in summary:
+        lines.append(
+            f"| {s['n_agents']} | {s['trials']} | {s['success_pct']:.0f} | {s['arrived_pct']:.0f} | "
+            f"{s['safe_pct']:.0f} | {s['failed_solve_trials']} | {s['errors']} | "
+            f"{_fmt(s['compute_time_s'], '{:.2f}')} ± {_fmt(s['compute_time_std_s'], '{:.2f}')} | "
+            f"{_fmt(s['total_length_m'], '{:.1f}')} | {_fmt(s['energy_kj'], '{:.3f}')} | "
+            f"{_fmt(s['min_separation_m'], '{:.3f}')} / {_fmt(s['worst_separation_m'], '{:.3f}')} |")
+    errors = [r for r in rows if r["error"]]
+    if errors:
+        lines += ["", "Trials that raised:", ""]
+        lines += [f"- N = {r['n_agents']}, trial {r['trial']}: {r['error']}" for r in errors[:20]]
+    if summary:
+        lines += ["", "![success rate, computation time and total length per N](sweep.png)"]
+    atomic_write_text(out / "sweep.md", "\n".join(lines) + "\n")
+    if summary:
+        _plot(summary, config, out / "sweep.png")
+
+
+def _plot(summary: list[dict], config: SweepConfig, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [s["n_agents"] for s in summary]
+    panels = [("success_pct", "success (%)"), ("compute_time_s", "computation time (s)"),
+              ("total_length_m", "total length (m)")]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
+    for ax, (key, label) in zip(axes, panels):
+        ax.plot(n, [np.nan if s[key] is None else s[key] for s in summary], "o-")
+        ax.set_xlabel("N (drones)")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylim(-5, 105)
+    fig.suptitle(f"{config.scenario} — {config.planner}")
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
