@@ -123,7 +123,9 @@ class SCP:
         cost = np.zeros(self.nz)
         cost[6 * (K + 1):] = 2.0
         self.H = sp.diags(np.tile(cost, self.M), format="csc")
-        self.rows: set[tuple[int, int, int]] = set()  # (free a, other b, step k); b >= M means fixed b - M
+        self.rows: dict[tuple[int, int, int], None] = {}  # (free a, other b, step k), b >= M: fixed b - M;
+        # insertion-ordered, rows only added, so the previous QP's solution and duals warm-start the next
+        self.warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.sidesteps: dict[tuple[int, int], np.ndarray] = {}
 
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -163,7 +165,7 @@ class SCP:
     def _collision_rows(self, P: np.ndarray, rng: np.random.Generator) -> tuple[sp.csc_matrix, np.ndarray]:
         """The linearized rows n^T Theta^-1 (p_a - p_b) >= r_hard around the iterate P."""
         s, r = self.task.scale, self.task.r_hard
-        rows = sorted(self.rows)
+        rows = list(self.rows)
         data, ri, ci, lower = [], [], [], np.full(len(rows), r)
         for row, (a, b, k) in enumerate(rows):
             q = (P[a, k] - self._position(P, b, k)) * s
@@ -214,12 +216,17 @@ class SCP:
         args = {"h": H_dm, "g": np.concatenate([np.zeros(n_z), np.full(R, self.settings.slack_weight)]),
                 "a": A_dm, "lba": lba, "uba": uba, "lbx": np.concatenate([self.lbz, np.zeros(R)]),
                 "ubx": np.concatenate([self.ubz, np.full(R, np.inf)])}
-        if z0 is not None:
-            args["x0"] = np.concatenate([z0, np.zeros(R)])
+        if self.warm is not None:
+            x, lam_x, lam_a = self.warm
+            new = R - (len(x) - n_z)
+            args.update(x0=np.concatenate([x, np.zeros(new)]), lam_x0=np.concatenate([lam_x, np.zeros(new)]),
+                        lam_a0=np.concatenate([lam_a, np.zeros(new)]))
         sol = solver(**args)
         stats = solver.stats()
         x = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success")) and bool(np.all(np.isfinite(x)))
+        if ok:
+            self.warm = (x, np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_a"]).ravel())
         return x[:n_z], ok, str(stats.get("return_status", ""))
 
     def _qp_options(self) -> dict:
@@ -227,7 +234,7 @@ class SCP:
         if self.settings.qp_solver == "osqp":
             return {"print_time": False, "error_on_fail": False,
                     "osqp": {"verbose": False, "eps_abs": eps, "eps_rel": eps, "max_iter": 20000,
-                             "polish": True}, "warm_start_primal": True}
+                             "polish": True}, "warm_start_primal": True, "warm_start_dual": True}
         return {"print_time": False, "error_on_fail": False, "printLevel": "none", "sparse": True}
 
     def _rollout(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -252,7 +259,7 @@ class SCP:
         P, acc = self._rollout(z)
         for iteration in range(1, st.max_iterations + 1):
             violated = self._near(P, r - st.pair_tolerance)
-            self.rows |= self._near(P, r + st.pair_buffer)
+            self.rows.update(dict.fromkeys(sorted(self._near(P, r + st.pair_buffer) - self.rows.keys())))
             z_new, ok, status = self._solve_qp(P, z, rng)
             if not ok:
                 return SCPResult(P, acc, False, iteration, f"QP {iteration} failed: {status}")

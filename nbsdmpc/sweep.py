@@ -161,11 +161,8 @@ def _process(specs: list[TrialSpec], workers: int, address: str | None):
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
     """Ray tasks, local by default or on the cluster at `address`; our packages ship as py_modules."""
-    try:
-        import ray
-    except ImportError:
-        raise InputError("--executor ray: Ray is not installed; expected `pip install \"nbsdmpc[ray]\"`") from None
     import baselines
+    import ray
 
     import nbsdmpc
     started = not ray.is_initialized()
@@ -256,6 +253,11 @@ def _validate(config: SweepConfig) -> int:
         raise InputError(f"--trials: expected an integer >= 1, got {config.trials}")
     if config.address and config.executor != "ray":
         raise InputError("--address: only with --executor ray")
+    if config.executor == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise InputError("--executor ray: Ray is not installed; expected `pip install \"nbsdmpc[ray]\"`") from None
     base = None
     for n in config.agents:
         sc = scenario.load(config.scenario, n_agents=n, seed=config.seed)
