@@ -13,12 +13,17 @@ Each agent's whole transition over [0, T] is planned at the scenario's dt (K = T
 The non-convex collision constraint is replaced, around the previous iterate q, by its supporting
 half-space n^T Theta^-1 (p_i - p_j) >= r_hard with n = Theta^-1 (q_i - q_j) / ||.||: the distance is
 convex, so the half-space lies inside the feasible set and every feasible QP iterate is collision-free
-at the samples. The QPs are solved through CasADi's conic interface (OSQP by default; qpOASES is dense
-and measured much slower on these sparse problems). Iteration 0 is the QP without collision
-constraints. All pairs are constrained, lazily: an iterate's QP holds every (pair, step) that came
-within r_hard + pair_buffer in any earlier iterate, and an iterate only counts as converged when no
-pair at any step is below r_hard - pair_tolerance, so pairs never near each other cost no rows.
-r_hard = d_safe (1 + margin) leaves room for the motion between samples.
+at the samples. The QPs are solved through CasADi's conic interface with PIQP (sparse interior point)
+by default. Measured on random_transition (shared 2-core machine, whole plan): N = 10 scp 1.5 s with
+PIQP, 2.9 s with OSQP; N = 20 scp 2.7 s vs 5.8 s, dec-scp 1.2 s vs 2.1 s; qpOASES (dense active set)
+had not finished dec-scp at N = 10 after 4 min (OSQP: 3 s). `qp_solver` picks osqp, piqp or qpoases.
+Iteration 0 is the QP without collision constraints. All pairs are constrained, lazily: an iterate's
+QP holds every (pair, step) that came within r_hard + pair_buffer in any earlier iterate, and an
+iterate only counts as converged when no pair at any step is below r_hard - pair_tolerance, so pairs
+never near each other cost no rows. (pair_buffer 0.5 instead of 0.1 made scp at N = 10 take 40 s
+instead of 1.5 s: every coupling row adds fill-in to the KKT factorization.) Each linearized row has
+a priced slack (see SCP._solve_qp). r_hard = d_safe (1 + margin) leaves room for the motion between
+samples.
 
 Converged = every position moved less than `tolerance` between two iterates and no pair is violated.
 A non-converged SCP (iteration limit or a failed QP) is a failed solve: the agents fly the last
@@ -42,7 +47,7 @@ from nbsdmpc.planning import StepInfo
 from nbsdmpc.reference import Reference
 from nbsdmpc.scenario import Scenario
 
-QP_SOLVERS = ("osqp", "qpoases")
+QP_SOLVERS = ("osqp", "piqp", "qpoases")
 
 
 @dataclass(frozen=True)
@@ -50,11 +55,11 @@ class SCPSettings:
     margin: float = 0.1  # r_hard = d_safe (1 + margin): room for the motion between samples
     max_iterations: int = 30
     tolerance: float = 0.01  # m: converged when no position moved more than this between iterates
-    pair_buffer: float = 0.5  # m: (pair, step) rows for every pair that came within r_hard + this
+    pair_buffer: float = 0.1  # m: (pair, step) rows for every pair that came within r_hard + this
     pair_tolerance: float = 1e-3  # m: a pair below r_hard - this blocks convergence
     slack_weight: float = 10.0  # price of one metre of violation of a linearized row
-    qp_solver: str = "osqp"
-    qp_accuracy: float = 1e-4  # OSQP eps_abs = eps_rel (polished afterwards)
+    qp_solver: str = "piqp"  # measured fastest: see the module docstring
+    qp_accuracy: float = 1e-4  # OSQP only: eps_abs = eps_rel (polished afterwards)
 
     def check(self, where: str) -> None:
         if not (self.margin >= 0 and self.max_iterations >= 1 and self.tolerance > 0 and self.pair_buffer >= 0
@@ -235,6 +240,8 @@ class SCP:
             return {"print_time": False, "error_on_fail": False,
                     "osqp": {"verbose": False, "eps_abs": eps, "eps_rel": eps, "max_iter": 20000,
                              "polish": True}, "warm_start_primal": True, "warm_start_dual": True}
+        if self.settings.qp_solver == "piqp":
+            return {"print_time": False, "error_on_fail": False}
         return {"print_time": False, "error_on_fail": False, "printLevel": "none", "sparse": True}
 
     def _rollout(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
