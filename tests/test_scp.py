@@ -73,3 +73,9 @@ def test_bad_settings_and_models_are_input_errors(crossing, tmp_path):
     uni = scenario.load(write(tmp_path, TINY_UNICYCLE, "uni.toml"))
     with pytest.raises(InputError, match="double_integrator"):
         simulate(uni, make_planner("scp"), progress=False)
+
+
+def test_osqp_and_piqp_converge_to_the_same_plan(crossing):
+    sc = scenario.load(crossing)
+    plans = [simulate(sc, make_planner("scp", qp_solver=s), progress=False).positions for s in ("piqp", "osqp")]
+    assert np.abs(plans[0] - plans[1]).max() < 0.01
