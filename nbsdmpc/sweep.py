@@ -21,6 +21,7 @@ import math
 import multiprocessing as mp
 import os
 import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -69,6 +70,8 @@ def run_trial(spec: TrialSpec) -> dict:
     try:
         sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed)
         result = simulate(sc, make_planner(spec.planner, workers=1), progress=False)
+        if not result.complete:  # Ctrl-C inside the trial: stop the sweep, the trial stays to do
+            raise KeyboardInterrupt
         values, report = rundir.write(result, out)
         row.update(_figures(sc, result, values, report))
         row["error"] = ""
@@ -150,13 +153,27 @@ def _serial(specs: list[TrialSpec], workers: int, address: str | None):
 def _process(specs: list[TrialSpec], workers: int, address: str | None):
     """Worker processes (fork where available, like nbsdmpc.parallel); a worker that dies is a row."""
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
+    try:
         futures = {pool.submit(run_trial, spec): spec for spec in specs}
         for future in as_completed(futures):
             try:
-                yield future.result()
+                row = future.result()
             except Exception as exc:  # BrokenProcessPool: the worker crashed (e.g. a solver segfault)
-                yield _crashed(futures[future], exc)
+                row = _crashed(futures[future], exc)
+            yield row
+    finally:  # also on Ctrl-C in the parent: drop the queued trials, stop the running ones
+        processes = list(getattr(pool, "_processes", {}).values())
+        pool.shutdown(wait=False, cancel_futures=True)
+        for proc in processes:
+            if proc.is_alive():
+                proc.terminate()
+
+
+def _worker_init() -> None:
+    """Workers leave Ctrl-C and SIGTERM to the parent, which stops them (the CLI's handlers are inherited)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
