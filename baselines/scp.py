@@ -378,7 +378,7 @@ def transition(scenario: Scenario, reference: Reference, settings: SCPSettings) 
         raise InputError(f"{where}: obstacles: SCP here has no obstacle constraints; expected none")
     leg = reference.legs[0]
     horizon_t = leg.arrive if leg.arrive > leg.depart else scenario.duration
-    K = max(int(round(horizon_t / scenario.dt)), 1)
+    K = max(round(horizon_t / scenario.dt), 1)
     model = scenario.make_model()
     goals = leg.target.at(np.array([leg.arrive]))[0]
     return Transition(scenario.starts.copy(), goals, K, scenario.dt, float(model.limits["a_max"]),

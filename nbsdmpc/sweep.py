@@ -178,9 +178,9 @@ def _worker_init() -> None:
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
     """Ray tasks, local by default or on the cluster at `address`; our packages ship as py_modules."""
-    import baselines
     import ray
 
+    import baselines
     import nbsdmpc
     started = not ray.is_initialized()
     if started:

@@ -39,6 +39,7 @@ def test_crossing_reaches_goals_without_collision(tmp_path, name, n):
     straight = result.positions[0] + 0.5 * (result.references[-1] - result.positions[0])  # all meet at 0
     assert np.linalg.norm(straight[0] - straight[1]) < 1e-9  # the problem really is a head-on conflict
     assert values["failed_local_solves"] == 0 and values["solver_failures"] == 0
+    assert set(np.atleast_1d(planner.status)) == {"converged"}
     assert values["final_tracking_error_max_m"] < 0.05
     assert report.ok, report.worst().describe()  # continuous time, at d_safe, limits and workspace
     assert report.min_separation_m >= sc.d_safe

@@ -5,7 +5,8 @@ import sys
 
 import pytest
 
-from nbsdmpc import cli, sweep as sweep_mod
+from nbsdmpc import cli
+from nbsdmpc import sweep as sweep_mod
 from nbsdmpc.errors import InputError
 from nbsdmpc.sweep import TIME_COLUMNS, SweepConfig, sweep
 from tests.conftest import TINY_UNICYCLE, write
