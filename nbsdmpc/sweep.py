@@ -41,8 +41,8 @@ GOAL_TOLERANCE_M = 0.05  # the seeds' "within 5 cm of its goal"
 SEPARATION_SLACK_M = 0.05  # the seeds' "no distance below r_min - 0.05"
 COLUMNS = ("scenario", "planner", "n_agents", "trial", "seed", "success", "arrived", "safe",
            "failed_solves", "min_separation_m", "final_error_max_m", "total_length_m", "energy_kj",
-           "compute_time_s", "wall_time_s", "error")
-TIME_COLUMNS = ("compute_time_s", "wall_time_s")
+           "compute_time_s", "cpu_time_s", "wall_time_s", "error")
+TIME_COLUMNS = ("compute_time_s", "cpu_time_s", "wall_time_s")
 
 
 @dataclass(frozen=True)
@@ -63,16 +63,18 @@ def run_trial(spec: TrialSpec) -> dict:
     from .planning import make_planner
     from .simulate import simulate
 
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     row = {"scenario": spec.scenario, "planner": spec.planner, "n_agents": spec.n_agents, "trial": spec.trial,
            "seed": spec.seed}
     out = Path(spec.run_dir) if spec.run_dir else Path(tempfile.mkdtemp(prefix="nbsdmpc-trial-"))
     try:
         sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed)
         result = simulate(sc, make_planner(spec.planner, workers=1), progress=False)
+        cpu = time.process_time() - cpu
         if not result.complete:  # Ctrl-C inside the trial: stop the sweep, the trial stays to do
             raise KeyboardInterrupt
         values, report = rundir.write(result, out)
+        row["cpu_time_s"] = cpu  # CPU time of the simulation, planner included: less sensitive to load
         row.update(_figures(sc, result, values, report))
         row["error"] = ""
     except Exception as exc:  # recorded, never lost: the sweep goes on
@@ -309,6 +311,7 @@ def summarize(rows: list[dict], agents: tuple[int, ...]) -> list[dict]:
             "failed_solve_trials": sum(int(r["failed_solves"] or 0) > 0 for r in ran),
             "compute_time_s": mean("compute_time_s"),
             "compute_time_std_s": float(np.std([float(r["compute_time_s"]) for r in ran])) if ran else None,
+            "cpu_time_s": mean("cpu_time_s"),
             "total_length_m": mean("total_length_m"), "energy_kj": mean("energy_kj"),
             "min_separation_m": mean("min_separation_m"),
             "worst_separation_m": min((float(r["min_separation_m"]) for r in ran if r["min_separation_m"] != ""),
@@ -338,17 +341,19 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
         f"- Success (seeds 002/004): every drone within {GOAL_TOLERANCE_M * 100:.0f} cm of its goal at the end, "
         f"no ellipsoidal distance below r_min − {SEPARATION_SLACK_M} m in continuous time (the checker), "
         "and no failed solve. Computation time: the planner's wall time summed over the transition "
-        "(trials running in parallel share the cores, so it is an upper bound). Total length: Σ‖Δp‖ over "
+        "(trials running in parallel, or other work, share the cores, so it is an upper bound; CPU time: "
+        "the trial's process CPU time, simulation included). Total length: Σ‖Δp‖ over "
         "the fleet.", "",
         "| N | trials | success (%) | arrived (%) | safe (%) | trials with failed solves | errors | "
-        "computation time (s) | total length (m) | energy (kJ) | min separation mean / worst (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "computation time (s) | CPU time (s) | total length (m) | energy (kJ) | min separation mean / worst (m) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         lines.append(
             f"| {s['n_agents']} | {s['trials']} | {s['success_pct']:.0f} | {s['arrived_pct']:.0f} | "
             f"{s['safe_pct']:.0f} | {s['failed_solve_trials']} | {s['errors']} | "
             f"{_fmt(s['compute_time_s'], '{:.2f}')} ± {_fmt(s['compute_time_std_s'], '{:.2f}')} | "
+            f"{_fmt(s['cpu_time_s'], '{:.2f}')} | "
             f"{_fmt(s['total_length_m'], '{:.1f}')} | {_fmt(s['energy_kj'], '{:.3f}')} | "
             f"{_fmt(s['min_separation_m'], '{:.3f}')} / {_fmt(s['worst_separation_m'], '{:.3f}')} |")
     errors = [r for r in rows if r["error"]]
