@@ -90,7 +90,7 @@ def _figures(sc, result, values: dict, report) -> dict:
     """The sweep's columns of one finished run."""
     from .metrics import path_lengths
 
-    failed = int(values["failed_local_solves"]) + int(values["solver_failures"])
+    failed = int(values["failed_local_solves"]) + result.invalid_inputs  # solves that failed, non-finite outputs
     final = float(values["final_tracking_error_max_m"])
     min_sep = report.min_separation_m
     arrived = bool(result.complete and final <= GOAL_TOLERANCE_M)
