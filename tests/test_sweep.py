@@ -103,3 +103,13 @@ def test_ray_gives_the_same_rows(tiny_di, tmp_path):
     sweep(config(tiny_di, tmp_path / "ray", executor="ray", workers=2))
     assert without_times(rows_of(tmp_path / "ray" / "sweep.csv")) == without_times(
         rows_of(tmp_path / "serial" / "sweep.csv"))
+
+
+def test_a_non_converged_solve_fails_the_trial(tmp_path):
+    from tests.test_scp import crossing_toml
+    text = crossing_toml(4) + "\n[planner.scp]\nmax_iterations = 1\n"
+    sweep(config(write(tmp_path, text, "crossing.toml"), tmp_path / "out", agents=(4,), trials=1,
+                 executor="serial"))
+    (row,) = rows_of(tmp_path / "out" / "sweep.csv")
+    assert row["failed_solves"] == "1" and row["success"] == "false" and row["arrived"] == "true"
+    assert row["error"] == ""
