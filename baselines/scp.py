@@ -57,7 +57,7 @@ class SCPSettings:
     tolerance: float = 0.01  # m: converged when no position moved more than this between iterates
     pair_buffer: float = 0.1  # m: (pair, step) rows for every pair that came within r_hard + this
     pair_tolerance: float = 1e-3  # m: a pair below r_hard - this blocks convergence
-    slack_weight: float = 10.0  # price of one metre of violation of a linearized row
+    slack_weight: float = 1e3  # price of one metre of violation of a linearized row
     qp_solver: str = "piqp"  # measured fastest: see the module docstring
     qp_accuracy: float = 1e-4  # OSQP only: eps_abs = eps_rel (polished afterwards)
 
