@@ -52,7 +52,8 @@ QP_SOLVERS = ("osqp", "piqp", "qpoases")
 
 @dataclass(frozen=True)
 class SCPSettings:
-    margin: float = 0.1  # r_hard = d_safe (1 + margin): room for the motion between samples
+    margin: float = 0.1  # r_hard = d_safe (1 + margin): room for the motion between time points
+    substeps: int = 2  # collision rows at S time points per step (k + m/S) h, m = 0..S-1
     max_iterations: int = 30
     tolerance: float = 0.01  # m: converged when no position moved more than this between iterates
     pair_buffer: float = 0.1  # m: (pair, step) rows for every pair that came within r_hard + this
@@ -62,9 +63,9 @@ class SCPSettings:
     qp_accuracy: float = 1e-4  # OSQP only: eps_abs = eps_rel (polished afterwards)
 
     def check(self, where: str) -> None:
-        if not (self.margin >= 0 and self.max_iterations >= 1 and self.tolerance > 0 and self.pair_buffer >= 0
+        if not (self.margin >= 0 and self.substeps >= 1 and self.max_iterations >= 1 and self.tolerance > 0 and self.pair_buffer >= 0
                 and self.pair_tolerance >= 0 and self.slack_weight > 0 and self.qp_accuracy > 0):
-            raise InputError(f"{where}: expected margin >= 0, max_iterations >= 1, tolerance > 0, "
+            raise InputError(f"{where}: expected margin >= 0, substeps >= 1, max_iterations >= 1, tolerance > 0, "
                              "pair_buffer >= 0, pair_tolerance >= 0, slack_weight > 0, qp_accuracy > 0")
         if self.qp_solver not in QP_SOLVERS:
             raise InputError(f"{where}.qp_solver: expected one of {', '.join(QP_SOLVERS)}, got {self.qp_solver!r}")
@@ -95,6 +96,7 @@ class SCPResult:
     converged: bool
     iterations: int
     status: str
+    points: np.ndarray  # (M, K S + 1, 3) positions at the time points: what later agents avoid
 
 
 # ---------------------------------------------------------------- the QP of one SCP iteration
@@ -120,7 +122,8 @@ class SCP:
 
     def __init__(self, task: Transition, settings: SCPSettings, fixed: np.ndarray):
         self.task, self.settings = task, settings
-        self.fixed = fixed  # (F, K+1, 3)
+        self.S = settings.substeps
+        self.fixed = fixed  # (F, K S + 1, 3): the fixed agents at the time points (see _points)
         self.M, K = len(task.starts), task.K
         self.nz = 9 * K + 6
         self.lbz, self.ubz = self._bounds()
@@ -128,7 +131,7 @@ class SCP:
         cost = np.zeros(self.nz)
         cost[6 * (K + 1):] = 2.0
         self.H = sp.diags(np.tile(cost, self.M), format="csc")
-        self.rows: dict[tuple[int, int, int], None] = {}  # (free a, other b, step k), b >= M: fixed b - M;
+        self.rows: dict[tuple[int, int, int], None] = {}  # (free a, other b, time point t), b >= M: fixed b - M;
         # insertion-ordered, rows only added, so the previous QP's solution and duals warm-start the next
         self.warm: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.sidesteps: dict[tuple[int, int], np.ndarray] = {}
@@ -145,21 +148,28 @@ class SCP:
             ub.append(np.concatenate([p_hi.ravel(), v_hi.ravel(), np.full(3 * K, t.a_max)]))
         return np.concatenate(lb), np.concatenate(ub)
 
-    def _pos_index(self, agent: int, k: int) -> int:
-        return agent * self.nz + 3 * k
+    def _point_coefficients(self, agent: int, t: int) -> list[tuple[int, float]]:
+        """p(t) at time point t = k S + m, i.e. at (k + m/S) h: p_k + tau v_k + tau^2/2 a_k, tau = m h / S."""
+        K, base = self.task.K, agent * self.nz
+        k, m = divmod(t, self.S)
+        tau = m * self.task.h / self.S
+        terms = [(base + 3 * k, 1.0)]
+        if m:
+            terms += [(base + 3 * (K + 1) + 3 * k, tau), (base + 6 * (K + 1) + 3 * k, 0.5 * tau**2)]
+        return terms
 
     def _near(self, P: np.ndarray, radius: float) -> set[tuple[int, int, int]]:
-        """(a, b, k) of every free-free and free-fixed pair within `radius` (ellipsoidal) at step k."""
+        """(a, b, t) of every free-free and free-fixed pair within `radius` (ellipsoidal) at time point t."""
         s = self.task.scale
         free = P * s
         found: set[tuple[int, int, int]] = set()
         if self.M > 1:
-            diff = free[:, None] - free[None, :]  # (M, M, K+1, 3)
+            diff = free[:, None] - free[None, :]  # (M, M, T, 3)
             a, b, k = np.nonzero(np.triu(np.ones((self.M, self.M), bool), 1)[:, :, None]
                                  & (np.linalg.norm(diff, axis=3) < radius))
             found |= set(zip(a.tolist(), b.tolist(), k.tolist()))
         if len(self.fixed):
-            d = np.linalg.norm(free[:, None] - (self.fixed * s)[None], axis=3)  # (M, F, K+1)
+            d = np.linalg.norm(free[:, None] - (self.fixed * s)[None], axis=3)  # (M, F, T)
             a, f, k = np.nonzero(d < radius)
             found |= set(zip(a.tolist(), (f + self.M).tolist(), k.tolist()))
         return found
@@ -168,7 +178,7 @@ class SCP:
         return P[b, k] if b < self.M else self.fixed[b - self.M, k]
 
     def _collision_rows(self, P: np.ndarray, rng: np.random.Generator) -> tuple[sp.csc_matrix, np.ndarray]:
-        """The linearized rows n^T Theta^-1 (p_a - p_b) >= r_hard around the iterate P."""
+        """The linearized rows n^T Theta^-1 (p_a(t) - p_b(t)) >= r_hard around the time points P."""
         s, r = self.task.scale, self.task.r_hard
         rows = list(self.rows)
         data, ri, ci, lower = [], [], [], np.full(len(rows), r)
@@ -177,16 +187,14 @@ class SCP:
             if np.linalg.norm(q) < 1e-6:
                 q = self._sidestep(P, a, b, k, rng)
             c = q / np.linalg.norm(q) * s
-            ia = self._pos_index(a, k)
-            data += c.tolist()
-            ri += [row] * 3
-            ci += list(range(ia, ia + 3))
+            terms = [(i, w) for i, w in self._point_coefficients(a, k)]
             if b < self.M:
-                ib = self._pos_index(b, k)
-                data += (-c).tolist()
+                terms += [(i, -w) for i, w in self._point_coefficients(b, k)]
+            for i, w in terms:
+                data += (w * c).tolist()
                 ri += [row] * 3
-                ci += list(range(ib, ib + 3))
-            else:
+                ci += list(range(i, i + 3))
+            if b >= self.M:
                 lower[row] += c @ self.fixed[b - self.M, k]
         A = sp.csc_matrix((data, (ri, ci)), shape=(len(rows), self.M * self.nz))
         return A, lower
@@ -196,7 +204,7 @@ class SCP:
         rows of neighbouring steps agree (random per row made the QP infeasible in a symmetric swap)."""
         if (a, b) not in self.sidesteps:
             self.sidesteps[(a, b)] = rng.normal(size=3)
-        kk = min(k, self.task.K - 1)
+        kk = min(k, P.shape[1] - 2)
         rel = (P[a, kk + 1] - P[a, kk]) - (self._position(P, b, kk + 1) - self._position(P, b, kk))
         d = self.sidesteps[(a, b)]
         if np.linalg.norm(rel) > 1e-9:
@@ -245,16 +253,10 @@ class SCP:
         return {"print_time": False, "error_on_fail": False, "printLevel": "none", "sparse": True}
 
     def _rollout(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions and accelerations the plant flies from the QP's accelerations (exact ZOH)."""
+        """Time points (M, K S + 1, 3) and accelerations the plant flies from the QP's (exact ZOH)."""
         t, K = self.task, self.task.K
         acc = np.clip(z.reshape(self.M, self.nz)[:, 6 * (K + 1):].reshape(self.M, K, 3), -t.a_max, t.a_max)
-        p, v = t.starts.copy(), np.zeros_like(t.starts)
-        P = [p]
-        for k in range(K):
-            p = p + t.h * v + 0.5 * t.h**2 * acc[:, k]
-            v = v + t.h * acc[:, k]
-            P.append(p)
-        return np.stack(P, axis=1), acc
+        return points(t.starts, acc, t.h, self.S), acc
 
     def run(self, rng: np.random.Generator) -> SCPResult:
         """Iterate the QPs until convergence or the iteration limit."""
@@ -263,24 +265,39 @@ class SCP:
         z, ok, status = self._solve_qp(None, None, rng)
         if not ok:
             return self._hold(f"QP 0 failed: {status}")
-        P, acc = self._rollout(z)
+        P, acc = self._rollout(z)  # P: positions at the time points, samples every S
         for iteration in range(1, st.max_iterations + 1):
             violated = self._near(P, r - st.pair_tolerance)
             self.rows.update(dict.fromkeys(sorted(self._near(P, r + st.pair_buffer) - self.rows.keys())))
             z_new, ok, status = self._solve_qp(P, z, rng)
             if not ok:
-                return SCPResult(P, acc, False, iteration, f"QP {iteration} failed: {status}")
+                return self._result(P, acc, False, iteration, f"QP {iteration} failed: {status}")
             P_new, acc_new = self._rollout(z_new)
             change = float(np.max(np.abs(P_new - P)))
             z, P, acc = z_new, P_new, acc_new
             if change < st.tolerance and not violated and not self._near(P, r - st.pair_tolerance):
-                return SCPResult(P, acc, True, iteration, "converged")
-        return SCPResult(P, acc, False, st.max_iterations, "iteration limit")
+                return self._result(P, acc, True, iteration, "converged")
+        return self._result(P, acc, False, st.max_iterations, "iteration limit")
+
+    def _result(self, P: np.ndarray, acc: np.ndarray, converged: bool, iterations: int, status: str) -> SCPResult:
+        return SCPResult(P[:, ::self.S], acc, converged, iterations, status, P)
 
     def _hold(self, status: str) -> SCPResult:
         t = self.task
-        P = np.repeat(t.starts[:, None], t.K + 1, axis=1)
-        return SCPResult(P, np.zeros((self.M, t.K, 3)), False, 0, status)
+        acc = np.zeros((self.M, t.K, 3))
+        return self._result(points(t.starts, acc, t.h, self.S), acc, False, 0, status)
+
+
+def points(starts: np.ndarray, acc: np.ndarray, h: float, S: int) -> np.ndarray:
+    """(M, K S + 1, 3) positions at the time points (k + m/S) h of the exact ZOH flight from rest."""
+    p, v = starts.copy(), np.zeros_like(starts)
+    out = [p]
+    for k in range(acc.shape[1]):
+        for m in range(1, S + 1):
+            tau = m * h / S
+            out.append(p + tau * v + 0.5 * tau**2 * acc[:, k])
+        p, v = out[-1], v + h * acc[:, k]
+    return np.stack(out, axis=1)
 
 
 # ---------------------------------------------------------------- the planners
@@ -332,7 +349,7 @@ class CentralizedSCP(_OfflineSCP):
 
     def _plan(self):
         start = time.perf_counter()
-        result = SCP(self.task, self.settings, np.zeros((0, self.task.K + 1, 3))).run(self.rng)
+        result = SCP(self.task, self.settings, np.zeros((0, self.task.K * self.settings.substeps + 1, 3))).run(self.rng)
         n = len(self.task.starts)
         self.iterations, self.status = result.iterations, result.status
         failed = int(not result.converged)
@@ -349,13 +366,14 @@ class DecoupledSCP(_OfflineSCP):
         t = self.task
         n = len(t.starts)
         P, acc = np.zeros((n, t.K + 1, 3)), np.zeros((n, t.K, 3))
+        Q = np.zeros((n, t.K * self.settings.substeps + 1, 3))
         agent_s, failed, statuses = np.zeros(n), 0, []
         for i in range(n):
             start = time.perf_counter()
             one = Transition(t.starts[i:i + 1], t.goals[i:i + 1], t.K, t.h, t.a_max, t.v_max, t.lo, t.hi,
                              t.scale, t.r_hard)
-            result = SCP(one, self.settings, P[:i]).run(self.rng)
-            P[i], acc[i] = result.positions[0], result.accelerations[0]
+            result = SCP(one, self.settings, Q[:i]).run(self.rng)
+            P[i], acc[i], Q[i] = result.positions[0], result.accelerations[0], result.points[0]
             failed += int(not result.converged)
             statuses.append(result.status)
             agent_s[i] = time.perf_counter() - start
