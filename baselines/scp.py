@@ -8,7 +8,8 @@ Each agent's whole transition over [0, T] is planned at the scenario's dt (K = T
     s.t. p[k+1] = p[k] + h v[k] + h^2/2 a[k],  v[k+1] = v[k] + h a[k]      (exact ZOH)
          p[0] = start, v[0] = 0,  p[K] = goal, v[K] = 0
          box limits on a, v (per axis) and p (the workspace)
-         ||Theta^-1 (p_i[k] - p_j[k])|| >= r_hard  for every pair and step      (Theta = diag(1, 1, c))
+         ||Theta^-1 (p_i(t) - p_j(t))|| >= r_hard  for every pair, at t = (k + m/S) h, m = 0..S-1
+                                                   (Theta = diag(1, 1, c); p(t) is linear in p_k, v_k, a_k)
 
 The non-convex collision constraint is replaced, around the previous iterate q, by its supporting
 half-space n^T Theta^-1 (p_i - p_j) >= r_hard with n = Theta^-1 (q_i - q_j) / ||.||: the distance is
@@ -23,7 +24,8 @@ iterate only counts as converged when no pair at any step is below r_hard - pair
 never near each other cost no rows. (pair_buffer 0.5 instead of 0.1 made scp at N = 10 take 40 s
 instead of 1.5 s: every coupling row adds fill-in to the KKT factorization.) Each linearized row has
 a priced slack (see SCP._solve_qp). r_hard = d_safe (1 + margin) leaves room for the motion between
-samples.
+time points; S = substeps = 2 adds the half-steps (with rows at the samples only, a dec-scp drone
+dashing past another at 3 m/s was converged but came to 0.28 m between two samples).
 
 Converged = every position moved less than `tolerance` between two iterates and no pair is violated.
 A non-converged SCP (iteration limit or a failed QP) is a failed solve: the agents fly the last
