@@ -179,29 +179,37 @@ def _worker_init() -> None:
 
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
-    """Ray tasks, local by default or on the cluster at `address`; our packages ship as py_modules."""
+    """Ray tasks on the Ray that _start_ray started or connected to."""
+    import ray
+
+    task = ray.remote(num_cpus=1)(run_trial)
+    pending = {task.remote(spec): spec for spec in specs}
+    while pending:
+        done, _ = ray.wait(list(pending), num_returns=1)
+        spec = pending.pop(done[0])
+        try:
+            row = ray.get(done[0])
+        except Exception as exc:  # the task's worker died
+            row = _crashed(spec, exc)
+        yield row
+
+
+def _start_ray(address: str | None, workers: int) -> bool:
+    """Start a local Ray (or connect to `address`), shipping our packages as py_modules; True if we did."""
     import ray
 
     import baselines
     import nbsdmpc
-    started = not ray.is_initialized()
-    if started:
-        modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]
+    if ray.is_initialized():
+        return False
+    modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]
+    try:
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
                  log_to_driver=False, runtime_env={"py_modules": modules})
-    try:
-        task = ray.remote(num_cpus=1)(run_trial)
-        pending = {task.remote(spec): spec for spec in specs}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            spec = pending.pop(done[0])
-            try:
-                yield ray.get(done[0])
-            except Exception as exc:  # the task's worker died
-                yield _crashed(spec, exc)
-    finally:
-        if started:
-            ray.shutdown()
+    except (ValueError, ConnectionError, RuntimeError) as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(f"--address: cannot start or reach Ray at {address or 'localhost'}: {first}") from None
+    return True
 
 
 def _crashed(spec: TrialSpec, exc: BaseException) -> dict:
@@ -232,7 +240,6 @@ def sweep(config: SweepConfig) -> list[dict]:
     """Run the trials not yet in out/sweep.csv, then write sweep.md and sweep.png; returns all rows."""
     base_seed = _validate(config)
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
     csv_path = out / "sweep.csv"
     rows = read_rows(csv_path, config.scenario, config.planner)
     done = {(r["n_agents"], r["trial"]) for r in rows}
@@ -240,6 +247,8 @@ def sweep(config: SweepConfig) -> list[dict]:
                        str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
              for n in config.agents for t in range(config.trials) if (n, t) not in done]
     workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
+    ray_started = config.executor == "ray" and bool(specs) and _start_ray(config.address, workers)
+    out.mkdir(parents=True, exist_ok=True)
     show = sys.stderr.isatty() if config.progress is None else config.progress
     try:
         with tqdm(total=len(specs), desc=f"sweep {config.planner}", unit="trial", disable=not show) as bar:
@@ -251,6 +260,9 @@ def sweep(config: SweepConfig) -> list[dict]:
         wanted = [r for r in rows if r["n_agents"] in config.agents and r["trial"] < config.trials]
         summary = summarize(wanted, config.agents)
         _write_report(out, config, base_seed, summary, wanted)
+        if ray_started:
+            import ray
+            ray.shutdown()
     return wanted
 
 
