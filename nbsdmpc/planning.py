@@ -28,6 +28,8 @@ BUILTIN_PLANNERS = {
     "qp-dmpc": "baselines.qp_dmpc:QPDMPC",
     "qp-dmpc-hard": "baselines.qp_dmpc:QPDMPCHard",
     "bvc": "baselines.bvc:BVC",
+    "scp": "baselines.scp:CentralizedSCP",
+    "dec-scp": "baselines.scp:DecoupledSCP",
 }
 
 
