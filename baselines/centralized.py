@@ -73,6 +73,10 @@ class CentralizedMPC:
         self.nlp = None
         self.last_w: np.ndarray | None = None
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.reference = self.detours.reference = reference
+
     def close(self) -> None:
         self.nlp = None
 

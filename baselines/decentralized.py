@@ -40,6 +40,10 @@ class DecentralizedMPC:
         return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(), failed_solves=failures,
                                 detours=fleet.detouring(k), info_age=fleet.info_age())
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.fleet.set_reference(reference)
+
     def close(self) -> None:
         if self.fleet is not None:
             self.fleet.close()

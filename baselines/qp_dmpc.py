@@ -359,6 +359,10 @@ class QPDMPC:
         solve_s = np.array([s.solve_time_s for s in solutions])
         return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures)
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.reference = reference
+
     def close(self) -> None:
         if self.executor is not None:
             self.executor.close()

@@ -105,6 +105,10 @@ class NBSDMPC:
         self.fleet = Fleet(scenario, reference, self.settings)
         self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.fleet.set_reference(reference)
+
     def close(self) -> None:
         if self.fleet is not None:
             self.fleet.close()

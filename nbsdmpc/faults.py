@@ -5,6 +5,10 @@ Dropout: from its time `at`, a drone stops planning; the plant flies the model's
 drone in trajectory.csv, so the checker checks every approach to it). Its hover plan stays known to the
 others (they see it). Metrics leave a dropped drone out of tracking error and mission time after `at`.
 
+Re-assignment (`reassign = true`): at the step of a dropout the remaining drones close the formation:
+every later keyframe becomes its pattern for the drones still flying, assigned afresh
+(`reference.reassign`), and the dropped drones' reference is frozen at their hover point (`hover_point`).
+
 Communication loss: every step, each directed link j -> i independently loses j's new plan with
 probability `comm_loss`. The receiver then uses the last plan it received from j, shifted by its age
 (the steps since it was received; past that plan's end the last point is held) and moved so that it
@@ -38,6 +42,7 @@ class Faults:
     comm_loss: float = 0.0  # probability per directed link per step
     stale_after: int = 3  # steps
     stale_margin: float = 0.5  # added to the planning margin for stale neighbours
+    reassign: bool = False  # after a dropout the others close the formation (module docstring)
 
     def dropped(self, t: float, n: int) -> np.ndarray:
         """(N,) bool: the drones that have dropped out by time t."""
@@ -49,6 +54,23 @@ class Faults:
     def active(self, times: np.ndarray, n: int) -> np.ndarray:
         """(T, N) bool: the drones still flying the show at each time."""
         return ~np.array([self.dropped(float(t), n) for t in np.atleast_1d(times)])
+
+
+def braking(model, x: np.ndarray, u: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """(steps+1, N, nx) states and (steps, N, nu) inputs of the model's braking input flown from x, u."""
+    states, inputs = [np.atleast_2d(x)], []
+    u = np.atleast_2d(u)
+    for _ in range(steps):
+        u = model.brake(states[-1], u)
+        states.append(model.step(states[-1], u))
+        inputs.append(u)
+    return np.stack(states), np.stack(inputs).reshape(steps, *u.shape)
+
+
+def hover_point(model, x: np.ndarray, u: np.ndarray, altitude: np.ndarray, max_steps: int = 1000) -> np.ndarray:
+    """(N, 3) where drones braking from x, u come to rest (calm air; after max_steps if they never do)."""
+    states = braking(model, x, u, max_steps)[0]
+    return model.positions(states[-1], altitude)
 
 
 class Links:

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .errors import InputError, did_you_mean
-from .faults import Links
+from .faults import Links, braking
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
 from .plans import Detours, Plans
@@ -148,6 +148,10 @@ class Fleet:
         norm = np.linalg.norm(self.drift, axis=1, keepdims=True)
         self.drift *= np.minimum(1.0, self.model.v_max / np.maximum(norm, 1e-12))
 
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.reference = self.detours.reference = reference
+
     def info_age(self) -> tuple[float, int, float] | None:
         """This step's age of information (mean, max over the neighbour links) and % of messages lost."""
         return self.links.log[-1] if self.links is not None and self.links.log else None
@@ -247,17 +251,11 @@ class Fleet:
 
     def _braking(self, prob: LocalProblem) -> LocalSolution:
         """The plan of a dropped drone: the model's braking input from its state (what the plant flies)."""
-        x, u = np.asarray(prob.x0, float)[None], np.asarray(prob.u_prev, float)[None]
-        states, inputs = [x[0]], []
-        for _ in range(self.H):
-            u = self.model.brake(x, u)
-            x = self.model.step(x, u)
-            inputs.append(u[0])
-            states.append(x[0])
-        states = np.vstack(states)
+        states, inputs = braking(self.model, np.asarray(prob.x0, float), np.asarray(prob.u_prev, float), self.H)
+        states, inputs = states[:, 0], inputs[:, 0]
         positions = self.model.positions(states, np.full(len(states), prob.altitude))
         return LocalSolution(agent=prob.agent, success=True, status="dropped", states=states,
-                             inputs=np.vstack(inputs), positions=positions, J=0.0, P=0.0, Jhat=0.0,
+                             inputs=inputs, positions=positions, J=0.0, P=0.0, Jhat=0.0,
                              solve_time_s=0.0, iterations=0)
 
     def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int]:

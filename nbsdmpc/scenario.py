@@ -8,6 +8,7 @@ spin faster than the speed limit, a planar model asked to change altitude, ...).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
 from dataclasses import dataclass, field
@@ -33,6 +34,7 @@ PROFILES = ("smooth", "linear", "step")
 OBSTACLE_SHAPES = ("sphere", "cylinder")
 DEFAULT_R = {"unicycle": (0.1, 1.0), "double_integrator": (1.0, 1.0, 1.0)}
 MAX_HORIZON = 500  # the NLP is built with H copies of the dynamics: beyond this, minutes just to build
+REASSIGN_STREAM = 0x52454153  # "REAS": the random stream of the closed formations (faults.reassign)
 MAX_STEPS = 200_000  # duration / dt: beyond this a run would not finish in any reasonable time
 
 
@@ -47,6 +49,11 @@ class Keyframe:
     spin: float  # rad/s about the vertical axis through `center`
     hold: float
     profile: str  # how the reference moves into this formation: smooth | linear | step
+    closed: tuple[np.ndarray, ...] = ()  # faults.reassign: the pattern for N-1, N-2, ... drones
+
+    def slots_for(self, n: int) -> np.ndarray:
+        """(n, 3) this formation's slots for n drones: all of them, or the closed pattern for fewer."""
+        return self.slots if n == len(self.slots) else self.closed[len(self.slots) - n - 1]
 
 
 @dataclass(frozen=True)
@@ -313,12 +320,15 @@ class _Reader:
             if not isinstance(value, dict):
                 raise self.fail(f"planner.{key}", f"expected a table, got {_show(value)}")
 
+        faults = self.faults(raw, n, duration)
+        if faults.reassign:
+            show = self.closed_show(raw, show, ctx, len(faults.dropouts), seed)
         scenario = Scenario(
             name=name, description=description, source=self.source, model_name=model_name, dt=dt,
             horizon=horizon, duration=duration, seed=seed, limits=model.limits, d_safe=d_safe,
             downwash=downwash, workspace_min=ws_min, workspace_max=ws_max, starts=starts, show=show,
             assignment=method, obstacles=obstacles, energy=energy, q=q, r=r, q_formation=q_formation, beta=beta, goal_tolerance=goal_tolerance,
-            planner=planner, wind=self.wind(raw, model), faults=self.faults(raw, n, duration),
+            planner=planner, wind=self.wind(raw, model), faults=faults,
         )
         _Consistency(self, scenario, model).check()
         return scenario
@@ -391,6 +401,17 @@ class _Reader:
                 profile=self.string(entry, "profile", where, default="smooth", choices=PROFILES),
             ))
         return tuple(frames)
+
+    def closed_show(self, raw: dict, show: tuple[Keyframe, ...], ctx: "_PatternContext", dropouts: int,
+                    seed: int) -> tuple[Keyframe, ...]:
+        """The keyframes with their patterns for N-1 .. N-dropouts drones (faults.reassign), each drawn
+        with its own random stream so the full show stays as it is without reassign."""
+        closed = [[] for _ in show]
+        for m in range(1, min(dropouts, ctx.n - 1) + 1):
+            fewer = dataclasses.replace(ctx, n=ctx.n - m, rng=np.random.default_rng([seed, REASSIGN_STREAM, m]))
+            for index, entry in enumerate(raw["show"]):
+                closed[index].append(self.formation(entry, "formation", f"show[{index}].", fewer)[0])
+        return tuple(dataclasses.replace(frame, closed=tuple(c)) for frame, c in zip(show, closed))
 
     def obstacles(self, raw: dict) -> tuple[Obstacle, ...]:
         entries = raw.get("obstacles", [])
@@ -470,7 +491,7 @@ class _Reader:
 
     def faults(self, raw: dict, n: int, duration: float) -> Faults:
         """The [faults] table: `dropout` [{ agent, at }], `comm_loss`, `stale_after`, `stale_margin`."""
-        table = self.table(raw, "faults", "", ("dropout", "comm_loss", "stale_after", "stale_margin"))
+        table = self.table(raw, "faults", "", ("dropout", "comm_loss", "stale_after", "stale_margin", "reassign"))
         entries = table.get("dropout", [])
         if not isinstance(entries, list):
             raise self.fail("faults.dropout", f"expected a list of {{ agent, at }} tables, got {_show(entries)}")
@@ -484,7 +505,10 @@ class _Reader:
                                     at=self.number(entry, "at", where, low=0.0, high=duration)))
         if len({d.agent for d in dropouts}) != len(dropouts):
             raise self.fail("faults.dropout", "expected each agent at most once")
-        return Faults(dropouts=tuple(dropouts),
+        reassign = table.get("reassign", False)
+        if not isinstance(reassign, bool):
+            raise self.fail("faults.reassign", f"expected true or false, got {_show(reassign)}")
+        return Faults(dropouts=tuple(dropouts), reassign=reassign,
                       comm_loss=self.number(table, "comm_loss", "faults.", default=0.0, low=0.0, high=1.0),
                       stale_after=self.integer(table, "stale_after", "faults.", default=Faults.stale_after),
                       stale_margin=self.number(table, "stale_margin", "faults.", default=Faults.stale_margin,

@@ -3,7 +3,8 @@
 The plant is the model's exact discrete map, plus the drift of the scenario's wind (`disturbance.py`);
 drones that dropped out (`faults.py`) fly the model's braking input whatever the planner says. Inputs a planner returns are checked: non-finite inputs
 are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
-the input box. SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
+the input box. With `[faults] reassign = true` the reference is rebuilt at each dropout step
+(`reference.reassign`) and handed to the planner through its `set_reference`. SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ from tqdm import tqdm
 
 from . import reference as reference_mod
 from .disturbance import WindField, drifted
+from .errors import InputError
+from .faults import hover_point
 from .planning import Planner, StepInfo
 from .reference import Reference
 from .scenario import Scenario
@@ -79,13 +82,20 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     states, inputs, infos, invalid, winds = [x], [], [], 0, []
     field = (WindField(scenario.wind, scenario.dt, scenario.n_agents, scenario.seed, model.planar)
              if scenario.wind is not None else None)
+    reassigning = scenario.faults.reassign and bool(scenario.faults.dropouts)
+    if reassigning and not hasattr(planner, "set_reference"):
+        raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
+                         "reference; expected reassign = false")
     planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
+    out, hover = np.zeros(scenario.n_agents, bool), np.zeros((scenario.n_agents, 3))
     show = sys.stderr.isatty() if progress is None else progress
     complete = True
     _stop["requested"] = False
     try:
         for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
                       unit="step", leave=False):
+            if reassigning:
+                reference, out = _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover)
             u, info = planner.step(k, x, u_prev)
             if _stop["requested"]:
                 raise KeyboardInterrupt
@@ -107,6 +117,20 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     finally:
         planner.close()
     return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid, winds)
+
+
+def _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover):
+    """The reference after the drones that drop out at step k (if any), given to the planner; the drones
+    out so far. `hover` (N, 3) gets the new ones' hover points."""
+    now = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
+    new = now & ~out
+    if not new.any():
+        return reference, out
+    altitude = scenario.starts[:, 2]
+    hover[new] = hover_point(model, x[new], u_prev[new], altitude[new])
+    reference = reference_mod.reassign(scenario, reference, k * scenario.dt, model.positions(x, altitude), now, hover)
+    planner.set_reference(reference)
+    return reference, now
 
 
 def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid, winds) -> Result:
