@@ -2,7 +2,8 @@
 
 The built-in planners are listed by import path in BUILTIN_PLANNERS (imported only when chosen, so
 the core never imports `baselines` up front); a third party adds one by declaring an entry point in
-the group `nbsdmpc.planners`.
+the group `nbsdmpc.planners`. A planner that can follow a reference rebuilt mid-run (`[faults] reassign`)
+also has `set_reference(reference)`; runs that need it refuse planners without it.
 """
 
 from __future__ import annotations

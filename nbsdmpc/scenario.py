@@ -410,7 +410,11 @@ class _Reader:
         for m in range(1, min(dropouts, ctx.n - 1) + 1):
             fewer = dataclasses.replace(ctx, n=ctx.n - m, rng=np.random.default_rng([seed, REASSIGN_STREAM, m]))
             for index, entry in enumerate(raw["show"]):
-                closed[index].append(self.formation(entry, "formation", f"show[{index}].", fewer)[0])
+                try:
+                    closed[index].append(self.formation(entry, "formation", f"show[{index}].", fewer)[0])
+                except InputError as exc:
+                    raise InputError(f"{exc} (the formation closed for {fewer.n} drones, faults.reassign = true; "
+                                     "expected a pattern that fits any number of drones)") from None
         return tuple(dataclasses.replace(frame, closed=tuple(c)) for frame, c in zip(show, closed))
 
     def obstacles(self, raw: dict) -> tuple[Obstacle, ...]:

@@ -4,7 +4,8 @@ The plant is the model's exact discrete map, plus the drift of the scenario's wi
 drones that dropped out (`faults.py`) fly the model's braking input whatever the planner says. Inputs a planner returns are checked: non-finite inputs
 are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
 the input box. With `[faults] reassign = true` the reference is rebuilt at each dropout step
-(`reference.reassign`) and handed to the planner through its `set_reference`. SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
+(`reference.reassign`) and handed to the planner through its `set_reference`.
+SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
 """
 
 from __future__ import annotations

@@ -156,6 +156,14 @@ def test_bad_reassign_values_are_rejected(tmp_path, value):
         load(tmp_path, f"dropout = [{{ agent = 1, at = 0.5 }}]\nreassign = {value}")
 
 
+def test_a_pattern_that_cannot_close_is_rejected_at_load_time(tmp_path):
+    from .conftest import TINY_UNICYCLE
+    text = TINY_UNICYCLE + "\n[faults]\ndropout = [{ agent = 0, at = 1.0 }]\nreassign = true\n"
+    with pytest.raises(InputError, match=r"show\[0\]\.formation\.positions: .*closed for 1 drones, faults\.reassign"):
+        scenario.load(write(tmp_path, text))
+    scenario.load(write(tmp_path, text.replace("reassign = true", "reassign = false")))  # fine without
+
+
 def test_bad_reassign_exits_2_from_the_cli(tmp_path, capsys):
     from nbsdmpc.cli import main
     path = write(tmp_path, SHOW + "\n[faults]\nreassign = 0\n", "bad.toml")
@@ -181,3 +189,14 @@ def test_a_planner_that_cannot_follow_a_new_reference_is_refused(tmp_path):
 
     with pytest.raises(InputError, match="faults.reassign: planner fixed-plan"):
         simulate(sc, Fixed(), progress=False, n_steps=2)
+
+
+def test_qp_dmpc_follows_the_reassigned_reference(tmp_path):
+    from .conftest import TINY_DI
+    text = TINY_DI.replace("at = 0.0", "at = 4.0").replace('"step"', '"linear"')  # arrives after the dropout
+    text += "\n[faults]\ndropout = [{ agent = 0, at = 0.2 }]\nreassign = true\n"
+    sc = scenario.load(write(tmp_path, text))
+    planner = make_planner("qp-dmpc", workers=1)
+    result = simulate(sc, planner, progress=False, n_steps=3)
+    assert isinstance(result.reference, reference.Reassigned) and planner.reference is result.reference
+    assert_one_per_slot(result.reference.positions(result.reference.final_arrival)[0, 1:], sc.show[0].slots_for(3))
