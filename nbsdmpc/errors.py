@@ -9,6 +9,10 @@ from collections.abc import Iterable
 class InputError(ValueError):
     """Bad input from a user: a file, a key, an argument. The message names where and what was expected."""
 
+    def __init__(self, message: str = ""):
+        """Control characters (a key named "a\nb") are escaped, so the message stays one line."""
+        super().__init__("".join(c if c.isprintable() else repr(c)[1:-1] for c in str(message)))
+
 
 def did_you_mean(word: str, choices: Iterable[str]) -> str:
     """A ' (did you mean "x"?)' suffix for an unknown name, or '' when nothing is close."""
