@@ -42,7 +42,7 @@ ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or sa
 @dataclass(frozen=True)
 class BenchSettings:
     agents: tuple[int, ...] = (25, 50, 100, 200, 400)  # NBS-DMPC and decentralized MPC
-    central_agents: tuple[int, ...] = (10, 25)  # centralized MPC (one NLP over all drones)
+    central_agents: tuple[int, ...] = (10,)  # centralized MPC (one NLP over all drones; N = 25 takes > 15 min)
     qp_agents: tuple[int, ...] = (50, 100, 200)  # QP DMPC planners, full transitions
     steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
     ablation_agents: int = 100  # N of the ABLATIONS runs (only when it is one of `agents`)
@@ -74,7 +74,7 @@ def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, op
     """Fly one planner, write its checked run directory, and summarize its compute times and results."""
     result = simulate(scenario, make_planner(planner, **options), n_steps=steps)
     metrics, _ = rundir.write(result, out)
-    kept = ("collision_pairs", "min_separation_m", "solver_failures", "energy_kj", "tracking_error_m")
+    kept = ("collision_pairs", "min_separation_m", "solver_failures", "energy_kj", "tracking_error_m", "complete")
     return {"planner": planner, "n_agents": scenario.n_agents, "steps": metrics["steps"], **_times(result),
             **{k: metrics[k] for k in kept}, "run_dir": str(out)}
 
@@ -118,38 +118,47 @@ def machine() -> dict:
     return {**rundir.versions(), "cpu_model": model}
 
 
+def cases(settings: BenchSettings) -> list[tuple]:
+    """(label, variant, planner, scenario maker, steps, options) of every timed run, in running order."""
+    out = []
+    for n in sorted(set(settings.agents) | set(settings.central_agents)):
+        planners = (["nbs", "decentral"] if n in settings.agents else ["nbs"])
+        planners += ["central"] if n in settings.central_agents else []
+        out += [("show", "", planner, lambda n=n: scaled_show(n), settings.steps, {}) for planner in planners]
+    if settings.ablation_agents in settings.agents:
+        out += [("ablation", variant, "nbs", lambda: scaled_show(settings.ablation_agents), settings.steps, options)
+                for variant, options in ABLATIONS]
+    qp = [p for p in ("qp-dmpc", "qp-dmpc-hard", "bvc") if p in planner_names()]
+    for n in settings.qp_agents if qp else ():
+        out += [("transition", "", planner, lambda n=n: load(QP_SCENARIO, n_agents=n), None, {}) for planner in qp]
+    return out
+
+
 def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) -> dict:
-    """Run every timing of the module docstring and write bench.json, bench.md and the figures."""
+    """Run every timing of the module docstring; bench.json, bench.md and the figures are rewritten after
+    each run, so an interrupted bench keeps what it finished (and says so)."""
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     rows: list[dict] = []
+    todo = cases(settings)
+    for index, (label, variant, planner, make_scenario, steps, options) in enumerate(todo):
+        scenario = make_scenario()
+        progress(f"bench {index + 1}/{len(todo)}: {planner} N={scenario.n_agents} ({label}{' ' + variant if variant else ''})")
+        options = {**({} if settings.workers is None else {"workers": settings.workers}), **options}
+        row = timed_run(planner, scenario, steps, out / "runs" / f"{label}{index}-{planner}-{scenario.n_agents}", options)
+        rows.append({"case": label, "variant": variant, **row})
+        complete = row["complete"] and index == len(todo) - 1
+        result = _write(out, settings, rows, started + f" ({rundir.load_note(load_start, rundir.load_average())})",
+                        complete)
+        if not row["complete"]:
+            raise KeyboardInterrupt
+    return result
 
-    def run(planner: str, scenario: Scenario, steps: int | None, label: str, options: dict | None = None,
-            variant: str = "") -> None:
-        progress(f"bench: {planner} N={scenario.n_agents} ({label}{' ' + variant if variant else ''})")
-        options = {**({} if settings.workers is None else {"workers": settings.workers}), **(options or {})}
-        name = f"{label}{len([r for r in rows if r['case'] == label])}-{planner}-{scenario.n_agents}"
-        rows.append({"case": label, "variant": variant, **timed_run(planner, scenario, steps, out / "runs" / name,
-                                                                      options)})
 
-    for n in sorted(set(settings.agents) | set(settings.central_agents)):
-        show = scaled_show(n)
-        planners = (["nbs", "decentral"] if n in settings.agents else ["nbs"])
-        planners += ["central"] if n in settings.central_agents else []
-        for planner in planners:
-            run(planner, show, settings.steps, "show")
-    if settings.ablation_agents in settings.agents:
-        for variant, options in ABLATIONS:
-            run("nbs", scaled_show(settings.ablation_agents), settings.steps, "ablation", options, variant)
-    qp = [p for p in ("qp-dmpc", "qp-dmpc-hard", "bvc") if p in planner_names()]
-    for n in settings.qp_agents if qp else ():
-        transition = load(QP_SCENARIO, n_agents=n)
-        for planner in qp:
-            run(planner, transition, None, "transition")
-    started += f" ({rundir.load_note(load_start, rundir.load_average())})"
-    result = {"started": started, "machine": machine(), "settings": _settings_dict(settings), "rows": rows,
-              "nbs_scaling_exponent": scaling_exponent(_select(rows, "show", "nbs", settings.agents))}
+def _write(out: Path, settings: BenchSettings, rows: list[dict], started: str, complete: bool) -> dict:
+    result = {"started": started, "complete": complete, "machine": machine(), "settings": _settings_dict(settings),
+              "rows": rows, "nbs_scaling_exponent": scaling_exponent(_select(rows, "show", "nbs", settings.agents))}
     figures = _figures(rows, settings, out)
     rundir.write_json(out / "bench.json", result)
     rundir.atomic_write_text(out / "bench.md", _markdown(result, settings, figures))
@@ -199,6 +208,8 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
         "# Benchmark: compute time of the planners",
         "",
         f"- produced by `nbsdmpc bench` (started {result['started']}); every figure below was measured in this one run",
+        *([] if result["complete"] else ["- **incomplete: the bench was interrupted or is still running; the rows below "
+                                         "are the runs it finished**"]),
         f"- machine: {m['cpu_model']}, {m['cpu_count']} cores, {m['platform']}",
         f"- versions: nbsdmpc {m['nbsdmpc']}, Python {m['python']}, CasADi {m['casadi']} (Ipopt with MUMPS), "
         f"NumPy {m['numpy']}, SciPy {m['scipy']}",

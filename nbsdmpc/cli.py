@@ -163,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="measure the planners' compute times in one run and write bench.md")
     bench.add_argument("--out", type=Path, default=Path("reports/bench"), help="report directory (default reports/bench)")
     bench.add_argument("--agents", default="25,50,100,200,400", help="fleet sizes for NBS-DMPC and decentralized MPC")
-    bench.add_argument("--central-agents", default="10,25", help="fleet sizes for centralized MPC")
+    bench.add_argument("--central-agents", default="10", help="fleet sizes for centralized MPC (default 10)")
     bench.add_argument("--qp-agents", default="50,100,200", help="fleet sizes for the QP DMPC planners")
     bench.add_argument("--steps", type=_integer(1), default=200, help="closed-loop steps per run (default 200)")
     bench.add_argument("--workers", type=_integer(0), help="worker processes per planner")
@@ -330,6 +330,9 @@ def cmd_bench(args) -> int:
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         result = bench(args.out, settings)
+    except KeyboardInterrupt:
+        print(f"interrupted; {args.out}/bench.md holds the runs that finished", file=sys.stderr)
+        return EXIT_FAILED
     finally:
         signal.signal(signal.SIGTERM, previous)
     print(f"wrote {args.out}/bench.md; NBS-DMPC scaling exponent {result['nbs_scaling_exponent']}")

@@ -46,3 +46,24 @@ def test_bad_agent_lists_are_input_errors(capsys):
         parse_agents("25,x", "--agents")
     assert main(["bench", "--central-agents", "1"]) == 2
     assert "--central-agents" in capsys.readouterr().err
+
+
+def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
+    import dataclasses
+
+    from nbsdmpc import bench as bench_mod
+
+    real, calls = bench_mod.simulate, []
+
+    def interrupted_second(scenario, planner, **kw):  # the real run; the second one as if Ctrl-C hit it
+        calls.append(planner.name)
+        result = real(scenario, planner, **kw)
+        return dataclasses.replace(result, complete=len(calls) < 2)
+
+    monkeypatch.setattr(bench_mod, "simulate", interrupted_second)
+    settings = BenchSettings(agents=(10, 20), central_agents=(), qp_agents=(10,), steps=2, workers=1)
+    with pytest.raises(KeyboardInterrupt):
+        bench(tmp_path, settings, progress=lambda _: None)
+    saved = json.loads((tmp_path / "bench.json").read_text())
+    assert len(saved["rows"]) == 2 and saved["complete"] is False
+    assert "incomplete" in (tmp_path / "bench.md").read_text()
