@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import signal
 import sys
@@ -206,12 +207,8 @@ def cmd_run(args) -> int:
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
-    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with _stoppable(signal.SIGTERM, signal.SIGINT):
         result = simulate(sc, planner, n_steps=args.steps)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     values, report = rundir.write(result, out)
     _print_metrics(values, out)
     if not result.complete:
@@ -237,12 +234,8 @@ def cmd_compare(args) -> int:
     out = args.out or Path("reports") / sc.name
     if out.exists() and not out.is_dir():
         raise InputError(f"--out: {out} exists and is not a directory")
-    previous = {s: signal.signal(s, _interrupt) for s in (signal.SIGTERM, signal.SIGINT)}
-    try:
+    with _stoppable(signal.SIGTERM, signal.SIGINT):
         rows = report.compare(sc, planners, out, workers=args.workers, animate=args.animate)
-    finally:
-        for s, handler in previous.items():
-            signal.signal(s, handler)
     print(f"wrote {out}/report.md")
     for name, row in rows.items():
         if "error" in row:
@@ -267,11 +260,8 @@ def cmd_convergence(args) -> int:
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
         sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed,
         workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
+    with _stoppable(signal.SIGTERM):
         result = convergence.run(study, out)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print(f"wrote {out}/convergence.md ({result['wall_s'] / 60:.1f} min)")
     for s in result["runs"]:
         print(f"  {s['label']:44s} iterations {s['iterations_mean']:.2f} (max {s['iterations_max']}), "
@@ -288,14 +278,12 @@ def cmd_sweep(args) -> int:
     out = args.out or Path("runs") / f"sweep-{name}-{args.planner}"
     config = SweepConfig(args.scenario, args.planner, agents, args.trials, args.executor, args.address, out,
                          args.seed, args.workers, args.keep_runs)
-    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        sweep(config)
+        with _stoppable(signal.SIGTERM):
+            sweep(config)
     except KeyboardInterrupt:
         print(f"interrupted; {out}/sweep.csv holds the finished trials (run again to resume)", file=sys.stderr)
         return EXIT_FAILED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print(f"wrote {out}/sweep.md, sweep.csv, sweep.png")
     print((out / "sweep.md").read_text())
     return EXIT_OK
@@ -327,14 +315,12 @@ def cmd_bench(args) -> int:
         qp_agents=parse_agents(args.qp_agents, "--qp-agents"), steps=args.steps, workers=args.workers)
     if args.out.exists() and not args.out.is_dir():
         raise InputError(f"--out: {args.out} exists and is not a directory")
-    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
-        result = bench(args.out, settings)
+        with _stoppable(signal.SIGTERM):
+            result = bench(args.out, settings)
     except KeyboardInterrupt:
         print(f"interrupted; {args.out}/bench.md holds the runs that finished", file=sys.stderr)
         return EXIT_FAILED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
     print(f"wrote {args.out}/bench.md; NBS-DMPC scaling exponent {result['nbs_scaling_exponent']}")
     return EXIT_OK
 
@@ -376,6 +362,17 @@ def _print_metrics(values: dict, out: Path) -> None:
     print(f"wrote {out}/ (run.json, trajectory.csv, metrics.json, safety.json)")
     for key, value in values.items():
         print(f"  {key:32s} {value}")
+
+
+@contextlib.contextmanager
+def _stoppable(*signals: int):
+    """The given signals stop the work like Ctrl-C while it runs; the previous handlers come back after."""
+    previous = {s: signal.signal(s, _interrupt) for s in signals}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
 
 
 def _interrupt(signum, frame):
