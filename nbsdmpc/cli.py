@@ -205,8 +205,7 @@ def cmd_run(args) -> int:
     options = {} if args.workers is None else {"workers": args.workers}
     planner = make_planner(args.planner, **options)
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out: {out} exists and is not a directory")
+    _require_dir(out)
     with _stoppable(signal.SIGTERM, signal.SIGINT):
         result = simulate(sc, planner, n_steps=args.steps)
     values, report = rundir.write(result, out)
@@ -232,8 +231,7 @@ def cmd_compare(args) -> int:
     if not planners or len(set(planners)) != len(planners):
         raise InputError(f"--planners: expected distinct planner names, got {args.planners!r}")
     out = args.out or Path("reports") / sc.name
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out: {out} exists and is not a directory")
+    _require_dir(out)
     with _stoppable(signal.SIGTERM, signal.SIGINT):
         rows = report.compare(sc, planners, out, workers=args.workers, animate=args.animate)
     print(f"wrote {out}/report.md")
@@ -253,8 +251,7 @@ def cmd_convergence(args) -> int:
     sc = scenario.load(args.scenario, seed=args.seed)
     agents = args.agents or (sc.n_agents,)
     out = args.out or Path("reports") / f"convergence_{sc.name}"
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out: {out} exists and is not a directory")
+    _require_dir(out)
     study = convergence.Study(
         scenario=args.scenario, agents=agents, sigmas=args.sigma, tolerances=args.tolerance,
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
@@ -313,8 +310,7 @@ def cmd_bench(args) -> int:
     settings = BenchSettings(
         agents=parse_agents(args.agents, "--agents"), central_agents=parse_agents(args.central_agents, "--central-agents"),
         qp_agents=parse_agents(args.qp_agents, "--qp-agents"), steps=args.steps, workers=args.workers)
-    if args.out.exists() and not args.out.is_dir():
-        raise InputError(f"--out: {args.out} exists and is not a directory")
+    _require_dir(args.out)
     try:
         with _stoppable(signal.SIGTERM):
             result = bench(args.out, settings)
@@ -362,6 +358,12 @@ def _print_metrics(values: dict, out: Path) -> None:
     print(f"wrote {out}/ (run.json, trajectory.csv, metrics.json, safety.json)")
     for key, value in values.items():
         print(f"  {key:32s} {value}")
+
+
+def _require_dir(out: Path) -> None:
+    """--out may be a new path or an existing directory, not an existing file."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out: {out} exists and is not a directory")
 
 
 @contextlib.contextmanager
