@@ -10,12 +10,15 @@ P = A0 X0 + Λ U derived from the model's exact step (CasADi jacobians; the mode
 
 with u(-1) the input applied in the previous step and p_d the reference (the assigned goal).
 
-Collision rows, on demand: from everyone's previous plans shifted by one step, drone i finds the first
-step k_c at which some neighbour j is predicted closer than r = d_safe (1 + margin) (ellipsoidal,
-Θ = diag(1, 1, c)); for each such neighbour (the `max_constraints` closest) it adds one row at k_c, the
-linearization of ||Θ⁻¹(p_i - p_j)|| >= r around the previous predictions: with δ = p̂_i - p̂_j and
-ξ = ||Θ⁻¹ δ||, ν = Θ⁻² δ / ξ and ρ = r - ξ + νᵀ p̂_i (a tangent plane of the ellipsoid, so the row is
-conservative). No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; `qp-dmpc-hard` has no
+Collision rows, on demand: from everyone's previous plans shifted by one step, drone i finds every
+neighbour j predicted closer than r = d_safe (1 + margin) (ellipsoidal, Θ = diag(1, 1, c)) at some step,
+and the pair's first conflict step k_c,ij; for each such neighbour (at most `max_constraints`, earliest
+conflicts first, then closest) it adds one row at k_c,ij, the linearization of ||Θ⁻¹(p_i - p_j)|| >= r
+around the previous predictions: with δ = p̂_i - p̂_j and ξ = ||Θ⁻¹ δ||, ν = Θ⁻² δ / ξ and
+ρ = r - ξ + νᵀ p̂_i (a tangent plane of the ellipsoid, so the row is conservative). Luis & Schoellig put
+all rows at the drone's single first conflict step k_c; that left conflicts with other neighbours at later
+steps unconstrained, and at N = 100 (random_transition, seed 0) 7 pairs collided, 0 with per-pair steps.
+No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; `qp-dmpc-hard` has no
 slack, and an infeasible QP is a failed solve that flies the fallback of `nbsdmpc.plans` (the previous
 plan shifted by one step, braking once it is used up).
 
@@ -297,7 +300,7 @@ class QPDMPC:
         return rows, tuple(range(rows)) if self.soft else ()
 
     def collision_rows(self, predictions: np.ndarray) -> list[Rows]:
-        """On demand: one linearized row per neighbour in conflict at each drone's first conflict step."""
+        """On demand: one linearized row per neighbour in conflict, at that pair's first conflict step."""
         n, r = len(predictions), self.radius
         inv = 1.0 / self.theta
         out = []
@@ -306,12 +309,13 @@ class QPDMPC:
             xi = np.linalg.norm(delta * inv, axis=2)
             xi[i] = np.inf
             conflict = xi < r
-            if not conflict.any():
+            js = np.flatnonzero(conflict.any(axis=1))
+            if not len(js):
                 out.append(Rows.none())
                 continue
-            kc = int(np.argmax(conflict.any(axis=0)))  # first conflict step (index into 1..K)
-            js = np.flatnonzero(conflict[:, kc])
-            js = js[np.argsort(xi[js, kc], kind="stable")][: self.max_rows]
+            kc = np.argmax(conflict[js], axis=1)  # each pair's first conflict step (index into 1..K)
+            order = np.lexsort((xi[js, kc], kc))[: self.max_rows]  # earliest conflicts first, then closest
+            js, kc = js[order], kc[order]
             d = delta[js, kc]
             x = np.maximum(xi[js, kc], 1e-9)[:, None]
             tiny = x[:, 0] < 1e-6  # same predicted point: push apart along the current offset
@@ -319,8 +323,8 @@ class QPDMPC:
                 d[tiny] = predictions[i, 0] - predictions[js[tiny], 0] + np.array([1e-3, 0.0, 0.0])
                 x[tiny] = np.linalg.norm(d[tiny] * inv, axis=1, keepdims=True)
             nu = d * inv**2 / x
-            rho = r - x[:, 0] + nu @ predictions[i, kc + 1]
-            out.append(Rows(np.full(len(js), kc + 1), nu, rho, x[:, 0]))
+            rho = r - x[:, 0] + np.einsum("mk,mk->m", nu, predictions[i, kc + 1])
+            out.append(Rows(kc + 1, nu, rho, x[:, 0]))
         return out
 
     # ---- Planner protocol
