@@ -170,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--workers", type=_integer(0), help="worker processes per planner")
     sweep = sub.add_parser("sweep", help="success rate, computation time and length over fleet sizes and trials")
     sweep.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
-    sweep.add_argument("--planner", default=DEFAULT_PLANNER, help=f"planner name (default {DEFAULT_PLANNER})")
+    sweep.add_argument("--planner", default=DEFAULT_PLANNER,
+                       help=f"planner name, or comma-separated names flown on the same trials (default {DEFAULT_PLANNER})")
     sweep.add_argument("--agents", type=_sizes, help="comma-separated fleet sizes (default the scenario's)")
     sweep.add_argument("--trials", type=_integer(1), default=10, help="trials per fleet size (default 10)")
     sweep.add_argument("--executor", default="process", help="process (default), serial or ray")
@@ -272,8 +273,9 @@ def cmd_sweep(args) -> int:
 
     agents = args.agents or (scenario.load(args.scenario, seed=args.seed).n_agents,)
     name = Path(args.scenario).stem
-    out = args.out or Path("runs") / f"sweep-{name}-{args.planner}"
-    config = SweepConfig(args.scenario, args.planner, agents, args.trials, args.executor, args.address, out,
+    planners = tuple(p.strip() for p in args.planner.split(","))
+    out = args.out or Path("runs") / f"sweep-{name}-{'+'.join(planners)}"
+    config = SweepConfig(args.scenario, planners, agents, args.trials, args.executor, args.address, out,
                          args.seed, args.workers, args.keep_runs)
     try:
         with _stoppable(signal.SIGTERM):

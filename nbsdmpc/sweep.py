@@ -113,8 +113,8 @@ def _complete(row: dict) -> dict:
 
 
 # ---------------------------------------------------------------- the CSV: resume and atomic rewrites
-def read_rows(path: Path, scenario: str, planner: str) -> list[dict]:
-    """The rows of an earlier sweep in the same directory (same scenario and planner), else []."""
+def read_rows(path: Path, scenario: str, planners: tuple[str, ...]) -> list[dict]:
+    """The rows of an earlier sweep in the same directory (same scenario, planners among these), else []."""
     if not path.exists():
         return []
     with open(path, newline="") as fh:
@@ -123,9 +123,9 @@ def read_rows(path: Path, scenario: str, planner: str) -> list[dict]:
             raise InputError(f"{path}: not a sweep.csv of this version; expected the header {','.join(COLUMNS)}")
         rows = list(reader)
     for row in rows:
-        if row["scenario"] != scenario or row["planner"] != planner:
+        if row["scenario"] != scenario or row["planner"] not in planners:
             raise InputError(f"{path}: holds a sweep of {row['scenario']} with {row['planner']}; expected "
-                             f"{scenario} with {planner} (use another --out)")
+                             f"{scenario} with {', '.join(planners)} (use another --out)")
         row["n_agents"], row["trial"] = int(row["n_agents"]), int(row["trial"])
     return rows
 
@@ -134,7 +134,7 @@ def write_rows(path: Path, rows: list[dict]) -> None:
     with atomic_open(path) as fh:
         writer = csv.DictWriter(fh, fieldnames=COLUMNS, lineterminator="\n")
         writer.writeheader()
-        for row in sorted(rows, key=lambda r: (int(r["n_agents"]), int(r["trial"]))):
+        for row in sorted(rows, key=lambda r: (r["planner"], int(r["n_agents"]), int(r["trial"]))):
             writer.writerow({c: _cell(row[c]) for c in COLUMNS})
 
 
@@ -224,7 +224,7 @@ RUNNERS = {"serial": _serial, "process": _process, "ray": _ray}
 @dataclass(frozen=True)
 class SweepConfig:
     scenario: str
-    planner: str
+    planners: tuple[str, ...]  # every trial (N, t) runs with each of them, on the same seed
     agents: tuple[int, ...]
     trials: int
     executor: str = "process"
@@ -238,28 +238,32 @@ class SweepConfig:
 
 def sweep(config: SweepConfig) -> list[dict]:
     """Run the trials not yet in out/sweep.csv, then write sweep.md and sweep.png; returns all rows."""
+    from .rundir import load_average
+
     base_seed = _validate(config)
+    load_start = load_average()
     out = Path(config.out)
     csv_path = out / "sweep.csv"
-    rows = read_rows(csv_path, config.scenario, config.planner)
-    done = {(r["n_agents"], r["trial"]) for r in rows}
-    specs = [TrialSpec(config.scenario, config.planner, n, t, base_seed + t,
-                       str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
-             for n in config.agents for t in range(config.trials) if (n, t) not in done]
+    rows = read_rows(csv_path, config.scenario, config.planners)
+    done = {(r["planner"], r["n_agents"], r["trial"]) for r in rows}
+    specs = [TrialSpec(config.scenario, p, n, t, base_seed + t,
+                       str(out / "runs" / p / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
+             for n in config.agents for t in range(config.trials) for p in config.planners
+             if (p, n, t) not in done]
     workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
     ray_started = config.executor == "ray" and bool(specs) and _start_ray(config.address, workers)
     out.mkdir(parents=True, exist_ok=True)
     show = sys.stderr.isatty() if config.progress is None else config.progress
     try:
-        with tqdm(total=len(specs), desc=f"sweep {config.planner}", unit="trial", disable=not show) as bar:
+        with tqdm(total=len(specs), desc=f"sweep {','.join(config.planners)}", unit="trial", disable=not show) as bar:
             for row in RUNNERS[config.executor](specs, workers, config.address):
                 rows.append(row)
                 write_rows(csv_path, rows)
                 bar.update()
     finally:
         wanted = [r for r in rows if r["n_agents"] in config.agents and r["trial"] < config.trials]
-        summary = summarize(wanted, config.agents)
-        _write_report(out, config, base_seed, summary, wanted)
+        summary = summarize(wanted, config.agents, config.planners)
+        _write_report(out, config, base_seed, summary, wanted, load_start)
         if ray_started:
             import ray
             ray.shutdown()
@@ -275,9 +279,12 @@ def _validate(config: SweepConfig) -> int:
         raise InputError(f"--executor: unknown executor \"{config.executor}\""
                          f"{did_you_mean(config.executor, EXECUTORS)}; expected one of {', '.join(EXECUTORS)}")
     names = planner_names()
-    if config.planner not in names:
-        raise InputError(f"--planner: unknown planner \"{config.planner}\"{did_you_mean(config.planner, names)}; "
-                         f"expected one of {', '.join(names)}")
+    for name in config.planners:
+        if name not in names:
+            raise InputError(f"--planner: unknown planner \"{name}\"{did_you_mean(name, names)}; "
+                             f"expected one of {', '.join(names)}")
+    if not config.planners or len(set(config.planners)) != len(config.planners):
+        raise InputError(f"--planner: expected distinct planner names, got {','.join(config.planners)}")
     if not config.agents or len(set(config.agents)) != len(config.agents) or min(config.agents) < 1:
         raise InputError(f"--agents: expected distinct fleet sizes >= 1, got {list(config.agents)}")
     if config.trials < 1:
@@ -302,34 +309,36 @@ def _validate(config: SweepConfig) -> int:
 
 
 # ---------------------------------------------------------------- summary, sweep.md, sweep.png
-def summarize(rows: list[dict], agents: tuple[int, ...]) -> list[dict]:
-    """Per fleet size: trials, success / arrived / safe rates, failed solves, errors, means."""
-    out = []
-    for n in agents:
-        group = [r for r in rows if r["n_agents"] == n]
-        if not group:
-            continue
-        ran = [r for r in group if not r["error"]]
+def summarize(rows: list[dict], agents: tuple[int, ...], planners: tuple[str, ...]) -> list[dict]:
+    """Per planner and fleet size: trials, success / arrived / safe rates, failed solves, errors, means."""
+    return [s for p in planners for n in agents
+            if (s := _summary([r for r in rows if r["planner"] == p and r["n_agents"] == n], p, n))]
 
-        def mean(key, rs=ran):
-            values = [float(r[key]) for r in rs if r[key] not in ("", None)]
-            return float(np.mean(values)) if values else None
 
-        out.append({
-            "n_agents": n, "trials": len(group), "errors": len(group) - len(ran),
-            "success_pct": 100.0 * sum(_true(r["success"]) for r in group) / len(group),
-            "arrived_pct": 100.0 * sum(_true(r["arrived"]) for r in group) / len(group),
-            "safe_pct": 100.0 * sum(_true(r["safe"]) for r in group) / len(group),
-            "failed_solve_trials": sum(int(r["failed_solves"] or 0) > 0 for r in ran),
-            "compute_time_s": mean("compute_time_s"),
-            "compute_time_std_s": float(np.std([float(r["compute_time_s"]) for r in ran])) if ran else None,
-            "cpu_time_s": mean("cpu_time_s"),
-            "total_length_m": mean("total_length_m"), "energy_kj": mean("energy_kj"),
-            "min_separation_m": mean("min_separation_m"),
-            "worst_separation_m": min((float(r["min_separation_m"]) for r in ran if r["min_separation_m"] != ""),
-                                      default=None),
-        })
-    return out
+def _summary(group: list[dict], planner: str, n: int) -> dict | None:
+    """The summary row of one planner at one fleet size; None without trials."""
+    if not group:
+        return None
+    ran = [r for r in group if not r["error"]]
+
+    def mean(key, rs=ran):
+        values = [float(r[key]) for r in rs if r[key] not in ("", None)]
+        return float(np.mean(values)) if values else None
+
+    return {
+        "planner": planner, "n_agents": n, "trials": len(group), "errors": len(group) - len(ran),
+        "success_pct": 100.0 * sum(_true(r["success"]) for r in group) / len(group),
+        "arrived_pct": 100.0 * sum(_true(r["arrived"]) for r in group) / len(group),
+        "safe_pct": 100.0 * sum(_true(r["safe"]) for r in group) / len(group),
+        "failed_solve_trials": sum(int(r["failed_solves"] or 0) > 0 for r in ran),
+        "compute_time_s": mean("compute_time_s"),
+        "compute_time_std_s": float(np.std([float(r["compute_time_s"]) for r in ran])) if ran else None,
+        "cpu_time_s": mean("cpu_time_s"),
+        "total_length_m": mean("total_length_m"), "energy_kj": mean("energy_kj"),
+        "min_separation_m": mean("min_separation_m"),
+        "worst_separation_m": min((float(r["min_separation_m"]) for r in ran if r["min_separation_m"] != ""),
+                                  default=None),
+    }
 
 
 def _true(value) -> bool:
@@ -340,14 +349,16 @@ def _fmt(value, pattern: str) -> str:
     return "–" if value is None else pattern.format(value)
 
 
-def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[dict], rows: list[dict]) -> None:
-    from .rundir import atomic_write_text, versions
+def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[dict], rows: list[dict],
+                  load_start: float | None) -> None:
+    from .rundir import atomic_write_text, load_average, load_note, versions
 
     v = versions()
     lines = [
-        f"# Sweep: {config.scenario} with {config.planner}", "",
-        f"- Fleet sizes {', '.join(map(str, config.agents))}; {config.trials} trials each, trial t with seed "
-        f"{base_seed} + t; executor `{config.executor}`; written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}.",
+        f"# Sweep: {config.scenario} with {', '.join(config.planners)}", "",
+        f"- Fleet sizes {', '.join(map(str, config.agents))}; {config.trials} trials each (every planner flies "
+        f"the same trials), trial t with seed {base_seed} + t; executor `{config.executor}`; written "
+        f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}; {load_note(load_start, load_average())}.",
         f"- Machine: {v['processor']}, {v['cpu_count']} cores, {v['platform']}; Python {v['python']}, "
         f"CasADi {v['casadi']}, nbsdmpc {v['nbsdmpc']}.",
         f"- Success (seeds 002/004): every drone within {GOAL_TOLERANCE_M * 100:.0f} cm of its goal at the end, "
@@ -356,13 +367,13 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
         "(trials running in parallel, or other work, share the cores, so it is an upper bound; CPU time: "
         "the trial's process CPU time, simulation included). Total length: Σ‖Δp‖ over "
         "the fleet.", "",
-        "| N | trials | success (%) | arrived (%) | safe (%) | trials with failed solves | errors | "
+        "| planner | N | trials | success (%) | arrived (%) | safe (%) | trials with failed solves | errors | "
         "computation time (s) | CPU time (s) | total length (m) | energy (kJ) | min separation mean / worst (m) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summary:
         lines.append(
-            f"| {s['n_agents']} | {s['trials']} | {s['success_pct']:.0f} | {s['arrived_pct']:.0f} | "
+            f"| {s['planner']} | {s['n_agents']} | {s['trials']} | {s['success_pct']:.0f} | {s['arrived_pct']:.0f} | "
             f"{s['safe_pct']:.0f} | {s['failed_solve_trials']} | {s['errors']} | "
             f"{_fmt(s['compute_time_s'], '{:.2f}')} ± {_fmt(s['compute_time_std_s'], '{:.2f}')} | "
             f"{_fmt(s['cpu_time_s'], '{:.2f}')} | "
@@ -371,7 +382,7 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
     errors = [r for r in rows if r["error"]]
     if errors:
         lines += ["", "Trials that raised:", ""]
-        lines += [f"- N = {r['n_agents']}, trial {r['trial']}: {r['error']}" for r in errors[:20]]
+        lines += [f"- {r['planner']}, N = {r['n_agents']}, trial {r['trial']}: {r['error']}" for r in errors[:20]]
     if summary:
         lines += ["", "![success rate, computation time and total length per N](sweep.png)"]
     atomic_write_text(out / "sweep.md", "\n".join(lines) + "\n")
@@ -384,17 +395,20 @@ def _plot(summary: list[dict], config: SweepConfig, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = [s["n_agents"] for s in summary]
     panels = [("success_pct", "success (%)"), ("compute_time_s", "computation time (s)"),
               ("total_length_m", "total length (m)")]
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6))
     for ax, (key, label) in zip(axes, panels):
-        ax.plot(n, [np.nan if s[key] is None else s[key] for s in summary], "o-")
+        for planner in config.planners:
+            rows = [s for s in summary if s["planner"] == planner]
+            ax.plot([s["n_agents"] for s in rows], [np.nan if s[key] is None else s[key] for s in rows], "o-",
+                    label=planner)
         ax.set_xlabel("N (drones)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].set_ylim(-5, 105)
-    fig.suptitle(f"{config.scenario} — {config.planner}")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"{config.scenario} — {', '.join(config.planners)}")
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp, dpi=110)

@@ -22,7 +22,8 @@ def without_times(rows):
 
 
 def config(scenario, out, **kw):
-    return SweepConfig(str(scenario), kw.pop("planner", "scp"), kw.pop("agents", (2, 3)), kw.pop("trials", 2),
+    planners = kw.pop("planner", "scp")
+    return SweepConfig(str(scenario), (planners,) if isinstance(planners, str) else planners, kw.pop("agents", (2, 3)), kw.pop("trials", 2),
                        out=out, progress=False, **kw)
 
 
@@ -36,7 +37,17 @@ def test_serial_and_process_give_identical_rows(tiny_di, tmp_path):
     assert all(r["success"] == "true" and r["error"] == "" for r in serial)
     assert len({r["total_length_m"] for r in serial}) == 4  # each trial its own random starts and goals
     text = (tmp_path / "serial" / "sweep.md").read_text()
-    assert "| 2 | 2 | 100 |" in text and (tmp_path / "serial" / "sweep.png").stat().st_size > 0
+    assert "| scp | 2 | 2 | 100 |" in text and (tmp_path / "serial" / "sweep.png").stat().st_size > 0
+
+
+def test_several_planners_fly_the_same_trials(tiny_di, tmp_path):
+    sweep(config(tiny_di, tmp_path, planner=("scp", "dec-scp"), agents=(2,), executor="serial"))
+    rows = rows_of(tmp_path / "sweep.csv")
+    assert [(r["planner"], r["seed"]) for r in rows] == [("dec-scp", "5"), ("dec-scp", "6"), ("scp", "5"), ("scp", "6")]
+    text = (tmp_path / "sweep.md").read_text()
+    assert "| scp | 2 | 2 |" in text and "| dec-scp | 2 | 2 |" in text
+    with pytest.raises(InputError, match="expected distinct"):
+        sweep(config(tiny_di, tmp_path / "dup", planner=("scp", "scp"), agents=(2,), executor="serial"))
 
 
 def test_interrupted_sweep_resumes_without_rerunning(tiny_di, tmp_path, monkeypatch):
@@ -53,7 +64,7 @@ def test_interrupted_sweep_resumes_without_rerunning(tiny_di, tmp_path, monkeypa
     with pytest.raises(KeyboardInterrupt):
         sweep(config(tiny_di, tmp_path, executor="serial"))
     first = rows_of(tmp_path / "sweep.csv")
-    assert len(first) == 2 and "| 2 | 2 |" in (tmp_path / "sweep.md").read_text()
+    assert len(first) == 2 and "| scp | 2 | 2 |" in (tmp_path / "sweep.md").read_text()
     ran.clear()
     monkeypatch.setattr(sweep_mod, "run_trial", lambda spec: (ran.append((spec.n_agents, spec.trial)), real(spec))[1])
     sweep(config(tiny_di, tmp_path, executor="serial"))
