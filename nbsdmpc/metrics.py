@@ -98,6 +98,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "control_effort_mean": float(effort.mean()),
         "compute_time_per_step_p95_s": _pct(step_times, 95),
         "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
+        "compute_time_total_s": float(step_times.sum()),  # the whole transition (seeds 002/004's computation time)
     }
     if result.active is not None:
         metrics["dropped_drones"] = int((~result.active[-1]).sum())

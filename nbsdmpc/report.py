@@ -27,12 +27,15 @@ SEED_TABLE_1 = {  # seed 003, Table 1: 50-200 unicycle drones, 500 m x 500 m, av
     "nbs": {"energy_kj": 128.6, "tracking_error_m": 0.18, "collision_rate_pct": 0.0,
             "compute_time_per_step_s": 1.2},
 }
+SEED_004_TIMES = {"scp": 12.5, "dec-scp": 3.2, "qp-dmpc": 0.5}  # seed 004: computation time per transition (s)
 LABELS = {"nbs": "NBS-DMPC", "central": "Centralized MPC", "decentral": "Decentralized MPC"}
 TABLE_COLUMNS = [  # (metrics key, header, format)
-    ("energy_kj", "Total energy (kJ)", "{:.1f}"),
+    ("energy_kj", "Total energy (kJ)", "{:.4g}"),
     ("tracking_error_m", "Tracking error (m)", "{:.3f}"),
     ("collision_rate_pct", "Collision rate (%)", "{:.1f}"),
     ("compute_time_per_step_s", "Compute time per step (s)", "{:.3f}"),
+    ("compute_time_total_s", "Compute time, whole run (s)", "{:.1f}"),
+    ("compute_time_per_agent_ms", "Local solve per drone (ms)", "{:.2f}"),
     ("control_effort_mean", "Control effort Σ‖u‖²_R dt per drone", "{:.2f}"),
     ("min_separation_m", "Min separation (m)", "{:.2f}"),
     ("path_length_m", "Path length per drone (m)", "{:.1f}"),
@@ -142,17 +145,7 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
             continue
         cells = [_fmt(row.get(key), pattern) for key, _, pattern in TABLE_COLUMNS]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    lines += ["", "### Beside seed 003's published figures", "",
-              "Seed 003 reports averages of 10 runs of its own set-up (50–200 unicycle drones); ours are one "
-              "run of this scenario with one seed.", "",
-              "| Algorithm | Energy (kJ) ours / seed | Tracking (m) ours / seed | Collisions (%) ours / seed "
-              "| Time per step (s) ours / seed |", "|---|---|---|---|---|"]
-    for name in planners:
-        row, seed = rows[name], SEED_TABLE_1.get(name)
-        if seed is None or "error" in row:
-            continue
-        cells = [f"{_fmt(row.get(k), p)} / {seed[k]:g}" for k, _, p in TABLE_COLUMNS[:4]]
-        lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+    lines += _beside_seeds(s, planners, rows)
     lines += ["", "## Reading", ""] + _reading(s, rows) + [""]
     if figures:
         lines += ["## Figures", ""]
@@ -171,6 +164,32 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
                   "to another at that sample, red closer than d_safe (`nbsdmpc animate runs/<planner>`).", ""]
         lines += [f"- {LABELS.get(name, name)}: [{file}]({file})" for name, file in animations.items()] + [""]
     return "\n".join(lines) + "\n"
+
+
+def _beside_seeds(s: Scenario, planners: list[str], rows: dict) -> list[str]:
+    """Seed 003's Table 1 beside a unicycle show, seed 004's computation times beside a transition."""
+    ok = [n for n in planners if "error" not in rows[n]]
+    if s.model_name == "unicycle":
+        lines = ["", "### Beside seed 003's published figures", "",
+                 "Seed 003 reports averages of 10 runs of its own set-up (50–200 unicycle drones); ours are one "
+                 "run of this scenario with one seed.", "",
+                 "| Algorithm | Energy (kJ) ours / seed | Tracking (m) ours / seed | Collisions (%) ours / seed "
+                 "| Time per step (s) ours / seed |", "|---|---|---|---|---|"]
+        keys = ("energy_kj", "tracking_error_m", "collision_rate_pct", "compute_time_per_step_s")
+        patterns = {k: p for k, _, p in TABLE_COLUMNS}
+        for name in (n for n in ok if n in SEED_TABLE_1):
+            cells = [f"{_fmt(rows[name].get(k), patterns[k])} / {SEED_TABLE_1[name][k]:g}" for k in keys]
+            lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + " |")
+        return lines
+    timed = [n for n in ok if n in SEED_004_TIMES]
+    if not timed:
+        return []
+    lines = ["", "### Beside seed 004's computation times", "",
+             "Seed 004 reports the computation time of a whole transition (its N is not stated); ours is the "
+             "planner's wall time summed over this run's steps, one run with one seed.", "",
+             "| Algorithm | Computation time (s) ours / seed |", "|---|---|"]
+    lines += [f"| {n} | {rows[n]['compute_time_total_s']:.2f} / {SEED_004_TIMES[n]:g} |" for n in timed]
+    return lines
 
 
 def _reading(s: Scenario, rows: dict) -> list[str]:
@@ -211,6 +230,14 @@ def _reading(s: Scenario, rows: dict) -> list[str]:
                     f"{b['tracking_error_m'] - d['tracking_error_m']:+.3f} m and compute time per step by "
                     f"{b['compute_time_per_step_s'] / max(d['compute_time_per_step_s'], 1e-12):.1f}×"
                     f"{caveat('decentral', 'nbs')}.")
+    if "qp-dmpc" in ok and "nbs" in ok:
+        q, b = ok["qp-dmpc"], ok["nbs"]
+        text.append(f"- Against the QP DMPC, NBS-DMPC flew {b['path_length_m']:.2f} m per drone against "
+                    f"{q['path_length_m']:.2f} m, used {100 * (b['energy_kj'] - q['energy_kj']) / q['energy_kj']:+.2f} % "
+                    f"energy, arrived at {_fmt(b['mission_time_s'], '{:.1f}')} s against "
+                    f"{_fmt(q['mission_time_s'], '{:.1f}')} s and needed "
+                    f"{b['compute_time_total_s'] / max(q['compute_time_total_s'], 1e-12):.1f}× its compute time"
+                    f"{caveat('qp-dmpc', 'nbs')}.")
     for n, r in ok.items():
         real_time = r["compute_time_per_step_s"] <= s.dt
         text.append(f"- {LABELS.get(n, n)}: {r['compute_time_per_step_s']:.3f} s per control step of "

@@ -84,3 +84,15 @@ def test_centralized_matches_an_independent_solve(tmp_path):
     sol = opti.solve()
     expected = np.array([np.asarray(sol.value(A[i][:, 0])).ravel() for i in range(2)])
     np.testing.assert_allclose(inputs, expected, atol=1e-4)
+
+
+def test_compare_of_a_transition_sets_nbs_beside_the_qp_dmpc_and_seed_004(tmp_path):
+    out = tmp_path / "report"
+    path = write(tmp_path, TINY_DI.replace("duration = 10.0", "duration = 4.0"))
+    main(["compare", str(path), "--planners", "nbs,qp-dmpc,scp", "--out", str(out), "--workers", "1"])
+    rows = {r["planner"]: r for r in json.loads((out / "metrics.json").read_text())}
+    assert rows["qp-dmpc"]["compute_time_total_s"] > 0
+    text = (out / "report.md").read_text()
+    assert "Beside seed 004's computation times" in text and "seed 003's published" not in text
+    assert f"| qp-dmpc | {rows['qp-dmpc']['compute_time_total_s']:.2f} / 0.5 |" in text
+    assert "Against the QP DMPC, NBS-DMPC flew" in text
