@@ -12,6 +12,9 @@
 - a drone terminates on a collision and on leaving the workspace (each switchable); a terminated drone
   leaves `env.agents` and hovers where it is (it stays in the others' observations and the state);
   every drone is truncated after `max_cycles` steps (default: the scenario's duration);
+- the scenario's `[wind]` moves the drones like in `nbsdmpc run` (same seeded gusts; observed velocities are
+  ground velocities over the last step), and a drone of `[faults]` dropouts terminates at its dropout time and hovers on as an
+  obstacle; communication loss and re-assignment act on planners, not on the plant, so the env ignores them;
 - infos: `t`, `min_distance` (ellipsoidal, to the nearest other drone), `reference` (3,);
 - `state()`: every drone's state and velocity (float32); `render_mode` "human" or "rgb_array".
 
@@ -35,6 +38,7 @@ from . import reference as reference_mod
 from . import scenario as scenario_mod
 from .errors import InputError
 from .scenario import Scenario
+from .disturbance import WindField, drifted
 from .simulate import initial_conditions, plant_inputs
 
 DEFAULT_SCENARIO, DEFAULT_AGENTS = "antipodal_circle", 4
@@ -92,6 +96,9 @@ class FormationEnv(ParallelEnv):
         self.altitude = self.scenario.starts[:, 2].copy()
         self.k = 0
         self.active = np.ones(self.scenario.n_agents, bool)
+        s = self.scenario
+        self.wind_field = WindField(s.wind, s.dt, s.n_agents, s.seed, self.model.planar) if s.wind else None
+        self.wind = np.zeros((s.n_agents, 3))  # over the last step
         self.agents = list(self.possible_agents)
         observations = self._observations()
         return observations, self._infos()
@@ -112,6 +119,9 @@ class FormationEnv(ParallelEnv):
         u, _ = plant_inputs(self.model, self.x, self.u_prev, u)
         previous = self.positions()
         self.x = self.model.step(self.x, u)
+        if self.wind_field is not None:  # as in simulate: the plant drifts with the wind of this step
+            self.wind = self.wind_field.next()
+            self.x = drifted(self.model, self.x, self.wind)
         self.u_prev = u
         self.k += 1
         ref = self.reference.positions(self.k * self.scenario.dt)[0]
@@ -120,7 +130,8 @@ class FormationEnv(ParallelEnv):
         outside = np.any((here < self.scenario.workspace_min) | (here > self.scenario.workspace_max), axis=1)
         stage = self.scenario.q * np.sum((ref - here) ** 2, axis=1) + np.sum(np.array(self.scenario.r) * u**2, axis=1)
         reward = -stage * self.scenario.dt - self.collision_penalty * collided
-        terminate = (collided & self.terminate_on_collision) | (outside & self.terminate_on_exit)
+        dropped = self.scenario.faults.dropped(self.k * self.scenario.dt, self.scenario.n_agents)
+        terminate = (collided & self.terminate_on_collision) | (outside & self.terminate_on_exit) | dropped
         truncate = self.k >= self.max_cycles
         observations = self._observations()
         infos = self._infos()
@@ -142,7 +153,8 @@ class FormationEnv(ParallelEnv):
         return self.model.positions(self.x, self.altitude)
 
     def velocities(self) -> np.ndarray:
-        return self.model.velocities(self.x, self.u_prev)
+        """Ground velocities: the model's plus the wind's (as in the run's trajectory.csv)."""
+        return self.model.velocities(self.x, self.u_prev) + self.wind
 
     def state(self) -> np.ndarray:
         return np.hstack([self.x, self.velocities()]).astype(np.float32).ravel()

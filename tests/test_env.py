@@ -122,3 +122,41 @@ def test_mixed_fleet(tmp_path):
 def test_bad_constructor_arguments(kwargs, fragment):
     with pytest.raises(InputError, match=fragment):
         FormationEnv(**kwargs)
+
+
+class _Steady:
+    """A planner that asks every drone for the same input: the plant alone decides the trajectory."""
+
+    name = "steady"
+
+    def __init__(self, u):
+        self.u = np.asarray(u, float)
+
+    def reset(self, scenario, reference, rng):
+        self.n = scenario.n_agents
+
+    def step(self, k, states, u_prev):
+        from nbsdmpc.planning import StepInfo
+        return np.tile(self.u, (self.n, 1)), StepInfo(0.0, np.zeros(self.n), 0, np.zeros((self.n, 1, 3)))
+
+    def close(self):
+        pass
+
+
+def test_wind_and_dropouts_move_the_env_like_nbsdmpc_run(tmp_path):
+    text = TINY_UNICYCLE + ("\n[wind]\nspeed = [2.0, 0.5, 0.0]\ngust = 1.0\ngust_time = 1.0\nmax = 4.0\n"
+                            "\n[faults]\ndropout = [{ agent = 1, at = 0.55 }]\n")
+    path = write(tmp_path, text)
+    steps, u = 12, [1.0, 0.1]
+    expected = simulate(scenario.load(path), _Steady(u), progress=False, n_steps=steps)
+    e = FormationEnv(scenario=path, max_cycles=steps)
+    e.reset()
+    positions, ended = [e.positions()], {}
+    while e.agents:
+        _, _, terminations, _, _ = e.step({a: np.array(u) for a in e.agents})
+        positions.append(e.positions())
+        ended.update({a: e.k for a, done in terminations.items() if done})
+    np.testing.assert_allclose(np.array(positions), expected.positions, atol=1e-12, rtol=0)
+    assert ended == {"drone_1": 6}  # the first step ending at t >= 0.55 s (dt 0.1 s)
+    assert np.all(np.linalg.norm(e.wind, axis=1) > 0.5)  # ground velocity = the model's + the wind's
+    np.testing.assert_allclose(e.velocities(), e.model.velocities(e.x, e.u_prev) + e.wind)
