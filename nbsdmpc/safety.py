@@ -4,7 +4,9 @@ Between samples k and k+1 each agent follows its model's exact motion (double in
 acceleration; unicycle: constant speed and turn rate, an arc, plus a constant drift where the logged
 ground velocity differs from the airspeed vector, i.e. wind; other models: cubic Hermite through the
 sampled positions and velocities), evaluated at `substeps` sub-times. Between sub-times the closest
-approach of the straight segment is taken, so a near miss between sub-samples is not lost. The checker
+approach of the straight segment is taken, so a near miss between sub-samples is not lost. Where an
+interval's end misses the next sample by more than CONTINUITY_TOL_M (a jump the model cannot fly, e.g. a
+plant disturbance the log does not show), the trajectory is flagged as discontinuous. The checker
 shares no code with the models or planners, so it catches their mistakes instead of repeating them.
 """
 
@@ -22,7 +24,8 @@ from scipy.spatial import cKDTree
 from .errors import InputError
 from .trajectory import EXPECTED_HEADER, Trajectory, read_csv
 
-KINDS: tuple[str, ...] = ("collision", "obstacle", "workspace", "speed", "acceleration")
+KINDS: tuple[str, ...] = ("collision", "obstacle", "workspace", "speed", "acceleration", "continuity")
+CONTINUITY_TOL_M = 1e-3  # the CSV's 10 significant digits leave gaps of about 1e-7 m at 500 m
 MODEL_COLUMNS: dict[str, tuple[str, ...]] = {
     "unicycle": ("heading", "speed", "turn_rate"),
     "double_integrator": ("ax", "ay", "az"),
@@ -67,11 +70,12 @@ class CheckSpec:
 class Violation:
     """One broken rule at its worst moment: which agents, when, the value and the limit it broke."""
 
-    kind: str  # "collision" | "obstacle" | "workspace" | "speed" | "acceleration"
+    kind: str  # one of KINDS
     agents: tuple[int, ...]
     t: float
-    value: float  # collision: distance; obstacle: clearance; workspace: coordinate; speed/accel: magnitude
-    limit: float  # d_safe; 0; the bound broken; v_max / a_max
+    value: float  # collision: distance; obstacle: clearance; workspace: coordinate; speed/accel: magnitude;
+    # continuity: the gap (m) between an interval's end and the next sample
+    limit: float  # d_safe; 0; the bound broken; v_max / a_max; CONTINUITY_TOL_M
     detail: str = ""  # which obstacle, axis or quantity
 
     @property
@@ -99,6 +103,8 @@ class Violation:
             return head + f"{self.detail} = {self.value:.2f} m/s, v_max {self.limit:.2f} m/s"
         if self.kind == "acceleration":
             return head + f"{self.detail} = {self.value:.2f} m/s^2, a_max {self.limit:.2f} m/s^2"
+        if self.kind == "continuity":
+            return head + f"{self.value:.3g} m from where the model's motion since the last sample ends"
         return head + f"{self.detail} {self.value:.4g}, limit {self.limit:.4g}"
 
     def to_dict(self) -> dict:
@@ -298,11 +304,15 @@ def _closest_approach(rel: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, n
     return dist[seg, cols], when
 
 
-def _pieces(traj: Trajectory, spec: CheckSpec):
-    """Yield (times (S,), positions (S, N, 3)) for every interval, then the final sample on its own."""
+def _pieces(traj: Trajectory, spec: CheckSpec, gaps: _WorstPerAgent):
+    """Yield (times (S,), positions (S, N, 3)) for every interval, then the final sample on its own;
+    gaps keeps each agent's largest miss between an interval's end and the next sample (as -score)."""
     s = np.linspace(0.0, spec.dt, int(spec.substeps))
     for k in range(traj.n_steps):
-        yield traj.t[k] + s, interval_positions(traj, spec.model, spec.dt, k, s)
+        pos = interval_positions(traj, spec.model, spec.dt, k, s)
+        miss = np.linalg.norm(pos[-1] - traj.positions[k + 1], axis=1)
+        gaps.update(-miss, np.full(len(miss), traj.t[k + 1]), 0, miss)
+        yield traj.t[k] + s, pos
     yield traj.t[-1:], traj.positions[-1:]
 
 
@@ -387,12 +397,15 @@ def check(traj: Trajectory, spec: CheckSpec) -> SafetyReport:
     scale = np.array([1.0, 1.0, 1.0 / spec.downwash])
     pairs = _PairTracker(n, spec.d_safe, spec.tolerance)
     near_obstacle, outside = _WorstPerAgent(n), _WorstPerAgent(n)
-    for times, pos in _pieces(traj, spec):
+    gaps = _WorstPerAgent(n)
+    for times, pos in _pieces(traj, spec, gaps):
         pairs.update(pos * scale, times)
         _update_obstacles(near_obstacle, obstacles, pos, times)
         _update_workspace(outside, spec, pos, times)
     violations = (pairs.violations() + _obstacle_violations(near_obstacle, obstacles, spec.tolerance)
-                  + _workspace_violations(outside, spec, spec.tolerance) + _sampled_limit_violations(traj, spec))
+                  + _workspace_violations(outside, spec, spec.tolerance) + _sampled_limit_violations(traj, spec)
+                  + [Violation("continuity", (int(i),), float(gaps.t[i]), float(gaps.value[i]), CONTINUITY_TOL_M)
+                     for i in np.flatnonzero(gaps.value > CONTINUITY_TOL_M)])
     violations.sort(key=lambda v: v.severity)
     colliders = sorted({a for v in violations if v.kind == "collision" for a in v.agents})
     distance, pair, when = pairs.best

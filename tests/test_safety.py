@@ -258,6 +258,17 @@ def test_workspace_excursion_is_named():
     assert "above the maximum" in v.describe()
 
 
+def test_a_jump_the_model_cannot_fly_is_flagged():
+    traj = di_traj([[0, 0, 0], [20, 0, 0]], np.zeros((2, 3)), np.zeros((3, 2, 3)), dt=1.0)
+    assert check(traj, spec("double_integrator")).ok  # at rest: every interval ends on the next sample
+    jumped = traj.positions.copy()
+    jumped[2:, 1, 1] += 0.05  # drone 1 moves 5 cm sideways between t = 1 and 2 with zero velocity
+    traj = Trajectory(traj.t, jumped, traj.velocities, traj.extra, traj.extra_columns)
+    (v,) = check(traj, spec("double_integrator")).violations
+    assert (v.kind, v.agents, v.t) == ("continuity", (1,), 2.0) and v.value == pytest.approx(0.05)
+    assert "model's motion" in v.describe()
+
+
 def test_speed_and_acceleration_limits():
     traj = di_traj([[0, 0, 0], [20, 0, 0]], [[3, 0, 0], [0, 0, 0]], [[[0, 0, 0], [0, -1.5, 0]]], dt=1.0)
     report = check(traj, spec("double_integrator", v_max=2.0, a_max=1.0))
