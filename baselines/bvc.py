@@ -11,23 +11,46 @@ so two drones in their cells are at least r apart (ellipsoidally). Rows are buil
 `max_constraints` nearest neighbours (ellipsoidally). A double integrator moving towards a cell
 boundary may be unable to stop inside it, so the rows are soft like those of `qp-dmpc`: one slack
 ε_j <= 0 per neighbour shared by its K rows, with the same linear + quadratic penalty.
+
+Obstacles get the same treatment: at every step h = 1..K, the plane separating the drone's current
+position p_i from the obstacle's centre c_o(h) at that step (scripted for moving obstacles), shifted
+by the obstacle's planning radius R_o = radius_o + margin d_safe (see `qp_dmpc`):
+
+    nᵀ p(h) >= nᵀ c_o(h) + R_o,   n = (p_i - c_o(h)) / ||p_i - c_o(h)||   (horizontal for a vertical cylinder),
+
+so staying at p_i satisfies every row (when p_i is outside R_o), as staying in one's cell does;
+one slack per obstacle shared by its K rows. The formation term is the one of `qp_dmpc`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from baselines.qp_dmpc import QPDMPC, QPSettings, Rows
+from baselines.qp_dmpc import QPDMPC, QPSettings, Rows, clearance_offsets
 
 
 class BVC(QPDMPC):
     name = "bvc"
     soft = True
 
-    def row_layout(self, settings: QPSettings, n_agents: int) -> tuple[int, tuple[int, ...]]:
-        """K rows per neighbour (the `max_constraints` nearest), one slack per neighbour."""
+    def row_layout(self, settings: QPSettings, n_agents: int, n_obstacles: int) -> tuple[int, tuple[int, ...]]:
+        """K rows per neighbour (the `max_constraints` nearest), then K per obstacle; one slack per K rows."""
         self.max_neighbors = min(settings.max_constraints, max(n_agents - 1, 1))
-        return self.max_neighbors * self.K, tuple(np.repeat(np.arange(self.max_neighbors), self.K).tolist())
+        blocks = self.max_neighbors + n_obstacles
+        return blocks * self.K, tuple(np.repeat(np.arange(blocks), self.K).tolist())
+
+    def obstacle_rows(self, predictions: np.ndarray, tracks: np.ndarray) -> list[Rows]:
+        """Every obstacle's separating plane from each drone's current position, shifted by R_o, at all K steps."""
+        steps = np.arange(1, self.K + 1)
+        out = []
+        for i in range(len(predictions)):
+            d = clearance_offsets(predictions[i, 0], tracks, self.cylinder)  # (O, K, 3) p_i - c_o(h)
+            norm = np.linalg.norm(d, axis=2, keepdims=True)
+            n = np.where(norm > 1e-9, d / np.maximum(norm, 1e-9), np.array([1.0, 0.0, 0.0]))
+            rho = np.sum(n * tracks, axis=2) + self.obstacle_radius[:, None]
+            # block o = rows o*K .. o*K + K-1, after the neighbours' blocks (row_layout)
+            out.append(Rows(np.tile(steps, len(d)), n.reshape(-1, 3), rho.reshape(-1), np.ones(d.shape[0] * self.K)))
+        return out
 
     def collision_rows(self, predictions: np.ndarray) -> list[Rows]:
         """The buffered Voronoi cell of every drone at its current position, at all K steps."""

@@ -4,11 +4,15 @@ Every drone solves one QP per control step over its input sequence U (K steps), 
 P = A0 X0 + Λ U derived from the model's exact step (CasADi jacobians; the model must be linear):
 
     min  Σ_{h=K-κ+1..K} q ||p(h) - p_d(h)||²  +  Σ_h r ||u(h)||²  +  Σ_h s ||u(h) - u(h-1)||²
+         + q_f Σ_{j ∈ F_i} Σ_{h=1..K} ||p(h) - p̂_j(h) - d_ij(h)||²     (formation keeping, seed 000)
          + Σ_m (ζ ε_m² - λ ε_m)                                  (soft variant only, ε_m <= 0)
     s.t. input box, position box (workspace shrunk by WORKSPACE_MARGIN), the model's state box (velocity),
-         ν_mᵀ p(h_m) - ξ_m ε_m >= ρ_m                             (collision rows)
+         ν_mᵀ p(h_m) - ξ_m ε_m >= ρ_m                             (collision and obstacle rows)
 
-with u(-1) the input applied in the previous step and p_d the reference (the assigned goal).
+with u(-1) the input applied in the previous step and p_d the reference (the assigned goal). The
+formation term is on when the scenario's `[cost] formation` (q_f) is > 0: F_i are the
+`max_constraints` nearest drones, p̂_j their previous plans shifted by one step and d_ij = p_d,i - p_d,j
+the references' offset (as in `nbsdmpc.ocp`); q_f is used as given, against this QP's own weights.
 
 Collision rows, on demand: from everyone's previous plans shifted by one step, drone i finds the first
 step k_c at which some neighbour j is predicted closer than r = d_safe (1 + margin) (ellipsoidal,
@@ -18,6 +22,17 @@ linearization of ||Θ⁻¹(p_i - p_j)|| >= r around the previous predictions: wi
 conservative). No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; `qp-dmpc-hard` has no
 slack, and an infeasible QP is a failed solve that flies the fallback of `nbsdmpc.plans` (the previous
 plan shifted by one step, braking once it is used up).
+
+Obstacle rows, on demand in the same way (seed 000: "linearized and added on-demand if a violation
+is predicted"): obstacle o is kept out of R_o = radius_o + margin d_safe (the scenario's radius already
+holds seed 000's r_obs; the buffer covers the chord between samples). If drone i's previous plan enters
+R_o, one row at the first such step k_o: the tangent plane of the obstacle's R_o sphere (vertical
+cylinder: horizontal distance, a vertical plane) at the predicted point, ν = δ / ||δ|| and
+ρ = ν ᵀ c_o(k_o) + R_o with δ = p̂_i(k_o) - c_o(k_o); c_o is the obstacle's scripted centre at that step
+(`nbsdmpc.fleet.obstacle_tracks`, as for NBS-DMPC). Soft in `qp-dmpc`, hard in `qp-dmpc-hard`.
+
+Scenario features these planners do not model are refused with one line: temporal alignment
+(`[cost] temporal`) and communication loss (`[faults] comm_loss`).
 
 Each worker builds the conic solver once: the collision rows are a fixed maximum number, unused rows
 get infinite bounds and zero coefficients, unused slacks are fixed to 0. Solves are warm-started from
@@ -33,7 +48,7 @@ import casadi as ca
 import numpy as np
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.fleet import read_table
+from nbsdmpc.fleet import obstacle_tracks, read_table
 from nbsdmpc.models import Model, make_model
 from nbsdmpc.ocp import LocalSolution
 from nbsdmpc.parallel import make_executor
@@ -125,6 +140,8 @@ class QPShape:
     slack_of_row: tuple[int, ...]  # slack index of each collision row; () = hard rows
     workspace_min: tuple[float, float, float]
     workspace_max: tuple[float, float, float]
+    q_formation: float = 0.0  # q_f of the formation term (0 = off)
+    formation_neighbors: int = 0  # |F_i|: drones in each formation term
 
     @property
     def slacks(self) -> int:
@@ -147,6 +164,7 @@ class QPProblem:
     rho: np.ndarray  # (R,)
     scale: np.ndarray  # (R,) slack coefficient ξ (ignored by hard rows)
     new_step: bool = True
+    formation: np.ndarray | None = None  # (K, 3) Σ_{j ∈ F_i} (p̂_j + d_ij) at steps 1..K (formation term)
 
 
 def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
@@ -169,7 +187,9 @@ class LocalQP:
         kappa = min(st.kappa, K)
         self.Qt = np.kron(np.diag((np.arange(K) >= K - kappa).astype(float)), np.eye(3)) * st.q
         D = np.eye(self.nU) - np.eye(self.nU, k=-nu)  # ΔU, u(-1) enters the linear term
-        HU = 2 * (pred.Lam.T @ self.Qt @ pred.Lam + st.r * np.eye(self.nU) + st.s * D.T @ D)
+        self.qf = shape.q_formation * shape.formation_neighbors  # Σ_j q_f ||p - t_j||² = qf ||p||² - ...
+        HU = 2 * (pred.Lam.T @ self.Qt @ pred.Lam + st.r * np.eye(self.nU) + st.s * D.T @ D
+                  + self.qf * pred.Lam.T @ pred.Lam)
         H = np.zeros((self.nU + self.nS,) * 2)
         H[: self.nU, : self.nU] = HU
         H[self.nU:, self.nU:] = 2 * st.zeta * np.eye(self.nS)
@@ -205,16 +225,28 @@ class LocalQP:
         self.ubx = np.concatenate([np.tile(u_hi, K), np.zeros(self.nS)])
         self.warm: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
-    def solve(self, p: QPProblem) -> LocalSolution:
-        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
-        st, K, nU, S = self.shape.settings, self.K, self.nU, self.S
-        pred = self.pred
-        goal = p.p_goal.reshape(-1)
+    def linear_term(self, p: QPProblem) -> np.ndarray:
+        """g of the cost ½ zᵀ H z + gᵀ z for this drone's problem (the constant is left out)."""
+        st, nU, pred = self.shape.settings, self.nU, self.pred
         U_star = np.zeros(nU)
         U_star[: self.nu] = p.u_prev
         g = np.zeros(nU + self.nS)
-        g[:nU] = 2 * pred.Lam.T @ self.Qt @ (pred.A0 @ p.x0 - goal) - 2 * st.s * U_star
+        g[:nU] = 2 * pred.Lam.T @ self.Qt @ (pred.A0 @ p.x0 - p.p_goal.reshape(-1)) - 2 * st.s * U_star
+        if self.qf > 0:
+            g[:nU] += 2 * pred.Lam.T @ (self.qf * (pred.A0 @ p.x0) - self.shape.q_formation * p.formation.reshape(-1))
         g[nU:] = -st.lam
+        return g
+
+    def cost(self, p: QPProblem, U: np.ndarray) -> float:
+        """The QP's cost of the input sequence U (no slack), up to a constant."""
+        z = np.concatenate([np.ravel(U), np.zeros(self.nS)])
+        return float(0.5 * z @ self.H @ z + self.linear_term(p) @ z)
+
+    def solve(self, p: QPProblem) -> LocalSolution:
+        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
+        K, nU, S = self.K, self.nU, self.S
+        pred = self.pred
+        g = self.linear_term(p)
         A = np.zeros((S + self.R, nU + self.nS))
         A[:S, :nU] = self.static_A
         lba = np.full(S + self.R, -np.inf)
@@ -278,6 +310,19 @@ class Rows:
     def none() -> Rows:
         return Rows(np.zeros(0, int), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
 
+    def __add__(self, other: Rows) -> Rows:
+        """These rows, then `other`'s."""
+        return Rows(*(np.concatenate([a, b]) for a, b in
+                      zip((self.steps, self.normals, self.rho, self.scale),
+                          (other.steps, other.normals, other.rho, other.scale))))
+
+
+def clearance_offsets(positions: np.ndarray, centers: np.ndarray, cylinder: np.ndarray) -> np.ndarray:
+    """(O, ..., 3) positions (..., 3) minus the obstacles' centres (O, ..., 3); z zeroed for vertical cylinders."""
+    delta = positions[None] - centers
+    delta[cylinder, ..., 2] = 0.0
+    return delta
+
 
 class QPDMPC:
     """`qp-dmpc`: soft on-demand collision rows (module docstring)."""
@@ -291,10 +336,44 @@ class QPDMPC:
         self.active_rows: np.ndarray = np.zeros(0, int)  # collision rows each drone had in the last step
 
     # ---- the parts BVC overrides
-    def row_layout(self, settings: QPSettings, n_agents: int) -> tuple[int, tuple[int, ...]]:
-        """Maximum collision rows and the slack of each row (one slack per row; none when hard)."""
-        rows = min(settings.max_constraints, max(n_agents - 1, 1))
+    def row_layout(self, settings: QPSettings, n_agents: int, n_obstacles: int) -> tuple[int, tuple[int, ...]]:
+        """Maximum rows (collision, then one per obstacle) and the slack of each row (one per row; none when hard)."""
+        self.max_rows = min(settings.max_constraints, max(n_agents - 1, 1))
+        rows = self.max_rows + n_obstacles
         return rows, tuple(range(rows)) if self.soft else ()
+
+    def obstacle_rows(self, predictions: np.ndarray, tracks: np.ndarray) -> list[Rows]:
+        """On demand: one tangent-plane row per obstacle that drone i's plan enters, at the first such step."""
+        out = []
+        for i in range(len(predictions)):
+            delta = clearance_offsets(predictions[i, 1:], tracks, self.cylinder)  # (O, K, 3)
+            dist = np.linalg.norm(delta, axis=2)
+            hit = dist < self.obstacle_radius[:, None]
+            rows = Rows.none()
+            for o in np.flatnonzero(hit.any(axis=1)):
+                h = int(np.argmax(hit[o]))  # first predicted violation (index into steps 1..K)
+                d = delta[o, h]
+                if dist[o, h] < 1e-6:  # the plan runs through the centre: push out along the current offset
+                    d = clearance_offsets(predictions[i, 0], tracks[o:o + 1, h], self.cylinder[o:o + 1])[0]
+                    d = d if np.linalg.norm(d) > 1e-6 else np.array([1.0, 0.0, 0.0])
+                nu = d / np.linalg.norm(d)
+                rows = rows + Rows(np.array([h + 1]), nu[None], np.array([nu @ tracks[o, h] + self.obstacle_radius[o]]),
+                                   np.ones(1))
+            out.append(rows)
+        return out
+
+    def formation_targets(self, predictions: np.ndarray, goals: np.ndarray) -> list[np.ndarray | None]:
+        """Σ_{j ∈ F_i} (p̂_j + d_ij) at steps 1..K per drone (None when the formation term is off)."""
+        if self.formation_neighbors == 0:
+            return [None] * self.n
+        here = predictions[:, 0]
+        out = []
+        for i in range(self.n):
+            gap = np.linalg.norm(here - here[i], axis=1)
+            gap[i] = np.inf
+            js = np.argsort(gap, kind="stable")[: self.formation_neighbors]
+            out.append((predictions[js, 1:] + goals[:, i][None] - goals[:, js].transpose(1, 0, 2)).sum(axis=0))
+        return out
 
     def collision_rows(self, predictions: np.ndarray) -> list[Rows]:
         """On demand: one linearized row per neighbour in conflict at each drone's first conflict step."""
@@ -331,30 +410,47 @@ class QPDMPC:
         self.scenario, self.reference = scenario, reference
         self.model = model = scenario.make_model()
         Prediction.of(model, scenario.horizon)  # InputError for a nonlinear model, before any worker starts
-        if scenario.obstacles:
-            raise InputError(f"{scenario.source}: obstacles: planner {self.name} has no obstacle constraints yet; "
-                             "expected a scenario without [[obstacles]]")
+        self.refuse_unsupported(scenario)
         self.K, self.n = scenario.horizon, scenario.n_agents
         self.theta = np.array([1.0, 1.0, scenario.downwash])
         self.radius = scenario.d_safe * (1 + settings.margin)
-        self.max_rows, slack_of_row = self.row_layout(settings, self.n)
-        shape = QPShape(model.name, scenario.dt, dict(model.limits), self.K, settings, self.max_rows, slack_of_row,
-                        tuple(scenario.workspace_min), tuple(scenario.workspace_max))
+        self.obstacle_radius = np.array([o.radius + settings.margin * scenario.d_safe for o in scenario.obstacles])
+        self.cylinder = np.array([o.shape == "cylinder" for o in scenario.obstacles], bool)
+        self.formation_neighbors = min(settings.max_constraints, self.n - 1) if scenario.q_formation > 0 else 0
+        rows, slack_of_row = self.row_layout(settings, self.n, len(scenario.obstacles))
+        shape = QPShape(model.name, scenario.dt, dict(model.limits), self.K, settings, rows, slack_of_row,
+                        tuple(scenario.workspace_min), tuple(scenario.workspace_max), scenario.q_formation,
+                        self.formation_neighbors)
+        self.shape = shape
         self.executor = make_executor(shape, settings.workers, self.n)
         self.plans = Plans(model, self.K, scenario.starts[:, 2].copy())
         self.active_rows = np.zeros(self.n, int)
+        self.active_obstacle_rows = np.zeros(self.n, int)
+
+    def refuse_unsupported(self, scenario: Scenario) -> None:
+        """One-line InputError for scenario features this planner does not model."""
+        if scenario.beta > 0:
+            raise InputError(f"{scenario.source}: cost.temporal: planner {self.name} has no temporal-alignment term; "
+                             "expected 0")
+        if scenario.faults.comm_loss > 0:
+            raise InputError(f"{scenario.source}: faults.comm_loss: planner {self.name} does not model lost "
+                             "messages; expected 0")
 
     def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
         start = time.perf_counter()
         predictions = self.plans.shifted(states)
         times = (k + np.arange(1, self.K + 1)) * self.scenario.dt
         goals = self.reference.positions(times)  # (K, N, 3)
-        rows = self.collision_rows(predictions)
+        collision = self.collision_rows(predictions)
+        obstacle = self.obstacle_rows(predictions, obstacle_tracks(self.scenario, k, self.K))
+        rows = [c + o for c, o in zip(collision, obstacle)]
+        formation = self.formation_targets(predictions, goals)
         problems = [QPProblem(i, states[i], u_prev[i], goals[:, i], rows[i].steps, rows[i].normals, rows[i].rho,
-                              rows[i].scale) for i in range(self.n)]
+                              rows[i].scale, formation=formation[i]) for i in range(self.n)]
         solutions = self.executor.solve(problems)
         inputs, failures = self.plans.accept(states, solutions)
         self.active_rows = np.array([len(r.steps) for r in rows])
+        self.active_obstacle_rows = np.array([len(r.steps) for r in obstacle])
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
         return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures)

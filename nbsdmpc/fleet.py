@@ -96,6 +96,12 @@ def _typed(value, default, key: str):
     return value
 
 
+def obstacle_tracks(scenario: Scenario, k: int, horizon: int) -> np.ndarray:
+    """(O, H, 3) the obstacles' centres at times k+1..k+H (scripted paths and velocities), for every planner."""
+    times = (k + np.arange(1, horizon + 1)) * scenario.dt
+    return np.array([o.at(times) for o in scenario.obstacles]).reshape(len(scenario.obstacles), horizon, 3)
+
+
 class Fleet:
     """Plans, neighbours, problems and fallbacks of all drones of one run."""
 
@@ -197,9 +203,7 @@ class Fleet:
 
     def obstacle_tracks(self, k: int) -> np.ndarray:
         """(O, H, 3) obstacle centres at times k+1..k+H."""
-        times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
-        return np.array([o.at(times) for o in self.scenario.obstacles]).reshape(
-            self.O, self.H, 3)
+        return obstacle_tracks(self.scenario, k, self.H)
 
     # ---- problems and solutions
     def problems(self, k: int, states: np.ndarray, u_prev: np.ndarray, predictions: np.ndarray,

@@ -155,6 +155,7 @@ def test_bad_settings_and_nonlinear_model_are_input_errors(tmp_path):
         run(tmp_path, TINY_DI, "qp-dmpc", steps=1, solver="gurobi")
     with pytest.raises(InputError, match="linear model"):
         run(tmp_path, TINY_UNICYCLE, "bvc", steps=1)
-    with_obstacle = CROSSING + '[[obstacles]]\nshape = "sphere"\ncenter = [0.0, 0.0, 2.8]\nradius = 0.1\n'
-    with pytest.raises(InputError, match="no obstacle constraints"):
-        run(tmp_path, with_obstacle, "qp-dmpc", steps=1)
+    with pytest.raises(InputError, match="faults.comm_loss"):
+        run(tmp_path, CROSSING + "[faults]\ncomm_loss = 0.1\n", "qp-dmpc", steps=1)
+    with pytest.raises(InputError, match="cost.temporal"):
+        run(tmp_path, CROSSING + "[cost]\ntemporal = 1.0\n", "bvc", steps=1)
