@@ -137,7 +137,7 @@ class QPShape:
     horizon: int
     settings: QPSettings
     rows: int  # collision rows (maximum)
-    slack_of_row: tuple[int, ...]  # slack index of each collision row; () = hard rows
+    slack_of_row: tuple[int, ...]  # slack index of each (collision or obstacle) row; () = hard rows
     workspace_min: tuple[float, float, float]
     workspace_max: tuple[float, float, float]
     q_formation: float = 0.0  # q_f of the formation term (0 = off)
@@ -333,7 +333,7 @@ class QPDMPC:
     def __init__(self, **overrides):
         self.overrides = overrides
         self.executor = None
-        self.active_rows: np.ndarray = np.zeros(0, int)  # collision rows each drone had in the last step
+        self.active_rows: np.ndarray = np.zeros(0, int)  # collision + obstacle rows each drone had in the last step
 
     # ---- the parts BVC overrides
     def row_layout(self, settings: QPSettings, n_agents: int, n_obstacles: int) -> tuple[int, tuple[int, ...]]:
