@@ -10,7 +10,7 @@ from baselines.qp_dmpc import QPDMPC, QPProblem
 from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.fleet import obstacle_tracks
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.simulate import initial_conditions, simulate
 
 from .conftest import TINY_DI, write
 
@@ -71,6 +71,21 @@ def test_moving_obstacle_rows_follow_its_scripted_path(tmp_path):
     assert list(rows.steps) == [int(np.argmax(gap < planner.obstacle_radius[0])) + 1]
     h = rows.steps[0] - 1
     assert rows.rho[0] == pytest.approx(rows.normals[0] @ tracks[0, h] + planner.obstacle_radius[0])
+
+
+def test_obstacle_rows_appear_in_the_run_only_near_the_pole(tmp_path):
+    sc, planner = _reset(tmp_path, PAST_A_POLE, QPDMPC)
+    x, u = initial_conditions(sc, planner.model, planner.reference)
+    counts, gaps = [], []
+    for k in range(sc.n_steps):
+        u, _ = planner.step(k, x, u)
+        x = planner.model.step(x, u)
+        counts.append(int(planner.active_obstacle_rows[0]))
+        gaps.append(float(np.linalg.norm(x[0, :2] - [0.05, 0.0])))
+    planner.close()
+    counts, gaps = np.array(counts), np.array(gaps)
+    assert counts[0] == 0 and counts.sum() > 0 and counts[-20:].sum() == 0  # none at rest, none once past
+    assert np.all(gaps[counts > 0] < 2.0)  # rows only while the pole is within a horizon's reach
 
 
 @pytest.mark.parametrize("planner", ["qp-dmpc", "qp-dmpc-hard", "bvc"])
