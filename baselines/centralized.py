@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 from nbsdmpc.errors import InputError
 from nbsdmpc.fleet import read_table
 from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
+from nbsdmpc.parallel import EXECUTOR_KEYS
 from nbsdmpc.planning import StepInfo
 from nbsdmpc.plans import Detours, Plans
 from nbsdmpc.reference import Reference
@@ -48,14 +49,14 @@ class CentralizedMPC:
     name = "central"
 
     def __init__(self, **overrides):
-        overrides.pop("workers", None)  # one NLP: nothing to spread over processes
-        self.overrides = overrides
+        # one NLP: nothing to spread over processes
+        self.overrides = {k: v for k, v in overrides.items() if k not in EXECUTOR_KEYS}
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"
         defaults = {f: getattr(CentralSettings, f) for f in CentralSettings.__dataclass_fields__}
         table = {**scenario.planner_settings(self.name), **self.overrides}
-        table.pop("workers", None)
+        table = {k: v for k, v in table.items() if k not in EXECUTOR_KEYS}
         self.settings = CentralSettings(**read_table(table, defaults, where))
         self.settings.check(where)
         if scenario.q_formation > 0 or scenario.beta > 0:

@@ -36,7 +36,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.fleet import read_table
 from nbsdmpc.models import Model, make_model
 from nbsdmpc.ocp import LocalSolution
-from nbsdmpc.parallel import make_executor
+from nbsdmpc.parallel import check_executor, make_executor
 from nbsdmpc.planning import StepInfo
 from nbsdmpc.plans import Plans
 from nbsdmpc.reference import Reference
@@ -59,7 +59,9 @@ class QPSettings:
     margin: float = 0.2  # constraints and conflict detection use r = d_safe (1 + margin)
     max_constraints: int = 8  # collision rows per QP (closest conflicts first)
     solver: str = "daqp"  # conic plugin: daqp | qpoases | osqp
-    workers: int = 1  # worker processes; 1 = serial in this process, 0 = one per core
+    workers: int = 1  # worker processes (Ray actors); 1 = serial in this process, 0 = one per core
+    executor: str = "local"  # local | ray (nbsdmpc.parallel)
+    address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
 
     @classmethod
     def from_table(cls, table: dict, where: str) -> QPSettings:
@@ -78,6 +80,7 @@ class QPSettings:
             raise InputError(f"{where}.margin: expected a number >= 0, got {self.margin:g}")
         if self.kappa < 1 or self.max_constraints < 1 or self.workers < 0:
             raise InputError(f"{where}: expected kappa >= 1, max_constraints >= 1, workers >= 0")
+        check_executor(self.executor, self.address, where)
         if self.solver not in SOLVERS:
             raise InputError(f"{where}.solver: expected one of {', '.join(SOLVERS)}, got \"{self.solver}\"")
 
@@ -340,7 +343,7 @@ class QPDMPC:
         self.max_rows, slack_of_row = self.row_layout(settings, self.n)
         shape = QPShape(model.name, scenario.dt, dict(model.limits), self.K, settings, self.max_rows, slack_of_row,
                         tuple(scenario.workspace_min), tuple(scenario.workspace_max))
-        self.executor = make_executor(shape, settings.workers, self.n)
+        self.executor = make_executor(shape, settings.workers, self.n, settings.executor, settings.address)
         self.plans = Plans(model, self.K, scenario.starts[:, 2].copy())
         self.active_rows = np.zeros(self.n, int)
 

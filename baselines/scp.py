@@ -45,6 +45,7 @@ import scipy.sparse as sp
 
 from nbsdmpc.errors import InputError
 from nbsdmpc.fleet import read_table
+from nbsdmpc.parallel import EXECUTOR_KEYS
 from nbsdmpc.planning import StepInfo
 from nbsdmpc.reference import Reference
 from nbsdmpc.scenario import Scenario
@@ -309,14 +310,14 @@ class _OfflineSCP:
     name = "scp"
 
     def __init__(self, **overrides):
-        overrides.pop("workers", None)  # one process: the QPs are solved one after another
-        self.overrides = overrides
+        # one process: the QPs are solved one after another
+        self.overrides = {k: v for k, v in overrides.items() if k not in EXECUTOR_KEYS}
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"
         defaults = {f: getattr(SCPSettings, f) for f in SCPSettings.__dataclass_fields__}
         table = {**scenario.planner_settings(self.name), **self.overrides}
-        table.pop("workers", None)
+        table = {k: v for k, v in table.items() if k not in EXECUTOR_KEYS}
         self.settings = SCPSettings(**read_table(table, defaults, where))
         self.settings.check(where)
         self.task = transition(scenario, reference, self.settings)

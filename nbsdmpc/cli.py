@@ -104,6 +104,21 @@ def _sizes(text: str) -> tuple[int, ...]:
     return sizes
 
 
+def _executor_arguments(parser: argparse.ArgumentParser) -> None:
+    """--executor and --address of run and compare: where the local solves run (nbsdmpc.parallel)."""
+    parser.add_argument("--executor", choices=("local", "ray"),
+                        help="local (default: processes of this machine) or ray (--workers Ray actors, 0 = one per CPU)")
+    parser.add_argument("--address", help="with --executor ray: the Ray cluster's HOST:PORT (default: start a local Ray)")
+
+
+def _executor_options(args) -> dict:
+    """The planner options --workers, --executor, --address that were given."""
+    if args.address and args.executor != "ray":
+        raise InputError("--address: only with --executor ray")
+    given = {"workers": args.workers, "executor": args.executor, "address": args.address}
+    return {k: v for k, v in given.items() if v is not None}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="nbsdmpc", description="Formation changes of drone swarms with NBS-DMPC.")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -116,7 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--agents", type=_integer(1), help="override the number of drones")
     run.add_argument("--steps", type=_integer(1), help="simulate only this many control steps")
     run.add_argument("--workers", type=_integer(0),
-                     help="worker processes for local solves (0 = one per core, 1 = serial)")
+                     help="worker processes for local solves (0 = one per core, 1 = serial; Ray actors with --executor ray)")
+    _executor_arguments(run)
 
     compare = sub.add_parser("compare", help="run several planners on one scenario and write a report")
     compare.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
@@ -126,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--seed", type=_seed, help="override the scenario's seed")
     compare.add_argument("--agents", type=_integer(1), help="override the number of drones")
     compare.add_argument("--workers", type=_integer(0), help="worker processes per planner")
+    _executor_arguments(compare)
     compare.add_argument("--animate", action="store_true", help="also write show_<planner>.gif per planner")
 
     anim = sub.add_parser("animate", help="animate a run directory (top view and 3-D view) as a GIF or MP4")
@@ -202,8 +219,7 @@ def cmd_run(args) -> int:
     from .simulate import simulate
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
-    options = {} if args.workers is None else {"workers": args.workers}
-    planner = make_planner(args.planner, **options)
+    planner = make_planner(args.planner, **_executor_options(args))
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
     _require_dir(out)
     with _stoppable(signal.SIGTERM, signal.SIGINT):
@@ -233,7 +249,7 @@ def cmd_compare(args) -> int:
     out = args.out or Path("reports") / sc.name
     _require_dir(out)
     with _stoppable(signal.SIGTERM, signal.SIGINT):
-        rows = report.compare(sc, planners, out, workers=args.workers, animate=args.animate)
+        rows = report.compare(sc, planners, out, animate=args.animate, options=_executor_options(args))
     print(f"wrote {out}/report.md")
     for name, row in rows.items():
         if "error" in row:

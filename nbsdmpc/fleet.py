@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from .errors import InputError, did_you_mean
 from .faults import Links, braking
 from .ocp import LocalProblem, LocalSolution, OCPShape
-from .parallel import SolverSpec, make_executor
+from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
@@ -36,7 +36,9 @@ class LocalSettings:
     right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
     max_iter: int = 200  # Ipopt iterations per local solve
     tol: float = 1e-6  # Ipopt tolerance
-    workers: int = 0  # worker processes; 0 = one per core, 1 = serial in this process
+    workers: int = 0  # worker processes (Ray actors); 0 = one per core, 1 = serial in this process
+    executor: str = "local"  # local | ray (nbsdmpc.parallel)
+    address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
     wind_estimate: bool = False  # predict with an estimate of the drift the wind causes (seed 003)
     wind_gain: float = 0.3  # per step, the estimate moves this fraction of the way to the latest residual
 
@@ -62,6 +64,7 @@ class LocalSettings:
                 raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
         if self.max_neighbors < 0 or self.max_iter < 1 or self.workers < 0:
             raise InputError(f"{where}: expected max_neighbors >= 0, max_iter >= 1, workers >= 0")
+        check_executor(self.executor, self.address, where)
 
 
 def read_table(table: dict, defaults: dict, where: str) -> dict:
@@ -114,7 +117,7 @@ class Fleet:
             v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
-        self.executor = make_executor(spec, settings.workers, self.n)
+        self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)
         self.altitude = scenario.starts[:, 2].copy()
         self.plans = Plans(self.model, self.H, self.altitude)
         self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)

@@ -44,13 +44,13 @@ TABLE_COLUMNS = [  # (metrics key, header, format)
 
 
 def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | None = None,
-            animate: bool = False) -> dict:
+            animate: bool = False, options: dict | None = None) -> dict:
     """Run the planners, write runs/, metrics.json, metrics.csv, figures and report.md into `out`
-    (with `animate`, also show_<planner>.gif of every run)."""
+    (with `animate`, also show_<planner>.gif of every run; `options` go to every planner, e.g. executor)."""
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     rows, results = {}, {}
-    options = {} if workers is None else {"workers": workers}
+    options = {**({} if workers is None else {"workers": workers}), **(options or {})}
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     for name in planners:
         try:

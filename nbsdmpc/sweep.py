@@ -35,6 +35,7 @@ from tqdm import tqdm
 
 from .errors import InputError, did_you_mean
 from .files import atomic_open
+from .parallel import import_ray, start_ray
 
 EXECUTORS = ("process", "serial", "ray")
 GOAL_TOLERANCE_M = 0.05  # the seeds' "within 5 cm of its goal"
@@ -179,7 +180,7 @@ def _worker_init() -> None:
 
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
-    """Ray tasks on the Ray that _start_ray started or connected to."""
+    """Ray tasks on the Ray that parallel.start_ray started or connected to."""
     import ray
 
     task = ray.remote(num_cpus=1)(run_trial)
@@ -192,24 +193,6 @@ def _ray(specs: list[TrialSpec], workers: int, address: str | None):
         except Exception as exc:  # the task's worker died
             row = _crashed(spec, exc)
         yield row
-
-
-def _start_ray(address: str | None, workers: int) -> bool:
-    """Start a local Ray (or connect to `address`), shipping our packages as py_modules; True if we did."""
-    import ray
-
-    import baselines
-    import nbsdmpc
-    if ray.is_initialized():
-        return False
-    modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]
-    try:
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"py_modules": modules})
-    except (ValueError, ConnectionError, RuntimeError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise InputError(f"--address: cannot start or reach Ray at {address or 'localhost'}: {first}") from None
-    return True
 
 
 def _crashed(spec: TrialSpec, exc: BaseException) -> dict:
@@ -247,7 +230,7 @@ def sweep(config: SweepConfig) -> list[dict]:
                        str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
              for n in config.agents for t in range(config.trials) if (n, t) not in done]
     workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
-    ray_started = config.executor == "ray" and bool(specs) and _start_ray(config.address, workers)
+    ray_started = config.executor == "ray" and bool(specs) and start_ray(config.address, workers)
     out.mkdir(parents=True, exist_ok=True)
     show = sys.stderr.isatty() if config.progress is None else config.progress
     try:
@@ -285,10 +268,7 @@ def _validate(config: SweepConfig) -> int:
     if config.address and config.executor != "ray":
         raise InputError("--address: only with --executor ray")
     if config.executor == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            raise InputError("--executor ray: Ray is not installed; expected `pip install \"nbsdmpc[ray]\"`") from None
+        import_ray()
     base = None
     for n in config.agents:
         sc = scenario.load(config.scenario, n_agents=n, seed=config.seed)
