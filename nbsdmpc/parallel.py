@@ -8,6 +8,7 @@ the same warm starts and gives the same results. Ray is optional and imported on
 
 from __future__ import annotations
 
+import logging
 import multiprocessing as mp
 import os
 import socket
@@ -163,8 +164,9 @@ def start_ray(address: str | None, num_cpus: int | None) -> bool:
         return False
     modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]
     try:
-        ray.init(address=address or None, num_cpus=None if address else num_cpus, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"py_modules": modules})
+        # "local": always a new local Ray, never one that `ray start` left on this machine (or RAY_ADDRESS)
+        ray.init(address=address or "local", num_cpus=None if address else num_cpus, include_dashboard=False,
+                 log_to_driver=False, logging_level=logging.WARNING, runtime_env={"py_modules": modules})
     except (ValueError, ConnectionError, RuntimeError) as exc:
         first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise InputError(f"--address: cannot start or reach Ray at {address or 'localhost'}: {first}") from None
