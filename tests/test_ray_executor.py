@@ -57,6 +57,16 @@ def test_ray_missing_or_address_without_ray_is_exit_2(tmp_path, capsys, monkeypa
     assert "Ray is not installed" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("line,fragment", [
+    ('executor = "rya"', 'planner.nbs.executor: unknown executor "rya" (did you mean "ray"?)'),
+    ('address = "10.0.0.1:6379"', 'planner.nbs.address: only with executor "ray"'),
+])
+def test_bad_executor_settings_are_exit_2(tmp_path, capsys, line, fragment):
+    path = write(tmp_path, NEAR + f"\n[planner.nbs]\n{line}\n")
+    assert main(["run", str(path), "--steps", "1", "--out", str(tmp_path / "run")]) == 2
+    assert fragment in capsys.readouterr().err
+
+
 def test_nbs_on_ray_actors_equals_serial(tmp_path, ray_session):
     sc = scenario.load(write(tmp_path, NEAR))
     serial = simulate(sc, make_planner("nbs", workers=1), n_steps=STEPS, progress=False)
