@@ -179,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--seed", type=_seed, help="base seed (default the scenario's); trial t uses base + t")
     sweep.add_argument("--workers", type=_integer(0), default=0, help="parallel trials (0 = one per core)")
     sweep.add_argument("--keep-runs", action="store_true", help="keep every trial's run directory under runs/")
+    sweep.add_argument("--density", type=_positive, help="drones per m^3: the workspace becomes a cube of N / density")
+    sweep.add_argument("--assignment", help="target assignment for every trial: hungarian, swap or fixed")
 
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
@@ -274,7 +276,8 @@ def cmd_sweep(args) -> int:
     name = Path(args.scenario).stem
     out = args.out or Path("runs") / f"sweep-{name}-{args.planner}"
     config = SweepConfig(args.scenario, args.planner, agents, args.trials, args.executor, args.address, out,
-                         args.seed, args.workers, args.keep_runs)
+                         args.seed, density=args.density, assignment=args.assignment, workers=args.workers,
+                         keep_runs=args.keep_runs)
     try:
         with _stoppable(signal.SIGTERM):
             sweep(config)

@@ -154,8 +154,10 @@ def builtin_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
-def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | None = None) -> Scenario:
-    """Read, validate and resolve a scenario; `n_agents` / `seed` override the file's values."""
+def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | None = None,
+         density: float | None = None, assignment: str | None = None) -> Scenario:
+    """Read, validate and resolve a scenario; `n_agents` / `seed` / `density` (workspace.density) /
+    `assignment` (assignment.method) override the file's values."""
     path = resolve(name_or_path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -163,13 +165,24 @@ def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | N
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read: {exc}") from None
-    return from_dict(raw, source=str(path), n_agents=n_agents, seed=seed)
+    return from_dict(raw, source=str(path), n_agents=n_agents, seed=seed, density=density, assignment=assignment)
 
 
 def from_dict(raw: dict, *, source: str = "<scenario>", n_agents: int | None = None,
-              seed: int | None = None) -> Scenario:
-    """Validate a parsed scenario table (the same rules as files)."""
-    return _Reader(source).scenario(raw, n_agents, seed)
+              seed: int | None = None, density: float | None = None, assignment: str | None = None) -> Scenario:
+    """Validate a parsed scenario table (the same rules as files); overrides as in `load`."""
+    return _Reader(source).scenario(_overridden(raw, density, assignment), n_agents, seed)
+
+
+def _overridden(raw: dict, density: float | None, assignment: str | None) -> dict:
+    """The table with workspace.density / assignment.method replaced (validated with the file's rules)."""
+    out = dict(raw)
+    if density is not None and isinstance(raw.get("workspace"), dict):
+        out["workspace"] = {**raw["workspace"], "density": density}
+    if assignment is not None:
+        out["assignment"] = {**(raw["assignment"] if isinstance(raw.get("assignment"), dict) else {}),
+                             "method": assignment}
+    return out
 
 
 # ---------------------------------------------------------------- validation
@@ -303,6 +316,7 @@ class _Reader:
         scale = self.workspace_scale(raw, n, file_count)
         center = (ws_min + ws_max) / 2
         ws_min, ws_max = center + (ws_min - center) * scale, center + (ws_max - center) * scale
+        ws_min, ws_max = self.workspace_density(raw, n, center, ws_min, ws_max)
         rng = np.random.default_rng(seed)
         ctx = _PatternContext(n, rng, center, ws_min, ws_max, d_safe)
 
@@ -340,7 +354,7 @@ class _Reader:
                                  strict=spec.strict) for key, spec in specs.items()}
 
     def workspace(self, raw: dict) -> tuple[np.ndarray, np.ndarray]:
-        ws = self.table(raw, "workspace", "", ("min", "max", "scale"), required=True)
+        ws = self.table(raw, "workspace", "", ("min", "max", "scale", "density"), required=True)
         lo = self.vector(ws, "min", "workspace.")
         hi = self.vector(ws, "max", "workspace.")
         for axis, name in enumerate("xyz"):
@@ -353,6 +367,15 @@ class _Reader:
         """'cbrt': the box grows about its centre with (N / count)^(1/3), keeping the density."""
         mode = self.string(raw["workspace"], "scale", "workspace.", default="none", choices=("none", "cbrt"))
         return (n / file_count) ** (1 / 3) if mode == "cbrt" else 1.0
+
+    def workspace_density(self, raw: dict, n: int, center: np.ndarray, lo: np.ndarray,
+                          hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """'density' (drones/m^3): a cube of N / density m^3 about the box's centre, instead of min/max."""
+        if "density" not in raw["workspace"]:
+            return lo, hi
+        density = self.number(raw["workspace"], "density", "workspace.", low=0.0, high=1e6, strict=True)
+        half = (n / density) ** (1 / 3) / 2
+        return center - half, center + half
 
     def formation(self, parent: dict, key: str, where: str, ctx: "_PatternContext") -> tuple[np.ndarray, dict]:
         full = f"{where}{key}"

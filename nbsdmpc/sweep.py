@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .assignment import METHODS as ASSIGNMENT_METHODS
 from .errors import InputError, did_you_mean
 from .files import atomic_open
 
@@ -41,7 +42,9 @@ GOAL_TOLERANCE_M = 0.05  # the seeds' "within 5 cm of its goal"
 SEPARATION_SLACK_M = 0.05  # the seeds' "no distance below r_min - 0.05"
 COLUMNS = ("scenario", "planner", "n_agents", "trial", "seed", "success", "arrived", "safe",
            "failed_solves", "min_separation_m", "final_error_max_m", "total_length_m", "energy_kj",
-           "compute_time_s", "cpu_time_s", "wall_time_s", "error")
+           "compute_time_s", "cpu_time_s", "wall_time_s", "error", "density", "assignment")
+LEGACY_COLUMNS = COLUMNS[:-2]  # sweep.csv before --density / --assignment: read as without overrides
+OVERRIDES = ("density", "assignment")  # blank: the scenario file's
 TIME_COLUMNS = ("compute_time_s", "cpu_time_s", "wall_time_s")
 
 
@@ -55,6 +58,8 @@ class TrialSpec:
     trial: int
     seed: int
     run_dir: str | None  # keep the run directory here; None: a temporary one, removed afterwards
+    density: float | None = None  # drones/m^3 (scenario workspace.density); None: the file's
+    assignment: str | None = None  # target assignment method; None: the file's
 
 
 def run_trial(spec: TrialSpec) -> dict:
@@ -65,10 +70,11 @@ def run_trial(spec: TrialSpec) -> dict:
 
     start, cpu = time.perf_counter(), time.process_time()
     row = {"scenario": spec.scenario, "planner": spec.planner, "n_agents": spec.n_agents, "trial": spec.trial,
-           "seed": spec.seed}
+           "seed": spec.seed, **_overrides(spec.density, spec.assignment)}
     out = Path(spec.run_dir) if spec.run_dir else Path(tempfile.mkdtemp(prefix="nbsdmpc-trial-"))
     try:
-        sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed)
+        sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed, density=spec.density,
+                           assignment=spec.assignment)
         result = simulate(sc, make_planner(spec.planner, workers=1), progress=False)
         cpu = time.process_time() - cpu
         if not result.complete:  # Ctrl-C inside the trial: stop the sweep, the trial stays to do
@@ -102,6 +108,11 @@ def _figures(sc, result, values: dict, report) -> dict:
             "compute_time_s": float(sum(i.compute_time_s for i in result.infos))}
 
 
+def _overrides(density: float | None, assignment: str | None) -> dict:
+    """The CSV cells of the overrides: blank where the scenario file's value is used."""
+    return {"density": "" if density is None else _cell(float(density)), "assignment": assignment or ""}
+
+
 def _one_line(exc: BaseException) -> str:
     last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" at {Path(last[0].filename).name}:{last[0].lineno}" if last else ""
@@ -113,19 +124,25 @@ def _complete(row: dict) -> dict:
 
 
 # ---------------------------------------------------------------- the CSV: resume and atomic rewrites
-def read_rows(path: Path, scenario: str, planner: str) -> list[dict]:
-    """The rows of an earlier sweep in the same directory (same scenario and planner), else []."""
+def read_rows(path: Path, scenario: str, planner: str, density: float | None = None,
+              assignment: str | None = None) -> list[dict]:
+    """The rows of an earlier sweep in the same directory (same scenario, planner and overrides), else []."""
     if not path.exists():
         return []
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != COLUMNS:
+        if tuple(reader.fieldnames or ()) not in (COLUMNS, LEGACY_COLUMNS):
             raise InputError(f"{path}: not a sweep.csv of this version; expected the header {','.join(COLUMNS)}")
-        rows = list(reader)
+        rows = [{**dict.fromkeys(OVERRIDES, ""), **row} for row in reader]
+    wanted = _overrides(density, assignment)
     for row in rows:
         if row["scenario"] != scenario or row["planner"] != planner:
             raise InputError(f"{path}: holds a sweep of {row['scenario']} with {row['planner']}; expected "
                              f"{scenario} with {planner} (use another --out)")
+        if any(row[key] != wanted[key] for key in OVERRIDES):
+            raise InputError(f"{path}: holds a sweep with density {row['density'] or 'of the file'}, assignment "
+                             f"{row['assignment'] or 'of the file'}; expected density {wanted['density'] or 'of the file'}, "
+                             f"assignment {wanted['assignment'] or 'of the file'} (use another --out)")
         row["n_agents"], row["trial"] = int(row["n_agents"]), int(row["trial"])
     return rows
 
@@ -213,7 +230,8 @@ def _start_ray(address: str | None, workers: int) -> bool:
 
 
 def _crashed(spec: TrialSpec, exc: BaseException) -> dict:
-    row = {**asdict(spec), "success": False, "error": f"worker died: {_one_line(exc)}"}
+    row = {**asdict(spec), **_overrides(spec.density, spec.assignment), "success": False,
+           "error": f"worker died: {_one_line(exc)}"}
     return _complete(row)
 
 
@@ -231,6 +249,8 @@ class SweepConfig:
     address: str | None = None
     out: Path = Path("runs/sweep")
     seed: int | None = None  # base seed; None: the scenario file's
+    density: float | None = None  # drones/m^3: the workspace is a cube of N / density (scenario workspace.density)
+    assignment: str | None = None  # target assignment for every trial (hungarian, swap, fixed); None: the file's
     workers: int = 0  # parallel trials (0 = one per core)
     keep_runs: bool = False  # keep every trial's run directory under out/runs/
     progress: bool | None = None  # tqdm bar; None: on a TTY
@@ -241,10 +261,11 @@ def sweep(config: SweepConfig) -> list[dict]:
     base_seed = _validate(config)
     out = Path(config.out)
     csv_path = out / "sweep.csv"
-    rows = read_rows(csv_path, config.scenario, config.planner)
+    rows = read_rows(csv_path, config.scenario, config.planner, config.density, config.assignment)
     done = {(r["n_agents"], r["trial"]) for r in rows}
     specs = [TrialSpec(config.scenario, config.planner, n, t, base_seed + t,
-                       str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
+                       str(out / "runs" / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None,
+                       config.density, config.assignment)
              for n in config.agents for t in range(config.trials) if (n, t) not in done]
     workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
     ray_started = config.executor == "ray" and bool(specs) and _start_ray(config.address, workers)
@@ -289,9 +310,17 @@ def _validate(config: SweepConfig) -> int:
             import ray  # noqa: F401
         except ImportError:
             raise InputError("--executor ray: Ray is not installed; expected `pip install \"nbsdmpc[ray]\"`") from None
+    if config.density is not None and not (isinstance(config.density, (int, float)) and math.isfinite(config.density)
+                                           and config.density > 0):
+        raise InputError(f"--density: expected a number of drones per m^3 > 0, got {config.density!r}")
+    if config.assignment is not None and config.assignment not in ASSIGNMENT_METHODS:
+        raise InputError(f"--assignment: unknown method \"{config.assignment}\""
+                         f"{did_you_mean(str(config.assignment), ASSIGNMENT_METHODS)}; "
+                         f"expected one of {', '.join(ASSIGNMENT_METHODS)}")
     base = None
     for n in config.agents:
-        sc = scenario.load(config.scenario, n_agents=n, seed=config.seed)
+        sc = scenario.load(config.scenario, n_agents=n, seed=config.seed, density=config.density,
+                           assignment=config.assignment)
         base = sc.seed
     if base + config.trials > 2**32:
         raise InputError(f"--seed: base seed {base} + {config.trials} trials exceeds 2^32")
@@ -348,6 +377,7 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
         f"# Sweep: {config.scenario} with {config.planner}", "",
         f"- Fleet sizes {', '.join(map(str, config.agents))}; {config.trials} trials each, trial t with seed "
         f"{base_seed} + t; executor `{config.executor}`; written {time.strftime('%Y-%m-%d %H:%M:%S %Z')}.",
+        f"- Overrides of the scenario file: {_override_note(config)}.",
         f"- Machine: {v['processor']}, {v['cpu_count']} cores, {v['platform']}; Python {v['python']}, "
         f"CasADi {v['casadi']}, nbsdmpc {v['nbsdmpc']}.",
         f"- Success (seeds 002/004): every drone within {GOAL_TOLERANCE_M * 100:.0f} cm of its goal at the end, "
@@ -377,6 +407,12 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
     atomic_write_text(out / "sweep.md", "\n".join(lines) + "\n")
     if summary:
         _plot(summary, config, out / "sweep.png")
+
+
+def _override_note(config: SweepConfig) -> str:
+    parts = ([f"density {config.density:g} drones/m³ (workspace: a cube of N / density m³)"] * (config.density is not None)
+             + [f"assignment `{config.assignment}`"] * (config.assignment is not None))
+    return "; ".join(parts) or "none"
 
 
 def _plot(summary: list[dict], config: SweepConfig, path: Path) -> None:
