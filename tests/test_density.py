@@ -10,7 +10,7 @@ from baselines.scp import SCPSettings, transition
 from nbsdmpc import cli, reference, scenario
 from nbsdmpc.assignment import hungarian, swap
 from nbsdmpc.errors import InputError
-from nbsdmpc.sweep import SweepConfig, sweep
+from nbsdmpc.sweep import SweepConfig, read_rows, sweep
 from tests.conftest import TINY_DI, write
 
 STUDY = "reports/density_assignment/density_transition.toml"
@@ -91,3 +91,12 @@ def test_sweep_records_the_overrides_and_refuses_to_mix_them(tmp_path):
     for other in (dict(density=0.2, assignment="hungarian"), dict(density=0.1, assignment="fixed"), {}):
         with pytest.raises(InputError, match="holds a sweep with density"):
             sweep(SweepConfig(str(tiny), **other, **base))
+
+
+def test_a_sweep_csv_from_before_the_overrides_still_resumes(tmp_path):
+    legacy = tmp_path / "sweep.csv"
+    legacy.write_text(open("reports/sweep_scp_demo/sweep.csv").read())  # committed before --density existed
+    rows = read_rows(legacy, "random_transition", "scp")
+    assert rows and all(r["density"] == "" and r["assignment"] == "" for r in rows)
+    with pytest.raises(InputError, match="holds a sweep with density"):
+        read_rows(legacy, "random_transition", "scp", density=2.0)
