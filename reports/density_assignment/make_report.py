@@ -34,6 +34,7 @@ STUDY = HERE / "density_transition.toml"
 METHODS = ("fixed", "swap", "hungarian")  # fixed = the seed's "no assignment", swap = its intelligent one
 PLANNERS = ("qp-dmpc", "scp")
 SEED_002 = {0.5: (1.08, 1.02), 2.0: (1.15, 1.06), 4.0: (1.22, 1.09)}  # (without, with) assignment
+STUDY_SEPARATION = tomllib.loads(STUDY.read_text())["agents"]["start"]["separation"]  # m, starts and goals
 SEPARATIONS = np.round(np.arange(0.35, 0.801, 0.025), 3)  # the feasibility grid (m, ellipsoidal)
 
 
@@ -152,6 +153,12 @@ def _separation(value: float | None) -> str:
     return f"≥ {value:.2f} m" if value >= SEPARATIONS[-1] else f"{value:.3f} m"
 
 
+def _fill(separation: float, results: dict) -> str:
+    """Volume fraction of the disjoint ellipsoids of semi-axes s/2, s/2, c s/2 (c = 2) at each density."""
+    one = 4 / 3 * np.pi * (separation / 2) ** 3 * 2.0
+    return " / ".join(f"{100 * c['density'] * one:.0f} %" for c in results["cells"])
+
+
 def _f(value, fmt: str) -> str:
     return "–" if value is None else format(value, fmt)
 
@@ -163,14 +170,15 @@ def plot(results: dict, path: Path) -> None:
 
     densities = [c["density"] for c in results["cells"]]
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for m, marker in zip(METHODS, "osd"):
+    for index, (m, marker) in enumerate(zip(METHODS, "osd")):
+        color = f"C{index}"
         axes[0].plot(densities, [c[m]["ratio_per_trial"] or np.nan for c in results["cells"]], marker + "-",
-                     label=f"QP DMPC, {m}")
+                     color=color, label=f"QP DMPC, {m}")
         axes[1].plot(densities, [c[m]["ratio_vs_scp_fixed"] or np.nan for c in results["cells"]], marker + "-",
-                     label=f"QP DMPC, {m}")
+                     color=color, label=f"QP DMPC, {m}")
         for p, style in (("qp", "-"), ("scp", "--")):
             axes[2].plot(densities, [c[m][f"{p}_length_m"] or np.nan for c in results["cells"]], marker + style,
-                         label=f"{'QP DMPC' if p == 'qp' else 'SCP'}, {m}")
+                         color=color, label=f"{'QP DMPC' if p == 'qp' else 'SCP'}, {m}")
     seed = sorted(SEED_002.items())
     for ax in axes[:2]:
         ax.plot([d for d, _ in seed], [v[0] for _, v in seed], "kx:", label="seed 002, without")
@@ -179,7 +187,6 @@ def plot(results: dict, path: Path) -> None:
     axes[1].set_title("QP DMPC / SCP with fixed assignment")
     axes[2].set_title("mean total length Σ‖Δp‖")
     axes[2].set_ylabel("m")
-    axes[2].set_yscale("log")
     for ax in axes:
         ax.set_xlabel("density (drones / m³)")
         ax.grid(alpha=0.3)
@@ -199,6 +206,8 @@ def _trend(values: list[float | None]) -> str:
     values = [v for v in values if v is not None]
     if len(values) < 2:
         return "cannot be judged"
+    if max(values) - min(values) < 0.01:
+        return f"stays within 0.01 ({min(values):.3f} to {max(values):.3f})"
     if all(b > a for a, b in zip(values, values[1:])):
         return "grows with density"
     if all(b < a for a, b in zip(values, values[1:])):
@@ -213,6 +222,8 @@ def reading(results: dict) -> str:
     line = {m: [c["straight_line_m"][m] for c in cells] for m in METHODS}
     cut = " / ".join(f"{100 * (1 - s / f):.0f}" for s, f in zip(line["swap"], line["fixed"]))
     near = " / ".join(f"{100 * (s / h - 1):.1f}" for s, h in zip(line["swap"], line["hungarian"]))
+    flown = " / ".join(_f(c["swap"]["qp_length_m"] and 100 * (c["swap"]["qp_length_m"] / c["hungarian"]["qp_length_m"] - 1),
+                          ".1f") for c in cells)
     fails = [f"{c['density']:g} /m³ `{m}`: QP DMPC {c[m]['qp_success']}/{c[m]['trials']} (arrived "
              f"{c[m]['qp_arrived']}), SCP {c[m]['scp_success']}/{c[m]['trials']}"
              for c in cells for m in METHODS
@@ -240,14 +251,17 @@ def reading(results: dict) -> str:
         "it would be, but its 'with' column would then lie far below 1 on random transitions like "
         "these. Its 10–15 % fits neither reading exactly, so both are shown.",
         f"- **Swap against Hungarian**: the swap's straight-line sum is {near} % above the Hungarian one's "
-        "(which minimizes Σ‖g − s‖², not Σ‖g − s‖), and the flown lengths differ by about as much: the "
-        "pairwise swap is nearly as good as the optimal assignment here.",
+        f"(which minimizes Σ‖g − s‖², not Σ‖g − s‖); QP DMPC flies {flown} % farther with the swap than "
+        "with the Hungarian assignment.",
         "- **Success**: " + ("; ".join(fails) + ". " if fails else "every trial of every cell succeeded. ")
+        + ("A QP DMPC trial that did not arrive flew less than it would have, so its ratio is an "
+           "underestimate: see the *succ.* column. " if fails else "")
         + "SCP without assignment needs far more time as the density grows (table above): every crossing "
         "pair adds coupling rows.",
         f"- **Limits**: N = {results['agents']} (not 50: while choosing N, centralized SCP with the fixed "
         "assignment at 4 /m³ did not finish one N = 50 trial within 5 minutes, nor one N = 30 trial within "
-        "200 s, on the shared machine), {results['trials']} trials per cell, one separation (0.45 m) for all densities. "
+        f"200 s, on the shared machine), {results['trials']} trials per cell, one separation "
+        f"({STUDY_SEPARATION:g} m) for all densities. "
         f"At N = {results['agents']} a large share of the drones sit near the cube's faces. Centralized SCP minimizes "
         "Σ‖a‖², not length, and only to a local optimum, so it is a near-optimal reference, not a bound: "
         "a ratio can fall below 1.",
@@ -270,7 +284,7 @@ def write_report(args, results: dict) -> None:
         f"K = 15, r_min = 0.35 m, c = 2, a_max = 1 m/s², v_max = 2 m/s, 20 s) with N = {n} drones in a cube "
         "of N / density m³ (`[workspace] density`, here set per cell by `--density`), random starts and random "
         "goals anywhere in the cube (`margin = 0`, so the density is the density of the starts and of the "
-        "goals) at least 0.45 m apart ellipsoidally. Trial t uses seed t in every cell: for one trial the "
+        f"goals) at least {STUDY_SEPARATION:g} m apart ellipsoidally. Trial t uses seed t in every cell: for one trial the "
         "starts and the goal set are the same for every assignment and both planners. Assignment per trial "
         "(`--assignment`): `fixed` (goal i to drone i: seed 002's \"no assignment\"), `swap` (seed 002/004's "
         "\"intelligent assignment\": swap the goals of pairs with u_ij · w_ij < 0 until none is left), "
@@ -279,7 +293,7 @@ def write_report(args, results: dict) -> None:
         "and success as in `nbsdmpc sweep` (within 5 cm of the goal at the end, no ellipsoidal distance "
         "below r_min − 0.05 m by the continuous-time checker, no failed solve).",
         "",
-        "**Why 0.45 m and not 0.75 m.** The generator places points by rejection sampling. The largest "
+        f"**Why {STUDY_SEPARATION:g} m and not 0.75 m.** The generator places points by rejection sampling. The largest "
         "separation on a 0.025 m grid at which it placed the starts and goals of every trial:",
         "",
         "| N | density (/m³) | cube side (m) | margin 0 (this study) | margin r_min (as `random_transition`) |",
@@ -290,19 +304,21 @@ def write_report(args, results: dict) -> None:
                      f"{_separation(f['max_separation_margin0_m'])} | {_separation(f['max_separation_margin_rmin_m'])} |")
     lines += [
         "",
-        f"(“–”: not even r_min = 0.35 m; “≥ {SEPARATIONS[-1]:.2f}”: the top of the grid.) With 0.75 m the ellipsoids of semi-axes 0.75 × 0.75 × 1.5 m "
-        "would need more than the cube's volume at 4 /m³, so seed 002's densities cannot be built with "
-        "`random_transition`'s separation. The study uses one separation, 0.45 m, at every density, so "
-        "that density is the only thing that changes: about 0.1 m above r_min at 4 /m³, far below what fits "
-        "at 0.5 /m³. With `random_transition`'s margin of r_min, the sampling box is smaller than the "
+        f"(“–”: not even r_min = 0.35 m; “≥ {SEPARATIONS[-1]:.2f}”: the top of the grid.) Points s apart "
+        "ellipsoidally are centres of disjoint ellipsoids of semi-axes s/2 × s/2 × c s/2; at s = 0.75 m "
+        f"these would fill {_fill(0.75, results)} of the cube, at s = {STUDY_SEPARATION:g} m "
+        f"{_fill(STUDY_SEPARATION, results)}, and random sequential placement jams near 38 % (spheres). So "
+        "seed 002's densities cannot be built with `random_transition`'s separation. The study uses one "
+        f"separation, {STUDY_SEPARATION:g} m, at every density, so that density is the only thing that "
+        "changes: about 0.1 m above r_min and just below the most that fits at 4 /m³ (table), far below what "
+        "fits at 0.5 /m³. With `random_transition`'s margin of r_min, the sampling box is smaller than the "
         "workspace and 4 /m³ does not fit at any separation ≥ r_min; margin 0 puts starts and goals anywhere "
-        "in the workspace (the planners keep the drones in it).",
+        "in the workspace (both planners constrain the positions to the workspace box).",
         "",
         "## Results",
         "",
         "Ratios: **same** = each trial's QP DMPC length over centralized SCP's with the *same* assignment, "
-        "averaged over the trials (what seed 002 most likely means: its 10–15 % \"reduction\" is then the "
-        "change between its columns); **of means** = ratio of the mean lengths; **succ.** = the same ratio "
+        "averaged over the trials (seed 002's \"with\" values just above 1 fit this reading); **of means** = ratio of the mean lengths; **succ.** = the same ratio "
         "over the trials where both planners succeeded (their count in brackets); **vs SCP fixed** = "
         "QP DMPC over SCP with the fixed assignment (one common reference for all columns, the other "
         "reading of seed 002). Seed 002 reports 1.08 / 1.15 / 1.22 without and 1.02 / 1.06 / 1.09 with "
