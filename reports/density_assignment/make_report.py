@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 import tomllib
@@ -30,7 +31,9 @@ from nbsdmpc.files import atomic_open
 from nbsdmpc.sweep import SweepConfig, read_rows, sweep
 
 HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
 STUDY = HERE / "density_transition.toml"
+STUDY_NAME = str(STUDY.relative_to(ROOT))  # as the sweeps' CSVs name it: the same in every checkout (cwd = ROOT)
 METHODS = ("fixed", "swap", "hungarian")  # fixed = the seed's "no assignment", swap = its intelligent one
 PLANNERS = ("qp-dmpc", "scp")
 SEED_002 = {0.5: (1.08, 1.02), 2.0: (1.15, 1.06), 4.0: (1.22, 1.09)}  # (without, with) assignment
@@ -42,22 +45,27 @@ def cell_dir(out: Path, density: float, method: str, planner: str) -> Path:
     return out / "sweeps" / f"d{density:g}-{method}-{planner}"
 
 
-def study(args) -> None:
-    """Run (or resume) every cell's sweep, serially, one trial at a time."""
+def study(args) -> int:
+    """Run (or resume) every cell's sweep, serially, one trial at a time; returns the trials it ran."""
+    ran = 0
     for density in args.densities:
         for method in METHODS:
             for planner in PLANNERS:
-                config = SweepConfig(str(STUDY), planner, (args.agents,), args.trials, executor="serial",
+                config = SweepConfig(STUDY_NAME, planner, (args.agents,), args.trials, executor="serial",
                                      out=cell_dir(args.out, density, method, planner), density=density,
                                      assignment=method, workers=1, progress=False)
                 start = time.perf_counter()
+                before = len(rows_of(args.out, density, method, planner, args.trials))
                 rows = sweep(config)
+                ran += len(rows) - before
                 print(f"density {density:g}, {method:9s} {planner:7s}: {sum(r['success'] in (True, 'true') for r in rows)}"
                       f"/{len(rows)} successful ({time.perf_counter() - start:.0f} s)", flush=True)
+    return ran
 
 
 def rows_of(out: Path, density: float, method: str, planner: str, trials: int) -> dict[int, dict]:
-    rows = read_rows(cell_dir(out, density, method, planner) / "sweep.csv", str(STUDY), planner, density, method)
+    """The finished trials of one cell (none before its sweep ran)."""
+    rows = read_rows(cell_dir(out, density, method, planner) / "sweep.csv", STUDY_NAME, planner, density, method)
     return {r["trial"]: r for r in rows if r["trial"] < trials}
 
 
@@ -369,16 +377,17 @@ def main() -> None:
     parser.add_argument("--densities", type=lambda s: tuple(float(v) for v in s.split(",")), default=(0.5, 2.0, 4.0))
     parser.add_argument("--report-only", action="store_true", help="rewrite the report from the sweeps' CSVs")
     args = parser.parse_args()
+    args.out = args.out.resolve()
+    os.chdir(ROOT)  # the sweeps name the scenario relative to the checkout
     load_start = rundir.load_average()
-    if not args.report_only:
-        study(args)
+    ran = 0 if args.report_only else study(args)
     cells = [{"density": d, **cell(args, d)} for d in args.densities]
     saved = args.out / "results.json"
     old = json.loads(saved.read_text()) if saved.is_file() else {}
     results = {"agents": args.agents, "trials": args.trials, "cells": cells, "feasibility": feasibility(args),
                "written": time.strftime("%Y-%m-%d %H:%M %Z"),
                "wall_s": sum(c[m]["wall_s"] for c in cells for m in METHODS),
-               "load_note": (rundir.load_note(load_start, rundir.load_average()) if not args.report_only
+               "load_note": (rundir.load_note(load_start, rundir.load_average()) if ran  # else: the run that did
                              else old.get("load_note", "load average not recorded"))}
     with atomic_open(saved) as fh:
         json.dump(results, fh, indent=2)
