@@ -410,8 +410,11 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
 
 
 def _override_note(config: SweepConfig) -> str:
-    parts = ([f"density {config.density:g} drones/m³ (workspace: a cube of N / density m³)"] * (config.density is not None)
-             + [f"assignment `{config.assignment}`"] * (config.assignment is not None))
+    parts = []
+    if config.density is not None:
+        parts.append(f"density {config.density:g} drones/m³ (workspace: a cube of N / density m³)")
+    if config.assignment is not None:
+        parts.append(f"assignment `{config.assignment}`")
     return "; ".join(parts) or "none"
 
 
