@@ -7,7 +7,9 @@ Schoellig's scripts): every drone within 5 cm of its goal at the end, no ellipso
 r_min - 0.05 m in continuous time, and no failed solve. Computation time is the planner's wall time
 summed over the whole transition. Rows go to sweep.csv as trials finish (the file is rewritten
 atomically, sorted by N and trial); a trial that raises is a failed row with its error. A sweep
-restarted on the same directory skips the trials its sweep.csv already holds.
+restarted on the same directory skips the trials its sweep.csv already holds. `density` (drones/m^3,
+the workspace a cube of N / density) and `assignment` override the scenario file for every trial and are
+recorded in the CSV; a directory holding other overrides is refused.
 
 Executors: `process` (default; worker processes, never threads: Ipopt is not thread-safe), `serial`
 (in this process) and `ray` (Ray tasks; optional extra). Each trial runs its planner in one process
