@@ -7,7 +7,9 @@ Schoellig's scripts): every drone within 5 cm of its goal at the end, no ellipso
 r_min - 0.05 m in continuous time, and no failed solve. Computation time is the planner's wall time
 summed over the whole transition. Rows go to sweep.csv as trials finish (the file is rewritten
 atomically, sorted by N and trial); a trial that raises is a failed row with its error. A sweep
-restarted on the same directory skips the trials its sweep.csv already holds.
+restarted on the same directory skips the trials its sweep.csv already holds. `density` (drones/m^3,
+the workspace a cube of N / density) and `assignment` override the scenario file for every trial and are
+recorded in the CSV; a directory holding other overrides is refused.
 
 Executors: `process` (default; worker processes, never threads: Ipopt is not thread-safe), `serial`
 (in this process) and `ray` (Ray tasks; optional extra). Each trial runs its planner in one process
@@ -33,6 +35,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from .assignment import METHODS as ASSIGNMENT_METHODS
 from .errors import InputError, did_you_mean
 from .files import atomic_open
 from .parallel import import_ray, start_ray
@@ -42,7 +45,9 @@ GOAL_TOLERANCE_M = 0.05  # the seeds' "within 5 cm of its goal"
 SEPARATION_SLACK_M = 0.05  # the seeds' "no distance below r_min - 0.05"
 COLUMNS = ("scenario", "planner", "n_agents", "trial", "seed", "success", "arrived", "safe",
            "failed_solves", "min_separation_m", "final_error_max_m", "total_length_m", "energy_kj",
-           "compute_time_s", "cpu_time_s", "wall_time_s", "error")
+           "compute_time_s", "cpu_time_s", "wall_time_s", "error", "density", "assignment")
+LEGACY_COLUMNS = COLUMNS[:-2]  # sweep.csv before --density / --assignment: read as without overrides
+OVERRIDES = ("density", "assignment")  # blank: the scenario file's
 TIME_COLUMNS = ("compute_time_s", "cpu_time_s", "wall_time_s")
 
 
@@ -56,6 +61,8 @@ class TrialSpec:
     trial: int
     seed: int
     run_dir: str | None  # keep the run directory here; None: a temporary one, removed afterwards
+    density: float | None = None  # drones/m^3 (scenario workspace.density); None: the file's
+    assignment: str | None = None  # target assignment method; None: the file's
 
 
 def run_trial(spec: TrialSpec) -> dict:
@@ -66,10 +73,11 @@ def run_trial(spec: TrialSpec) -> dict:
 
     start, cpu = time.perf_counter(), time.process_time()
     row = {"scenario": spec.scenario, "planner": spec.planner, "n_agents": spec.n_agents, "trial": spec.trial,
-           "seed": spec.seed}
+           "seed": spec.seed, **_overrides(spec.density, spec.assignment)}
     out = Path(spec.run_dir) if spec.run_dir else Path(tempfile.mkdtemp(prefix="nbsdmpc-trial-"))
     try:
-        sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed)
+        sc = scenario.load(spec.scenario, n_agents=spec.n_agents, seed=spec.seed, density=spec.density,
+                           assignment=spec.assignment)
         result = simulate(sc, make_planner(spec.planner, workers=1), progress=False)
         cpu = time.process_time() - cpu
         if not result.complete:  # Ctrl-C inside the trial: stop the sweep, the trial stays to do
@@ -103,6 +111,11 @@ def _figures(sc, result, values: dict, report) -> dict:
             "compute_time_s": float(sum(i.compute_time_s for i in result.infos))}
 
 
+def _overrides(density: float | None, assignment: str | None) -> dict:
+    """The CSV cells of the overrides: blank where the scenario file's value is used."""
+    return {"density": "" if density is None else _cell(float(density)), "assignment": assignment or ""}
+
+
 def _one_line(exc: BaseException) -> str:
     last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" at {Path(last[0].filename).name}:{last[0].lineno}" if last else ""
@@ -114,19 +127,26 @@ def _complete(row: dict) -> dict:
 
 
 # ---------------------------------------------------------------- the CSV: resume and atomic rewrites
-def read_rows(path: Path, scenario: str, planners: tuple[str, ...]) -> list[dict]:
-    """The rows of an earlier sweep in the same directory (same scenario, planners among these), else []."""
+def read_rows(path: Path, scenario: str, planners: tuple[str, ...], density: float | None = None,
+              assignment: str | None = None) -> list[dict]:
+    """The rows of an earlier sweep in the same directory (same scenario and overrides, planners among
+    these), else []."""
     if not path.exists():
         return []
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != COLUMNS:
+        if tuple(reader.fieldnames or ()) not in (COLUMNS, LEGACY_COLUMNS):
             raise InputError(f"{path}: not a sweep.csv of this version; expected the header {','.join(COLUMNS)}")
-        rows = list(reader)
+        rows = [{**dict.fromkeys(OVERRIDES, ""), **row} for row in reader]
+    wanted = _overrides(density, assignment)
     for row in rows:
         if row["scenario"] != scenario or row["planner"] not in planners:
             raise InputError(f"{path}: holds a sweep of {row['scenario']} with {row['planner']}; expected "
                              f"{scenario} with {', '.join(planners)} (use another --out)")
+        if any(row[key] != wanted[key] for key in OVERRIDES):
+            raise InputError(f"{path}: holds a sweep with density {row['density'] or 'of the file'}, assignment "
+                             f"{row['assignment'] or 'of the file'}; expected density {wanted['density'] or 'of the file'}, "
+                             f"assignment {wanted['assignment'] or 'of the file'} (use another --out)")
         row["n_agents"], row["trial"] = int(row["n_agents"]), int(row["trial"])
     return rows
 
@@ -196,7 +216,8 @@ def _ray(specs: list[TrialSpec], workers: int, address: str | None):
 
 
 def _crashed(spec: TrialSpec, exc: BaseException) -> dict:
-    row = {**asdict(spec), "success": False, "error": f"worker died: {_one_line(exc)}"}
+    row = {**asdict(spec), **_overrides(spec.density, spec.assignment), "success": False,
+           "error": f"worker died: {_one_line(exc)}"}
     return _complete(row)
 
 
@@ -214,6 +235,8 @@ class SweepConfig:
     address: str | None = None
     out: Path = Path("runs/sweep")
     seed: int | None = None  # base seed; None: the scenario file's
+    density: float | None = None  # drones/m^3: the workspace is a cube of N / density (scenario workspace.density)
+    assignment: str | None = None  # target assignment for every trial (hungarian, swap, fixed); None: the file's
     workers: int = 0  # parallel trials (0 = one per core)
     keep_runs: bool = False  # keep every trial's run directory under out/runs/
     progress: bool | None = None  # tqdm bar; None: on a TTY
@@ -227,10 +250,11 @@ def sweep(config: SweepConfig) -> list[dict]:
     load_start = load_average()
     out = Path(config.out)
     csv_path = out / "sweep.csv"
-    rows = read_rows(csv_path, config.scenario, config.planners)
+    rows = read_rows(csv_path, config.scenario, config.planners, config.density, config.assignment)
     done = {(r["planner"], r["n_agents"], r["trial"]) for r in rows}
     specs = [TrialSpec(config.scenario, p, n, t, base_seed + t,
-                       str(out / "runs" / p / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None)
+                       str(out / "runs" / p / f"N{n}" / f"trial{t:03d}") if config.keep_runs else None,
+                       config.density, config.assignment)
              for n in config.agents for t in range(config.trials) for p in config.planners
              if (p, n, t) not in done]
     workers = min(config.workers or os.cpu_count() or 1, max(len(specs), 1))
@@ -276,9 +300,17 @@ def _validate(config: SweepConfig) -> int:
         raise InputError("--address: only with --executor ray")
     if config.executor == "ray":
         import_ray()
+    if config.density is not None and not (isinstance(config.density, (int, float)) and math.isfinite(config.density)
+                                           and config.density > 0):
+        raise InputError(f"--density: expected a number of drones per m^3 > 0, got {config.density!r}")
+    if config.assignment is not None and config.assignment not in ASSIGNMENT_METHODS:
+        raise InputError(f"--assignment: unknown method \"{config.assignment}\""
+                         f"{did_you_mean(str(config.assignment), ASSIGNMENT_METHODS)}; "
+                         f"expected one of {', '.join(ASSIGNMENT_METHODS)}")
     base = None
     for n in config.agents:
-        sc = scenario.load(config.scenario, n_agents=n, seed=config.seed)
+        sc = scenario.load(config.scenario, n_agents=n, seed=config.seed, density=config.density,
+                           assignment=config.assignment)
         base = sc.seed
     if base + config.trials > 2**32:
         raise InputError(f"--seed: base seed {base} + {config.trials} trials exceeds 2^32")
@@ -339,6 +371,7 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
         f"- Fleet sizes {', '.join(map(str, config.agents))}; {config.trials} trials each (every planner flies "
         f"the same trials), trial t with seed {base_seed} + t; executor `{config.executor}`; written "
         f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}; {load_note(load_start, load_average())}.",
+        f"- Overrides of the scenario file: {_override_note(config)}.",
         f"- Machine: {v['processor']}, {v['cpu_count']} cores, {v['platform']}; Python {v['python']}, "
         f"CasADi {v['casadi']}, nbsdmpc {v['nbsdmpc']}.",
         f"- Success (seeds 002/004): every drone within {GOAL_TOLERANCE_M * 100:.0f} cm of its goal at the end, "
@@ -368,6 +401,15 @@ def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[
     atomic_write_text(out / "sweep.md", "\n".join(lines) + "\n")
     if summary:
         _plot(summary, config, out / "sweep.png")
+
+
+def _override_note(config: SweepConfig) -> str:
+    parts = []
+    if config.density is not None:
+        parts.append(f"density {config.density:g} drones/m³ (workspace: a cube of N / density m³)")
+    if config.assignment is not None:
+        parts.append(f"assignment `{config.assignment}`")
+    return "; ".join(parts) or "none"
 
 
 def _plot(summary: list[dict], config: SweepConfig, path: Path) -> None:
