@@ -52,6 +52,7 @@ class OCPShape:
     q_formation: float = 0.0  # q_f of seed 000's formation-keeping term (0 = off)
     beta: float = 0.0  # beta of seed 003's temporal-alignment term (0 = off)
     v_ref: float = 1.0  # m/s, converts distance-to-waypoint into time-to-waypoint for the beta term
+    solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
 
 
 @dataclass(frozen=True)
@@ -95,7 +96,10 @@ class LocalSolution:
 
 @dataclass(frozen=True)
 class Formulation:
-    """The symbolic NLP of one agent: decision vector w, parameters p, costs J and P, constraints."""
+    """The symbolic NLP of one agent: decision vector w, parameters p, costs J and P, constraints.
+
+    J = ||r_J||^2 and P = ||r_P||^2 (every term is a weighted sum of squares), and `x_next` is the
+    dynamics the g rows `dynamics_rows` enforce, so a solver may eliminate the states (gn_sqp.py)."""
 
     w: ca.SX
     p: ca.SX
@@ -107,6 +111,35 @@ class Formulation:
     lbw: np.ndarray
     ubw: np.ndarray
     params: "_Params"
+    X: ca.SX  # (nx, H+1) states
+    U: ca.SX  # (nu, H) inputs
+    x_next: ca.SX  # (nx, H) f(X_h, U_h) + the drift carry
+    dynamics_rows: np.ndarray  # rows of g that fix X_0 and the dynamics (the rest: rate and path rows)
+    r_J: ca.SX  # residuals of J
+    r_P: ca.SX  # residuals of P
+
+
+class _SumOfSquares:
+    """A cost built term by term, weight * ||e||^2, that keeps the residuals sqrt(weight) * e."""
+
+    def __init__(self):
+        self.value, self.residuals = 0, []
+
+    def add(self, *terms: ca.SX, weight=None) -> None:
+        """Add weight * (||e_1||^2 + ... ) for vector terms e."""
+        total = ca.sumsqr(terms[0])
+        for e in terms[1:]:
+            total = total + ca.sumsqr(e)
+        self.value += total if weight is None else weight * total
+        self.residuals += [e if weight is None else ca.sqrt(weight) * e for e in terms]
+
+    def add_square(self, e: ca.SX, weight) -> None:
+        """Add weight * e^2 for a scalar e."""
+        self.value += weight * e**2
+        self.residuals.append(ca.sqrt(weight) * e)
+
+    def stacked(self) -> ca.SX:
+        return ca.vertcat(*self.residuals) if self.residuals else ca.SX(0, 1)
 
 
 def formulate(model: Model, shape: OCPShape) -> Formulation:
@@ -123,15 +156,19 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
     lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
     R = ca.DM(s.r)
 
-    J, P = 0, 0
+    J, P = _SumOfSquares(), _SumOfSquares()
     g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
+    dynamics_rows, x_next = [np.arange(nx)], []
     du = m.du_max
     rate_rows = np.flatnonzero(np.isfinite(du)).tolist()
     rows = [m.state_names.index(a) for a in ("x", "y", "z") if a in m.state_names]
     carry = ca.SX.zeros(nx)
     carry[rows] = p["drift"][: len(rows)] * m.dt  # the estimated disturbance moves the position
     for h in range(H):
-        g.append(X[:, h + 1] - m.f(X[:, h], U[:, h]) - carry)
+        f_h = m.f(X[:, h], U[:, h])
+        x_next.append(f_h + carry)
+        dynamics_rows.append(sum(map(len, lbg)) + np.arange(nx))
+        g.append(X[:, h + 1] - f_h - carry)
         lbg.append(np.zeros(nx))
         ubg.append(np.zeros(nx))
         prev = p["u_prev"] if h == 0 else U[:, h - 1]
@@ -143,36 +180,38 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
             g.append(expr)
             lbg.append(np.atleast_1d(low))
             ubg.append(np.atleast_1d(high))
-        J += ca.sumsqr(ca.sqrt(R) * U[:, h])
+        J.add(ca.sqrt(R) * U[:, h])
 
         pos = m.sym_position(X[:, h + 1], p["altitude"])
-        J += s.q * ca.sumsqr(p["p_ref"][:, h] - pos)
+        J.add(p["p_ref"][:, h] - pos, weight=s.q)
         for j in range(M):
             rel = theta_inv * (pos - p["nbr"][j][:, h])
             dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
-            P += p["nbr_mask"][j] * ca.fmax(0, d_plan * p["nbr_scale"][j] - dist) ** 2
+            P.add_square(ca.fmax(0, d_plan * p["nbr_scale"][j] - dist), p["nbr_mask"][j])
             gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
-            P += p["conn_mask"][j] * ca.fmax(0, gap) ** 2
+            P.add_square(ca.fmax(0, gap), p["conn_mask"][j])
             if s.q_formation > 0:
-                J += s.q_formation * p["nbr_mask"][j] * ca.sumsqr(pos - p["nbr"][j][:, h] - p["nbr_off"][j][:, h])
+                J.add(pos - p["nbr"][j][:, h] - p["nbr_off"][j][:, h], weight=s.q_formation * p["nbr_mask"][j])
         if s.beta > 0:
             t_i = ca.sqrt(ca.sumsqr(pos - p["waypoint"][:, h]) + 1e-9) / s.v_ref
             t_ref = ca.sqrt(ca.sumsqr(p["p_ref"][:, h] - p["waypoint"][:, h]) + 1e-9) / s.v_ref
-            J += s.beta * (t_i - t_ref) ** 2
+            J.add_square(t_i - t_ref, s.beta)
         for o in range(O):
             rel = pos - p["obs"][o][:, h]
             flat = ca.vertcat(rel[0], rel[1], (1 - p["obs_cyl"][o]) * rel[2])
             clearance = ca.sqrt(ca.sumsqr(flat) + 1e-9) - p["obs_r"][o]
-            P += p["obs_mask"][o] * ca.fmax(0, s.margin * s.d_safe - clearance) ** 2
-        P += ca.sumsqr(ca.fmax(0, lo - pos)) + ca.sumsqr(ca.fmax(0, pos - hi))
+            P.add_square(ca.fmax(0, s.margin * s.d_safe - clearance), p["obs_mask"][o])
+        P.add(ca.fmax(0, lo - pos), ca.fmax(0, pos - hi))
 
     xlb, xub = m.x_bounds
     ulb, uub = m.u_bounds
     return Formulation(
-        w=ca.vertcat(ca.vec(X), ca.vec(U)), p=par.vector, J=J, P=P, g=ca.vertcat(*g),
+        w=ca.vertcat(ca.vec(X), ca.vec(U)), p=par.vector, J=J.value, P=P.value, g=ca.vertcat(*g),
         lbg=np.concatenate(lbg), ubg=np.concatenate(ubg),
         lbw=np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)]),
         ubw=np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)]), params=par,
+        X=X, U=U, x_next=ca.horzcat(*x_next), dynamics_rows=np.concatenate(dynamics_rows),
+        r_J=J.stacked(), r_P=P.stacked(),
     )
 
 
@@ -190,23 +229,12 @@ class LocalCosts:
         return float(J), float(P)
 
 
-class LocalOCP:
-    """The NLP of one agent for a given model and shape, with per-agent warm starts."""
+class WarmStartedOCP:
+    """What every local solver of the NLP shares: parameters, costs, per-agent warm starts (shifted by one
+    step), and the stall rule. Subclasses build a solver and implement `_run` (one solve from a guess)."""
 
-    def __init__(self, model: Model, shape: OCPShape):
+    def __init__(self, model: Model, shape: OCPShape, form: Formulation):
         self.model, self.shape = model, shape
-        form = formulate(model, shape)
-        nlp = {"x": form.w, "p": form.p, "f": form.J + form.params.symbols["sigma_inv"] * form.P, "g": form.g}
-        opts = {
-            "print_time": False,
-            "ipopt.print_level": 0,
-            "ipopt.sb": "yes",
-            "ipopt.max_iter": shape.max_iter,
-            "ipopt.tol": shape.tol,
-            "ipopt.warm_start_init_point": "yes",
-            "ipopt.mu_strategy": "adaptive",
-        }
-        self.solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
         self.costs = LocalCosts(model, shape, form)
         self.params = form.params
         self.lbg, self.ubg, self.lbw, self.ubw = form.lbg, form.ubg, form.lbw, form.ubw
@@ -237,32 +265,21 @@ class LocalOCP:
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,
              guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
+        raise NotImplementedError
+
+    def _solution(self, prob: LocalProblem, pvec: np.ndarray, w: np.ndarray, success: bool, status: str,
+                  elapsed: float, iterations: int) -> LocalSolution:
+        """The LocalSolution of the decision vector w (states, inputs, J and P by the shared costs)."""
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
-        start = time.perf_counter()
-        try:
-            sol = self.solver(
-                x0=guess["x"], lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=pvec,
-                lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
-            )
-            stats = self.solver.stats()
-        except RuntimeError as exc:  # CasADi raises when the solver cannot run at all: a failed solve
-            sol = {"x": guess["x"], "lam_x": guess["lam_x"], "lam_g": guess["lam_g"]}
-            stats = {"success": False, "return_status": f"error: {str(exc).splitlines()[0][:80]}"}
-        elapsed = time.perf_counter() - start
-        w = np.asarray(sol["x"]).ravel()
-        status = str(stats.get("return_status", "unknown"))
-        success = (bool(stats.get("success", False)) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(w)))
         states = w[: nx * (H + 1)].reshape(H + 1, nx)
         inputs = w[nx * (H + 1):].reshape(H, nu)
         J, P = (float(v) for v in self.costs.function(w, pvec))
         positions = self.model.positions(states, np.full(H + 1, prob.altitude))
-        solution = LocalSolution(
+        return LocalSolution(
             agent=prob.agent, success=success, status=status, states=states, inputs=inputs,
             positions=positions, J=J, P=P, Jhat=J + prob.sigma_inv * P, solve_time_s=elapsed,
-            iterations=int(stats.get("iter_count", -1)),
+            iterations=iterations,
         )
-        warm = {"x": w, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()}
-        return solution, warm
 
     def _stalled(self, prob: LocalProblem, sol: LocalSolution) -> bool:
         gap = float(np.linalg.norm(prob.p_ref[-1] - sol.positions[0]))
@@ -291,6 +308,45 @@ class LocalOCP:
             return last
         return {"x": _shift(last["x"], nx, nu, H, prob.x0), "lam_x": _shift_duals(last["lam_x"], nx, nu, H),
                 "lam_g": np.zeros(ng) if len(last["lam_g"]) != ng else last["lam_g"]}
+
+
+class LocalOCP(WarmStartedOCP):
+    """The NLP of one agent for a given model and shape, solved by Ipopt, with per-agent warm starts."""
+
+    def __init__(self, model: Model, shape: OCPShape):
+        form = formulate(model, shape)
+        super().__init__(model, shape, form)
+        nlp = {"x": form.w, "p": form.p, "f": form.J + form.params.symbols["sigma_inv"] * form.P, "g": form.g}
+        opts = {
+            "print_time": False,
+            "ipopt.print_level": 0,
+            "ipopt.sb": "yes",
+            "ipopt.max_iter": shape.max_iter,
+            "ipopt.tol": shape.tol,
+            "ipopt.warm_start_init_point": "yes",
+            "ipopt.mu_strategy": "adaptive",
+        }
+        self.solver = ca.nlpsol("local_ocp", "ipopt", nlp, opts)
+
+    def _run(self, prob: LocalProblem, pvec: np.ndarray,
+             guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
+        start = time.perf_counter()
+        try:
+            sol = self.solver(
+                x0=guess["x"], lam_x0=guess["lam_x"], lam_g0=guess["lam_g"], p=pvec,
+                lbx=self.lbw, ubx=self.ubw, lbg=self.lbg, ubg=self.ubg,
+            )
+            stats = self.solver.stats()
+        except RuntimeError as exc:  # CasADi raises when the solver cannot run at all: a failed solve
+            sol = {"x": guess["x"], "lam_x": guess["lam_x"], "lam_g": guess["lam_g"]}
+            stats = {"success": False, "return_status": f"error: {str(exc).splitlines()[0][:80]}"}
+        elapsed = time.perf_counter() - start
+        w = np.asarray(sol["x"]).ravel()
+        status = str(stats.get("return_status", "unknown"))
+        success = (bool(stats.get("success", False)) or status in SUCCESS_STATUSES) and bool(np.all(np.isfinite(w)))
+        solution = self._solution(prob, pvec, w, success, status, elapsed, int(stats.get("iter_count", -1)))
+        warm = {"x": w, "lam_x": np.asarray(sol["lam_x"]).ravel(), "lam_g": np.asarray(sol["lam_g"]).ravel()}
+        return solution, warm
 
 
 def _shift(w: np.ndarray, nx: int, nu: int, H: int, x0: np.ndarray) -> np.ndarray:
