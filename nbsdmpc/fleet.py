@@ -24,6 +24,9 @@ from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
 
 
+LOCAL_SOLVERS = ("ipopt", "gn-sqp")
+
+
 @dataclass(frozen=True)
 class LocalSettings:
     """Settings of the local MPC, read from the scenario's [planner.NAME] table."""
@@ -34,8 +37,9 @@ class LocalSettings:
     margin: float = 0.2  # the penalty acts below d_safe (1 + margin)
     keep_connected: bool = False  # penalize leaving d_com of the neighbours (seed 003 formation integrity)
     right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
-    max_iter: int = 200  # Ipopt iterations per local solve
+    max_iter: int = 200  # iterations per local solve (Ipopt or GN-SQP)
     tol: float = 1e-6  # Ipopt tolerance
+    solver: str = "ipopt"  # local solver: "ipopt" or "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py)
     workers: int = 0  # worker processes; 0 = one per core, 1 = serial in this process
     wind_estimate: bool = False  # predict with an estimate of the drift the wind causes (seed 003)
     wind_gain: float = 0.3  # per step, the estimate moves this fraction of the way to the latest residual
@@ -51,6 +55,8 @@ class LocalSettings:
         return settings, {k: v for k, v in values.items() if k in extra}
 
     def check(self, where: str) -> None:
+        if self.solver not in LOCAL_SOLVERS:
+            raise InputError(f'{where}.solver: unknown value "{self.solver}"; expected one of {", ".join(LOCAL_SOLVERS)}')
         positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
         for key, value in positive.items():
             if not value > 0:
@@ -110,7 +116,7 @@ class Fleet:
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
-            max_iter=settings.max_iter, tol=settings.tol, q_formation=scenario.q_formation, beta=scenario.beta,
+            max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver, q_formation=scenario.q_formation, beta=scenario.beta,
             v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)

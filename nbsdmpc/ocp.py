@@ -268,12 +268,13 @@ class WarmStartedOCP:
         raise NotImplementedError
 
     def _solution(self, prob: LocalProblem, pvec: np.ndarray, w: np.ndarray, success: bool, status: str,
-                  elapsed: float, iterations: int) -> LocalSolution:
-        """The LocalSolution of the decision vector w (states, inputs, J and P by the shared costs)."""
+                  elapsed: float, iterations: int, costs: tuple[float, float] | None = None) -> LocalSolution:
+        """The LocalSolution of the decision vector w (states, inputs; J and P by the shared costs unless
+        the solver evaluated them already)."""
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         states = w[: nx * (H + 1)].reshape(H + 1, nx)
         inputs = w[nx * (H + 1):].reshape(H, nu)
-        J, P = (float(v) for v in self.costs.function(w, pvec))
+        J, P = (float(v) for v in (costs or self.costs.function(w, pvec)))
         positions = self.model.positions(states, np.full(H + 1, prob.altitude))
         return LocalSolution(
             agent=prob.agent, success=success, status=status, states=states, inputs=inputs,

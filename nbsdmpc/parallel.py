@@ -14,7 +14,8 @@ import traceback
 from dataclasses import dataclass
 
 from .models import make_model
-from .ocp import LocalOCP, LocalProblem, LocalSolution, OCPShape
+from .gn_sqp import GaussNewtonSQP
+from .ocp import LocalOCP, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP
 
 
 @dataclass(frozen=True)
@@ -26,8 +27,10 @@ class SolverSpec:
     limits: dict
     shape: OCPShape
 
-    def build(self) -> LocalOCP:
-        return LocalOCP(make_model(self.model, self.dt, self.limits), self.shape)
+    def build(self) -> WarmStartedOCP:
+        """The local solver the shape names: Ipopt (LocalOCP) or Gauss-Newton SQP (gn_sqp)."""
+        model = make_model(self.model, self.dt, self.limits)
+        return GaussNewtonSQP(model, self.shape) if self.shape.solver == "gn-sqp" else LocalOCP(model, self.shape)
 
 
 class SerialExecutor:
