@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError, did_you_mean
 from .faults import Links, braking
+from .gn_sqp import compiler
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, make_executor
 from .plans import Detours, Plans
@@ -40,6 +41,7 @@ class LocalSettings:
     max_iter: int = 200  # iterations per local solve (Ipopt or GN-SQP)
     tol: float = 1e-6  # Ipopt tolerance
     solver: str = "ipopt"  # local solver: "ipopt" or "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py)
+    codegen: bool = False  # gn-sqp: compile its functions with the C compiler (once per shape, cached on disk)
     workers: int = 0  # worker processes; 0 = one per core, 1 = serial in this process
     wind_estimate: bool = False  # predict with an estimate of the drift the wind causes (seed 003)
     wind_gain: float = 0.3  # per step, the estimate moves this fraction of the way to the latest residual
@@ -57,6 +59,10 @@ class LocalSettings:
     def check(self, where: str) -> None:
         if self.solver not in LOCAL_SOLVERS:
             raise InputError(f'{where}.solver: unknown value "{self.solver}"; expected one of {", ".join(LOCAL_SOLVERS)}')
+        if self.codegen and self.solver != "gn-sqp":
+            raise InputError(f'{where}.codegen: applies to solver = "gn-sqp" only, got solver = "{self.solver}"')
+        if self.codegen and compiler() is None:
+            raise InputError(f"{where}.codegen: needs a C compiler (CC, default gcc), none found on the PATH")
         positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
         for key, value in positive.items():
             if not value > 0:
@@ -116,7 +122,8 @@ class Fleet:
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
-            max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver, q_formation=scenario.q_formation, beta=scenario.beta,
+            max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
+            codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
             v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)

@@ -19,11 +19,22 @@ runs the loop. A backtracking line search on the l1 merit J + P / sigma + mu ||v
 the step. The solve has converged when the full step is small (max |d| <= STEP_TOL) at a feasible point
 (violation <= FEASIBILITY_TOL); otherwise it stops after `max_iter` iterations or a failed line search
 with success False (the fleet then flies its documented fallback).
+
+With `codegen` the two Functions are generated as C and compiled once by the system compiler (`CC`,
+default gcc; about 25 s), cached on disk by the hash of the code (NBSDMPC_CACHE, default
+~/.cache/nbsdmpc), which makes them about 10x faster than CasADi's virtual machine.
 """
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -69,6 +80,32 @@ def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.
             "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U}
 
 
+def compiler() -> str | None:
+    """The C compiler codegen uses (CC, default gcc), or None when there is none."""
+    return shutil.which(os.environ.get("CC", "gcc"))
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """`function` as generated C, compiled once into a shared library cached by the code's hash."""
+    generator = ca.CodeGenerator(f"{function.name()}.c")
+    generator.add(function)
+    code = generator.dump()
+    digest = hashlib.sha256(code.encode()).hexdigest()[:20]
+    cache = Path(os.environ.get("NBSDMPC_CACHE", Path.home() / ".cache" / "nbsdmpc"))
+    cache.mkdir(parents=True, exist_ok=True)
+    library = cache / f"{function.name()}_{digest}.so"
+    with open(cache / f"{library.name}.lock", "w") as lock:  # one compile per library, however many workers
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not library.exists():
+            with tempfile.TemporaryDirectory(dir=cache) as tmp:
+                source = Path(tmp) / f"{function.name()}.c"
+                source.write_text(code)
+                subprocess.run([compiler() or "gcc", "-O1", "-fPIC", "-shared", str(source), "-o",
+                                str(Path(tmp) / library.name)], check=True, capture_output=True)
+                os.replace(Path(tmp) / library.name, library)
+    return ca.external(function.name(), str(library))
+
+
 class Buffered:
     """A CasADi Function called through its zero-copy buffer: inputs and outputs are fixed numpy arrays
     (nonzeros, column-major), which saves the ~0.1 ms of a Python call per evaluation."""
@@ -105,10 +142,12 @@ class GaussNewtonSQP(WarmStartedOCP):
         self.nU = U.shape[0]
         self.lbc, self.ubc = pieces["lbc"], pieces["ubc"]
         self.lbu, self.ubu = form.lbw[-self.nU:], form.ubw[-self.nU:]
+        build = compiled if shape.codegen else (lambda f: f)
         names = ("H", "g", "c", "C")
-        self.qp_data = Buffered(ca.Function("gn_qp_data", [U, p], [pieces[n] for n in names], ["U", "p"], names))
+        self.qp_data = Buffered(build(ca.Function("gn_qp_data", [U, p], [pieces[n] for n in names], ["U", "p"], names)))
         names = ("J", "P", "violation", "w")
-        self.evaluate = Buffered(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"], names))
+        self.evaluate = Buffered(build(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"],
+                                                   names)))
         opts = {"error_on_fail": False, "verbose": False}
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
@@ -136,8 +175,11 @@ class GaussNewtonSQP(WarmStartedOCP):
         return float(out["J"][0] + sigma_inv * out["P"][0]), float(out["violation"][0])
 
     def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[np.ndarray, bool, str, int]:
-        """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations)."""
-        mu = 1.0
+        """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations).
+
+        Converged: the full step is below STEP_TOL, or the QP model predicts a decrease below
+        tol (1 + |f|) (Gauss-Newton converges only linearly where residuals stay large)."""
+        mu, n = 1.0, self.nU
         f, viol = self._merit(U, pvec, sigma_inv)
         for it in range(1, self.shape.max_iter + 1):
             data = self.qp_data(U=U, p=pvec)
@@ -147,21 +189,28 @@ class GaussNewtonSQP(WarmStartedOCP):
             if not self.qp.stats().get("success", False):
                 return U, False, f"QP failed: {self.qp.stats().get('return_status', '')}", it
             d = out["x"].copy()
-            step = float(np.max(np.abs(d)))
-            if step <= STEP_TOL:
-                U = U + d
-                viol = self._merit(U, pvec, sigma_inv)[1]
-                return U, viol <= FEASIBILITY_TOL, "converged" if viol <= FEASIBILITY_TOL else "infeasible", it
+            predicted = -float(data["g"] @ d + 0.5 * d @ data["H"].reshape(n, n) @ d)
+            small = float(np.max(np.abs(d))) <= STEP_TOL or predicted <= self.shape.tol * (1 + abs(f))
             if out["lam_a"].size:
                 mu = max(mu, 2.0 * float(np.max(np.abs(out["lam_a"]))))
             slope = min(float(data["g"] @ d) - mu * viol, 0.0)
-            merit, alpha = f + mu * viol, 1.0
-            for _ in range(MAX_BACKTRACKS):
-                f_new, viol_new = self._merit(U + alpha * d, pvec, sigma_inv)
-                if f_new + mu * viol_new <= merit + ARMIJO * alpha * slope:
-                    break
-                alpha *= 0.5
-            else:
-                return U, False, "line search failed", it
-            U, f, viol = U + alpha * d, f_new, viol_new
+            alpha, f_new, viol_new = self._line_search(U, d, f + mu * viol, slope, mu, pvec, sigma_inv)
+            if alpha > 0:
+                U, f, viol = U + alpha * d, f_new, viol_new
+            if small or alpha == 0:
+                feasible = viol <= FEASIBILITY_TOL
+                status = ("converged" if feasible else "infeasible") if small else "line search failed"
+                return U, small and feasible, status, it
         return U, False, "maximum iterations", self.shape.max_iter
+
+    def _line_search(self, U: np.ndarray, d: np.ndarray, merit: float, slope: float, mu: float,
+                     pvec: np.ndarray, sigma_inv: float) -> tuple[float, float, float]:
+        """Backtracking (Armijo) on the l1 merit from U along d: the step length (0 when none is accepted)
+        and the objective and violation there."""
+        alpha = 1.0
+        for _ in range(MAX_BACKTRACKS):
+            f, viol = self._merit(U + alpha * d, pvec, sigma_inv)
+            if f + mu * viol <= merit + ARMIJO * alpha * slope:
+                return alpha, f, viol
+            alpha *= 0.5
+        return 0.0, f, viol

@@ -53,6 +53,7 @@ class OCPShape:
     beta: float = 0.0  # beta of seed 003's temporal-alignment term (0 = off)
     v_ref: float = 1.0  # m/s, converts distance-to-waypoint into time-to-waypoint for the beta term
     solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
+    codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
 
 
 @dataclass(frozen=True)

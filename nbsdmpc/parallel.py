@@ -107,4 +107,6 @@ def make_executor(spec: SolverSpec, workers: int, n_agents: int):
     if workers == 0:
         workers = os.cpu_count() or 1
     workers = min(workers, n_agents)
+    if workers > 1 and spec.shape.codegen:
+        spec.build()  # compile (or load) the generated code once here; the workers then load the cached library
     return SerialExecutor(spec) if workers <= 1 else ProcessExecutor(spec, workers)
