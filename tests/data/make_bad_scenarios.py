@@ -74,6 +74,7 @@ CASES = [
  ("zero_mass", "energy.mass: expected a number > 0", sub(U, "[planner.decentral]", "[energy]\nmass = 0.0\n[planner.decentral]")),
  ("negative_goal_tolerance", "goal_tolerance: expected a number > 0", sub(U, "goal_tolerance = 1.0", "goal_tolerance = -1.0")),
  ("negative_planner_sigma", "planner.nbs.sigma: expected a number > 0", U + "\n[planner.nbs]\nsigma = -0.01\n"),
+ ("unknown_planner_solver", 'planner.nbs.solver: unknown value "fast"', U + '\n[planner.nbs]\nsolver = "fast"\n'),
  ("overlapping_starts", "agents.start.positions: the 2 slots", sub(U, PTS, "[[-20.0, 0.0, 100.0], [-20.0, 0.0, 100.0]]")),
  ("close_starts", "agents.start.positions: the 2 slots of \"points\" lie 3 m apart", sub(U, PTS, "[[-20.0, 0.0, 100.0], [-17.0, 0.0, 100.0]]")),
  ("start_outside_workspace", "outside the workspace", sub(U, PTS, "[[-90.0, 0.0, 100.0], [20.0, 0.0, 100.0]]")),

@@ -1,0 +1,196 @@
+"""The Gauss-Newton SQP local solver (nbsdmpc/gn_sqp.py) against Ipopt on the same NLP, its warm start,
+the sum-of-squares form of the costs it relies on, and closed-loop NBS-DMPC runs that use it."""
+
+from dataclasses import replace
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from nbsdmpc.cli import main
+from nbsdmpc.gn_sqp import GaussNewtonSQP
+from nbsdmpc.models import make_model
+from nbsdmpc.ocp import LocalOCP, LocalProblem, OCPShape, formulate
+from nbsdmpc.safety import check_run
+from tests.conftest import TINY_DI, TINY_UNICYCLE, write
+
+H = 20
+
+
+def unicycle_shape(**kw) -> OCPShape:
+    return OCPShape(H, 2, 1, 1.0, (0.1, 1.0), 5.0, 1.0, 0.2, 60.0, (-250.0, -250.0, 0.0), (250.0, 250.0, 200.0), **kw)
+
+
+def di_shape(**kw) -> OCPShape:
+    return OCPShape(15, 2, 0, 1.0, (1.0, 1.0, 1.0), 0.35, 2.0, 0.2, 60.0, (-2.0, -2.0, 0.0), (2.0, 2.0, 3.0), **kw)
+
+
+def problem(model, shape: OCPShape, x0, p_ref, neighbors, *, agent=0, u_prev=None, sigma_inv=100.0, drift=None,
+            obstacle=None, new_step=True) -> LocalProblem:
+    """A local problem with the given neighbour tracks (M, H, 3) and an optional sphere obstacle."""
+    Hs, M, O = shape.horizon, shape.max_neighbors, shape.max_obstacles
+    nbr = np.zeros((M, Hs, 3))
+    if len(neighbors):
+        nbr[: len(neighbors)] = neighbors
+    mask = np.zeros(M)
+    mask[: len(neighbors)] = 1
+    obs = np.zeros((O, Hs, 3))
+    obs_mask = np.zeros(O)
+    if obstacle is not None:
+        obs[0], obs_mask[0] = obstacle, 1
+    return LocalProblem(
+        agent=agent, x0=np.asarray(x0, float), u_prev=model.rest_inputs(1)[0] if u_prev is None else np.asarray(u_prev, float),
+        altitude=100.0, p_ref=np.asarray(p_ref, float), neighbors=nbr, neighbor_mask=mask, connect_mask=np.zeros(M),
+        obstacles=obs, obstacle_radius=np.full(O, 3.0), obstacle_cylinder=np.zeros(O), obstacle_mask=obs_mask,
+        sigma_inv=sigma_inv, drift=drift, new_step=new_step)
+
+
+def line(start, end, n) -> np.ndarray:
+    return np.linspace(start, end, n + 1)[1:]
+
+
+def unicycle_problems(model) -> list[LocalProblem]:
+    """Head-on conflict (offset 1 m, like the fleet's right-hand bias), a crossing neighbour with an obstacle on the way, a drone in wind, a hard turn."""
+    s = unicycle_shape()
+    ref = line([-20.0, 0.0, 100.0], [0.0, 0.0, 100.0], H)
+    return [
+        problem(model, s, [-20.0, 0.0, 0.0], ref, [line([0.0, 1.0, 100.0], [-20.0, 1.0, 100.0], H)], u_prev=[8.0, 0.0]),
+        problem(model, s, [-20.0, 0.0, 0.0], ref, [line([-10.0, -10.0, 100.0], [-10.0, 10.0, 100.0], H)],
+                u_prev=[6.0, 0.0], obstacle=np.tile([-8.0, 1.0, 100.0], (H, 1))),
+        problem(model, s, [-20.0, 0.0, 0.3], ref, [], u_prev=[5.0, 0.2], drift=np.array([2.0, -1.0, 0.0])),
+        problem(model, s, [0.0, 0.0, np.pi / 2], line([0.0, 0.0, 100.0], [15.0, -5.0, 100.0], H), [], u_prev=[9.0, 0.0]),
+    ]
+
+
+def di_problems(model) -> list[LocalProblem]:
+    """Two double-integrator drones meeting, and one braking hard toward the workspace wall."""
+    s = di_shape()
+    ref = line([-1.0, 0.0, 1.0], [1.0, 0.0, 1.0], s.horizon)
+    return [
+        problem(model, s, [-1.0, 0.0, 1.0, 0, 0, 0], ref, [line([1.0, 0.05, 1.0], [-1.0, 0.05, 1.0], s.horizon)],
+                sigma_inv=100.0),
+        problem(model, s, [1.0, 0.0, 1.0, 1.9, 0.0, 0.0], np.tile([1.5, 0.0, 1.0], (s.horizon, 1)), [],
+                sigma_inv=100.0),
+    ]
+
+
+def constraint_violation(model, prob, sol) -> float:
+    """Largest violation of the input box, the rate limit, the path constraints and state bounds of a plan."""
+    lb, ub = model.u_bounds
+    u = sol.inputs
+    worst = max(np.max(lb - u), np.max(u - ub), 0.0)
+    rates = np.diff(np.vstack([prob.u_prev, u]), axis=0)
+    du = model.du_max
+    finite = np.isfinite(du)
+    worst = max(worst, float(np.max(np.abs(rates[:, finite]) - du[finite], initial=0.0)))
+    for h in range(len(u)):
+        for expr, low, high in model.sym_path_constraints(ca.DM(sol.states[h]), ca.DM(u[h])):
+            value = float(expr)
+            worst = max(worst, low - value, value - high)
+    xlb, xub = model.x_bounds
+    worst = max(worst, float(np.max(xlb - sol.states)), float(np.max(sol.states - xub)))
+    return worst
+
+
+@pytest.mark.parametrize("name", ["unicycle", "double_integrator"])
+def test_gn_sqp_matches_ipopt_on_constructed_problems(name):
+    model = make_model(name, 0.1 if name == "unicycle" else 0.2, {})
+    shape = unicycle_shape() if name == "unicycle" else di_shape()
+    problems = unicycle_problems(model) if name == "unicycle" else di_problems(model)
+    ipopt, gn = LocalOCP(model, shape), GaussNewtonSQP(model, replace(shape, solver="gn-sqp"))
+    for prob in problems:
+        a, b = ipopt.solve(prob), gn.solve(prob)
+        assert a.success and b.success, (a.status, b.status)
+        assert b.status == "converged" and b.iterations >= 1
+        assert abs(b.Jhat - a.Jhat) <= 1e-4 * max(1.0, abs(a.Jhat)), (a.Jhat, b.Jhat)
+        assert constraint_violation(model, prob, b) <= 1e-6
+        np.testing.assert_allclose(b.states[0], prob.x0)
+        # the states are the model's rollout of the inputs (plus the drift carry)
+        carry = np.zeros(model.nx)
+        if prob.drift is not None:
+            carry[: 2 if model.planar else 3] = prob.drift[: 2 if model.planar else 3] * model.dt
+        rollout = [b.states[0]]
+        for u in b.inputs:
+            rollout.append(model.step(rollout[-1], u)[0] + carry)
+        np.testing.assert_allclose(b.states, np.array(rollout), atol=1e-9)
+
+
+def test_gn_sqp_reports_a_conflict_penalty_like_ipopt():
+    """On the head-on problem both solvers dodge: penalty small, the plan leaves the line y = 0."""
+    model = make_model("unicycle", 0.1, {})
+    prob = unicycle_problems(model)[0]
+    sol = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp")).solve(prob)
+    assert sol.success and np.max(np.abs(sol.positions[:, 1])) > 1.0
+
+
+def test_warm_start_shifts_the_last_solution_and_saves_iterations():
+    model = make_model("unicycle", 0.1, {})
+    gn = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp"))
+    first = unicycle_problems(model)[1]
+    sol = gn.solve(first)
+    assert sol.success
+    # next control step: the drone flew the first input; the reference and neighbour move on by one step
+    x1 = sol.states[1]
+    shifted = lambda a: np.vstack([a[1:], a[-1:]])  # noqa: E731
+    nxt = replace(first, x0=x1, u_prev=sol.inputs[0], p_ref=shifted(first.p_ref),
+                  neighbors=np.stack([shifted(n) for n in first.neighbors]),
+                  obstacles=np.stack([shifted(o) for o in first.obstacles]))
+    guess = gn._initial_guess(nxt)["x"][-gn.nU:].reshape(H, 2)
+    np.testing.assert_allclose(guess, shifted(sol.inputs))
+    warm = gn.solve(nxt)
+    cold = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp")).solve(nxt)
+    assert warm.success and cold.success
+    assert warm.iterations <= cold.iterations
+    assert abs(warm.Jhat - cold.Jhat) <= 1e-4 * max(1.0, abs(cold.Jhat))
+    # the same step again (a bargaining iteration) starts from the unshifted solution
+    again = gn._initial_guess(replace(nxt, new_step=False))["x"][-gn.nU:].reshape(H, 2)
+    np.testing.assert_allclose(again, warm.inputs)
+
+
+def test_stall_rule_is_shared_with_ipopt():
+    """A unicycle at rest facing across a far reference, warm-started at rest: V = 0 is stationary (no
+    gradient for the heading); the stall rule's retry from the pursuit guess turns it and moves on."""
+    model = make_model("unicycle", 0.1, {})
+    gn = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp"))
+    prob = problem(model, unicycle_shape(), [0.0, 0.0, np.pi / 2], np.tile([60.0, 0.0, 100.0], (H, 1)), [],
+                   u_prev=[0.0, 0.0], new_step=False)
+    at_rest = np.zeros(gn.nw)
+    gn._warm[0] = {"x": at_rest, "lam_x": at_rest, "lam_g": np.zeros(len(gn.lbg))}
+    stuck, _ = gn._run(prob, gn.params.pack(prob), gn._warm[0])
+    assert gn._stalled(prob, stuck)
+    sol = gn.solve(prob)
+    assert sol.success and not gn._stalled(prob, sol) and sol.Jhat < stuck.Jhat
+
+
+@pytest.mark.parametrize("name", ["unicycle", "double_integrator"])
+def test_costs_are_sums_of_squares_of_the_residuals(name):
+    """J = ||r_J||^2 and P = ||r_P||^2 at random points (weights |p|), with every optional term on."""
+    model = make_model(name, 0.1, {})
+    shape = replace(unicycle_shape() if name == "unicycle" else di_shape(), q_formation=0.5, beta=0.3)
+    form = formulate(model, shape)
+    f = ca.Function("f", [form.w, form.p], [form.J, form.P, ca.sumsqr(form.r_J), ca.sumsqr(form.r_P)])
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=form.p.shape[0]) * 5
+    for _ in range(5):
+        w = rng.normal(size=form.w.shape[0]) * 5
+        J, P, rJ, rP = (float(v) for v in f(w, np.abs(p)))
+        assert rJ == pytest.approx(J, rel=1e-12) and rP == pytest.approx(P, rel=1e-12) and P > 0
+
+
+@pytest.mark.parametrize("base", [TINY_UNICYCLE, TINY_DI], ids=["unicycle", "double_integrator"])
+def test_nbs_run_with_gn_sqp_is_safe_by_the_checker(base, tmp_path):
+    text = base + '\n[planner.nbs]\nworkers = 1\nsolver = "gn-sqp"\n'
+    out = tmp_path / "run"
+    assert main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)]) == 0
+    report = check_run(out)
+    assert report.ok and report.collision_rate_pct == 0.0
+
+
+def test_bad_solver_settings_are_one_line_input_errors(tmp_path, capsys):
+    for extra, message in (('solver = "fast"', 'planner.nbs.solver: unknown value "fast"'),
+                           ("codegen = true", 'planner.nbs.codegen: applies to solver = "gn-sqp" only')):
+        path = write(tmp_path, TINY_UNICYCLE + f"\n[planner.nbs]\n{extra}\n")
+        assert main(["run", str(path), "--out", str(tmp_path / "out"), "--steps", "1"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and message in err, err
+        assert not (tmp_path / "out").exists()
