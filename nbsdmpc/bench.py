@@ -25,6 +25,7 @@ import numpy as np  # noqa: E402
 
 from . import rundir  # noqa: E402
 from .errors import InputError  # noqa: E402
+from .gn_sqp import compiler  # noqa: E402
 from .planning import make_planner, planner_names  # noqa: E402
 from .scenario import Scenario, from_dict, load, resolve  # noqa: E402
 from .simulate import Result, simulate  # noqa: E402
@@ -36,6 +37,8 @@ LENGTH_KEYS = ("radius", "spacing")
 ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or saves
     ("one process (workers = 1)", {"workers": 1}),
     ("Ipopt tol 1e-4 (default 1e-6)", {"tol": 1e-4}),
+    ("Gauss-Newton SQP + DAQP (solver = gn-sqp)", {"solver": "gn-sqp"}),
+    ("GN-SQP, compiled (solver = gn-sqp, codegen = true)", {"solver": "gn-sqp", "codegen": True}),
 )
 
 
@@ -47,6 +50,7 @@ class BenchSettings:
     steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
     ablation_agents: int = 100  # N of the ABLATIONS runs (only when it is one of `agents`)
     workers: int | None = None  # worker processes per planner (None: each planner's default)
+    ablations: tuple = ABLATIONS  # (label, planner options) of the ablation runs
 
 
 def scaled_show(n: int) -> Scenario:
@@ -127,11 +131,16 @@ def cases(settings: BenchSettings) -> list[tuple]:
         out += [("show", "", planner, lambda n=n: scaled_show(n), settings.steps, {}) for planner in planners]
     if settings.ablation_agents in settings.agents:
         out += [("ablation", variant, "nbs", lambda: scaled_show(settings.ablation_agents), settings.steps, options)
-                for variant, options in ABLATIONS]
+                for variant, options in settings.ablations if _available(options)]
     qp = [p for p in ("qp-dmpc", "qp-dmpc-hard", "bvc") if p in planner_names()]
     for n in settings.qp_agents if qp else ():
         out += [("transition", "", planner, lambda n=n: load(QP_SCENARIO, n_agents=n), None, {}) for planner in qp]
     return out
+
+
+def _available(options: dict) -> bool:
+    """False for a codegen ablation on a machine without a C compiler."""
+    return not options.get("codegen") or compiler() is not None
 
 
 def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) -> dict:
@@ -166,7 +175,7 @@ def _write(out: Path, settings: BenchSettings, rows: list[dict], started: str, c
 
 
 def _settings_dict(s: BenchSettings) -> dict:
-    return {**asdict(s), "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO, "ablations": ABLATIONS}
+    return {**asdict(s), "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO}
 
 
 def _select(rows: list[dict], case: str, planner: str, agents=None) -> list[dict]:

@@ -17,8 +17,9 @@ def test_scaled_show_keeps_slot_spacing_and_speed():
 
 
 def test_bench_writes_report_with_measured_rows(tmp_path):
+    ablations = tuple(a for a in ABLATIONS if not a[1].get("codegen"))  # a compile takes ~25 s
     settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), steps=3, workers=1,
-                             ablation_agents=10)
+                             ablation_agents=10, ablations=ablations)
     result = bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
@@ -28,7 +29,7 @@ def test_bench_writes_report_with_measured_rows(tmp_path):
         assert row["steps"] == 3 or row["case"] == "transition"
         assert row["step_median_s"] > 0 and row["collision_pairs"] == 0
         assert (tmp_path / "runs" / row["run_dir"].split("/")[-1] / "trajectory.csv").is_file()
-    assert [r["variant"] for r in result["rows"] if r["case"] == "ablation"] == [v for v, _ in ABLATIONS]
+    assert [r["variant"] for r in result["rows"] if r["case"] == "ablation"] == [v for v, _ in ablations]
     assert {r["planner"] for r in result["rows"] if r["case"] == "transition"} == {"qp-dmpc", "qp-dmpc-hard", "bvc"}
     assert result["nbs_scaling_exponent"] is not None
     text = (tmp_path / "bench.md").read_text()
