@@ -69,7 +69,7 @@ class Profiled:
 
 
 def replay(solver, problems) -> dict:
-    cpu, wall, iters, ok, jhat = [], [], [], [], []
+    cpu, wall, iters, ok, jhat, penalty = [], [], [], [], [], []
     for prob in problems:
         start = time.process_time()
         sol = solver.solve(prob)
@@ -78,8 +78,9 @@ def replay(solver, problems) -> dict:
         iters.append(sol.iterations)
         ok.append(sol.success)
         jhat.append(sol.Jhat)
+        penalty.append(sol.P)
     return {k: np.array(v) for k, v in (("cpu", cpu), ("wall", wall), ("iterations", iters), ("success", ok),
-                                          ("jhat", jhat))}
+                                          ("jhat", jhat), ("P", penalty))}
 
 
 def summary(name: str, r: dict, ref: dict) -> dict:
@@ -119,11 +120,11 @@ def main() -> None:
     load_end = rundir.load_average()
     ref = results["Ipopt (MUMPS)"]
     rows = [summary(name, r, ref) for name, r in results.items()]
-    conflict = np.array([p.neighbor_mask.any() for p in problems])
+    conflict = ref["P"] > 0  # Ipopt's plan has a penalty: a conflict with a neighbour, obstacle or the workspace
     n = len(problems)
     profile = {k: (1e3 * v / n if not k.endswith("_calls") else v / n) for k, v in totals.items()}
     profile["total_cpu_ms"] = 1e3 * float(np.mean(results["GN-SQP, DAQP, compiled"]["cpu"]))
-    result = {"agents": args.agents, "steps": args.steps, "solves": n, "solves_with_neighbours": int(conflict.sum()),
+    result = {"agents": args.agents, "steps": args.steps, "solves": n, "solves_with_penalty": int(conflict.sum()),
               "load": rundir.load_note(load_start, load_end), "machine": rundir.versions(), "rows": rows,
               "compiled_profile_per_solve": profile}
     rundir.write_json(out / "solvers.json", result)
@@ -132,9 +133,9 @@ def main() -> None:
         "",
         f"Produced by `python benchmarks/local_solvers.py --agents {args.agents} --steps {args.steps}`: every local "
         f"problem of an NBS-DMPC run of `star_to_spiral` (N = {args.agents}, {args.steps} steps, Ipopt) recorded, "
-        f"{n} solves ({int(conflict.sum())} with neighbours), then replayed in order through each solver with its own "
+        f"{n} solves ({int(conflict.sum())} with P > 0 at Ipopt's solution), then replayed in order through each solver with its own "
         "warm starts. One process, measured in this one run on a shared 2-core machine "
-        f"(load average {result['load']}); CPU time is time.process_time around `solve`.",
+        f"({result['load']}); CPU time is time.process_time around `solve`.",
         "",
         "| solver | CPU median (ms) | CPU p95 (ms) | CPU mean (ms) | wall median (ms) | iterations mean / p95 / max "
         "| failures | Jhat vs Ipopt: median rel. diff | higher / lower by > 1e-4 |",

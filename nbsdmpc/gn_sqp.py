@@ -22,7 +22,7 @@ with success False (the fleet then flies its documented fallback).
 
 With `codegen` the two Functions are generated as C and compiled once by the system compiler (`CC`,
 default gcc; about 25 s), cached on disk by the hash of the code (NBSDMPC_CACHE, default
-~/.cache/nbsdmpc), which makes them about 10x faster than CasADi's virtual machine.
+~/.cache/nbsdmpc); the Hessian Function then runs about 10x faster than in CasADi's virtual machine.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .buffered import Buffered
 from .models import Model
 from .ocp import Formulation, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP, formulate
 
@@ -106,35 +107,13 @@ def compiled(function: ca.Function) -> ca.Function:
     return ca.external(function.name(), str(library))
 
 
-class Buffered:
-    """A CasADi Function called through its zero-copy buffer: inputs and outputs are fixed numpy arrays
-    (nonzeros, column-major), which saves the ~0.1 ms of a Python call per evaluation."""
-
-    def __init__(self, function: ca.Function):
-        self.function = function
-        self.buffer, self.trigger = function.buffer()
-        self.args = {n: np.zeros(function.nnz_in(i)) for i, n in enumerate(function.name_in())}
-        self.res = {n: np.zeros(function.nnz_out(i)) for i, n in enumerate(function.name_out())}
-        for i, a in enumerate(self.args.values()):
-            self.buffer.set_arg(i, memoryview(a))
-        for i, a in enumerate(self.res.values()):
-            self.buffer.set_res(i, memoryview(a))
-
-    def __call__(self, **args: np.ndarray) -> dict[str, np.ndarray]:
-        for name, value in args.items():
-            self.args[name][:] = value
-        self.trigger()
-        return self.res
-
-    def stats(self) -> dict:
-        return self.buffer.stats()
-
-
 class GaussNewtonSQP(WarmStartedOCP):
     """The local NLP of one agent solved by condensed Gauss-Newton SQP (module docstring); same interface
     and warm starts as ocp.LocalOCP."""
 
     def __init__(self, model: Model, shape: OCPShape, qp_solver: str = "daqp"):
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver: expected one of {', '.join(QP_SOLVERS)}, got {qp_solver!r}")
         form = formulate(model, shape)
         super().__init__(model, shape, form)
         pieces = condensed(form, model, shape)

@@ -27,6 +27,7 @@ from dataclasses import dataclass, replace
 import casadi as ca
 import numpy as np
 
+from .buffered import Buffered
 from .models import Model
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -222,12 +223,16 @@ class LocalCosts:
     def __init__(self, model: Model, shape: OCPShape, form: Formulation | None = None):
         form = form or formulate(model, shape)
         self.params = form.params
-        self.function = ca.Function("costs", [form.w, form.p], [form.J, form.P])
+        self.function = ca.Function("costs", [form.w, form.p], [form.J, form.P], ["w", "p"], ["J", "P"])
+        self._buffered = Buffered(self.function)
 
     def __call__(self, prob: LocalProblem, states: np.ndarray, inputs: np.ndarray) -> tuple[float, float]:
-        w = np.concatenate([np.ravel(states), np.ravel(inputs)])
-        J, P = self.function(w, self.params.pack(prob))
-        return float(J), float(P)
+        return self.values(np.concatenate([np.ravel(states), np.ravel(inputs)]), self.params.pack(prob))
+
+    def values(self, w: np.ndarray, pvec: np.ndarray) -> tuple[float, float]:
+        """J and P of the decision vector w under the packed parameters pvec."""
+        out = self._buffered(w=w, p=pvec)
+        return float(out["J"][0]), float(out["P"][0])
 
 
 class WarmStartedOCP:
@@ -275,7 +280,7 @@ class WarmStartedOCP:
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         states = w[: nx * (H + 1)].reshape(H + 1, nx)
         inputs = w[nx * (H + 1):].reshape(H, nu)
-        J, P = (float(v) for v in (costs or self.costs.function(w, pvec)))
+        J, P = costs or self.costs.values(w, pvec)
         positions = self.model.positions(states, np.full(H + 1, prob.altitude))
         return LocalSolution(
             agent=prob.agent, success=success, status=status, states=states, inputs=inputs,
