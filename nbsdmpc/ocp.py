@@ -14,6 +14,11 @@ over the neighbours, with d_ij,ref the references' offset; temporal alignment (s
 beta sum_h (t_i - t_ref)^2 with t = (distance to the leg's waypoint) / v_ref for the drone and for its
 reference, i.e. being ahead of or behind the show's schedule.
 
+Every term is a weighted sum of squares; `formulate` keeps the residuals (J = ||r_J||^2, P = ||r_P||^2)
+and the dynamics beside the NLP, so the Gauss-Newton solver (gn_sqp.py) shares this one definition. Two
+solvers take the same NLP: Ipopt (`LocalOCP`) and Gauss-Newton SQP (`gn_sqp.GaussNewtonSQP`); both keep
+per-agent warm starts and the stall rule of `WarmStartedOCP`.
+
 The h = 0 tracking term of the seed is a constant (the current position) and is left out. Collision
 and obstacle terms use an inflated radius d_safe (1 + margin) so the exterior penalty pushes drones
 apart before the true limit is reached.

@@ -32,6 +32,11 @@ class SolverSpec:
         model = make_model(self.model, self.dt, self.limits)
         return GaussNewtonSQP(model, self.shape) if self.shape.solver == "gn-sqp" else LocalOCP(model, self.shape)
 
+    def prepare(self) -> None:
+        """Compile the generated code once (codegen), before worker processes start and load it."""
+        if self.shape.codegen:
+            self.build()
+
 
 class SerialExecutor:
     """All local solves in this process, one after another."""
@@ -107,6 +112,6 @@ def make_executor(spec: SolverSpec, workers: int, n_agents: int):
     if workers == 0:
         workers = os.cpu_count() or 1
     workers = min(workers, n_agents)
-    if workers > 1 and spec.shape.codegen:
-        spec.build()  # compile (or load) the generated code once here; the workers then load the cached library
+    if workers > 1 and hasattr(spec, "prepare"):
+        spec.prepare()
     return SerialExecutor(spec) if workers <= 1 else ProcessExecutor(spec, workers)
