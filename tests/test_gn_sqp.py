@@ -194,3 +194,11 @@ def test_bad_solver_settings_are_one_line_input_errors(tmp_path, capsys):
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and message in err, err
         assert not (tmp_path / "out").exists()
+
+
+def test_codegen_without_a_compiler_is_an_input_error(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr("nbsdmpc.fleet.compiler", lambda: None)
+    path = write(tmp_path, TINY_UNICYCLE + '\n[planner.nbs]\nsolver = "gn-sqp"\ncodegen = true\n')
+    assert main(["run", str(path), "--out", str(tmp_path / "out"), "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "planner.nbs.codegen: needs a C compiler" in err, err
