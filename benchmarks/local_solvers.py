@@ -13,7 +13,6 @@ Writes solvers.md and solvers.json; the load average before and after goes into 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time

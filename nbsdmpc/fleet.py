@@ -24,7 +24,6 @@ from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
 
-
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 
 

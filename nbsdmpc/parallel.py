@@ -13,8 +13,8 @@ import os
 import traceback
 from dataclasses import dataclass
 
-from .models import make_model
 from .gn_sqp import GaussNewtonSQP
+from .models import make_model
 from .ocp import LocalOCP, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP
 
 

@@ -131,7 +131,9 @@ def test_warm_start_shifts_the_last_solution_and_saves_iterations():
     assert sol.success
     # next control step: the drone flew the first input; the reference and neighbour move on by one step
     x1 = sol.states[1]
-    shifted = lambda a: np.vstack([a[1:], a[-1:]])  # noqa: E731
+    def shifted(a):
+        return np.vstack([a[1:], a[-1:]])
+
     nxt = replace(first, x0=x1, u_prev=sol.inputs[0], p_ref=shifted(first.p_ref),
                   neighbors=np.stack([shifted(n) for n in first.neighbors]),
                   obstacles=np.stack([shifted(o) for o in first.obstacles]))
