@@ -17,11 +17,14 @@ from scipy.spatial import cKDTree
 
 from .errors import InputError, did_you_mean
 from .faults import Links, braking
+from .gn_sqp import compiler
 from .ocp import LocalProblem, LocalSolution, OCPShape
 from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
+
+LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 
 
 @dataclass(frozen=True)
@@ -34,8 +37,10 @@ class LocalSettings:
     margin: float = 0.2  # the penalty acts below d_safe (1 + margin)
     keep_connected: bool = False  # penalize leaving d_com of the neighbours (seed 003 formation integrity)
     right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
-    max_iter: int = 200  # Ipopt iterations per local solve
+    max_iter: int = 200  # iterations per local solve (Ipopt or GN-SQP)
     tol: float = 1e-6  # Ipopt tolerance
+    solver: str = "ipopt"  # local solver: "ipopt" or "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py)
+    codegen: bool = False  # gn-sqp: compile its functions with the C compiler (once per shape, cached on disk)
     workers: int = 0  # worker processes (Ray actors); 0 = one per core, 1 = serial in this process
     executor: str = "local"  # local | ray (nbsdmpc.parallel)
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
@@ -53,6 +58,12 @@ class LocalSettings:
         return settings, {k: v for k, v in values.items() if k in extra}
 
     def check(self, where: str) -> None:
+        if self.solver not in LOCAL_SOLVERS:
+            raise InputError(f'{where}.solver: unknown value "{self.solver}"; expected one of {", ".join(LOCAL_SOLVERS)}')
+        if self.codegen and self.solver != "gn-sqp":
+            raise InputError(f'{where}.codegen: applies to solver = "gn-sqp" only, got solver = "{self.solver}"')
+        if self.codegen and compiler() is None:
+            raise InputError(f"{where}.codegen: needs a C compiler (CC, default gcc), none found on the PATH")
         positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
         for key, value in positive.items():
             if not value > 0:
@@ -119,7 +130,8 @@ class Fleet:
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
-            max_iter=settings.max_iter, tol=settings.tol, q_formation=scenario.q_formation, beta=scenario.beta,
+            max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
+            codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
             v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)

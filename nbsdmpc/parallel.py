@@ -17,8 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .errors import InputError, did_you_mean
+from .gn_sqp import GaussNewtonSQP
 from .models import make_model
-from .ocp import LocalOCP, LocalProblem, LocalSolution, OCPShape
+from .ocp import LocalOCP, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP
 
 
 @dataclass(frozen=True)
@@ -30,8 +31,15 @@ class SolverSpec:
     limits: dict
     shape: OCPShape
 
-    def build(self) -> LocalOCP:
-        return LocalOCP(make_model(self.model, self.dt, self.limits), self.shape)
+    def build(self) -> WarmStartedOCP:
+        """The local solver the shape names: Ipopt (LocalOCP) or Gauss-Newton SQP (gn_sqp)."""
+        model = make_model(self.model, self.dt, self.limits)
+        return GaussNewtonSQP(model, self.shape) if self.shape.solver == "gn-sqp" else LocalOCP(model, self.shape)
+
+    def prepare(self) -> None:
+        """Compile the generated code once (codegen), before worker processes start and load it."""
+        if self.shape.codegen:
+            self.build()
 
 
 class SerialExecutor:
@@ -190,10 +198,14 @@ def make_executor(spec, workers: int, n_agents: int, executor: str = "local", ad
     """Local: serial for workers <= 1 or a single agent, else a process pool (workers = 0: one per core).
     Ray: `workers` actors (0: one per CPU of the cluster) on a local Ray or the cluster at `address`."""
     if executor == "ray":
+        if hasattr(spec, "prepare"):
+            spec.prepare()  # compiled once here; actors on this machine load it from the cache
         return _ray_executor(spec, workers, n_agents, address)
     if workers == 0:
         workers = os.cpu_count() or 1
     workers = min(workers, n_agents)
+    if workers > 1 and hasattr(spec, "prepare"):
+        spec.prepare()
     return SerialExecutor(spec) if workers <= 1 else ProcessExecutor(spec, workers)
 
 

@@ -1,0 +1,195 @@
+"""A second local solver for the NLP of ocp.py: condensed (single-shooting) Gauss-Newton SQP with DAQP.
+
+The states are eliminated through the dynamics (with the drift carry), so the decision is the inputs U
+alone: w(U) = (X(U), U). The cost J + P / sigma is a sum of squares ||r||^2 (ocp.formulate keeps the
+residuals), so its Gauss-Newton Hessian needs first derivatives only. It is condensed from the
+multiple-shooting one, which is block-sparse (each residual touches one stage):
+
+    H = T' (2 Jw' Jw) T + eps I,   g = T' (2 Jw' r),   Jw = dr/dw,  T = dw/dU,
+
+and each iteration solves the dense QP
+
+    min_d  1/2 d' H d + g' d
+    s.t.   u_lb - U <= d <= u_ub - U,   lb_c - c(U) <= C(U) d <= ub_c - c(U)
+
+with c the input-rate rows (linear), the model's path constraints and the finite state bounds
+(linearized), by DAQP (or qpOASES) through `casadi.conic`, built once. One CasADi Function returns
+H, g, c and C in one call; it and the QP are called through CasADi's zero-copy buffers, so Python only
+runs the loop. A backtracking line search on the l1 merit J + P / sigma + mu ||violation||_1 globalizes
+the step. The solve has converged when the full step is small (max |d| <= STEP_TOL) at a feasible point
+(violation <= FEASIBILITY_TOL); otherwise it stops after `max_iter` iterations or a failed line search
+with success False (the fleet then flies its documented fallback).
+
+With `codegen` the two Functions are generated as C and compiled once by the system compiler (`CC`,
+default gcc; about 25 s), cached on disk by the hash of the code (NBSDMPC_CACHE, default
+~/.cache/nbsdmpc); the Hessian Function then runs about 10x faster than in CasADi's virtual machine.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from .buffered import Buffered
+from .models import Model
+from .ocp import Formulation, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP, formulate
+
+REGULARIZATION = 1e-6  # eps I keeps the Hessian positive definite (DAQP needs it) where an input has no effect
+ARMIJO = 1e-4
+MAX_BACKTRACKS = 12
+STEP_TOL = 1e-4  # converged when the full step moves no input by more than this (m/s, rad/s, m/s^2)
+FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state rows of a success
+QP_SOLVERS = ("daqp", "qpoases")
+
+
+def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.SX]:
+    """The single-shooting pieces of a formulation as SX of (U, p): the GN Hessian H and gradient g,
+    the constraint rows c with their Jacobian C and bounds, J, P, the violation and w(U)."""
+    H, p = shape.horizon, form.params.symbols
+    X = [p["x0"]]
+    for h in range(H):
+        X.append(ca.substitute(form.x_next[:, h], form.X[:, h], X[h]))
+    U = ca.vec(form.U)
+    w_of_U = ca.vertcat(*X, U)
+
+    def on_U(expr: ca.SX) -> ca.SX:
+        return ca.substitute(expr, form.w, w_of_U)
+
+    r = ca.vertcat(form.r_J, ca.sqrt(p["sigma_inv"]) * form.r_P)
+    Jw = ca.jacobian(r, form.w)
+    T = ca.jacobian(w_of_U, U)
+    hessian = ca.mtimes(T.T, ca.mtimes(on_U(2 * ca.mtimes(Jw.T, Jw)), T)) + REGULARIZATION * ca.SX.eye(U.shape[0])
+    gradient = ca.mtimes(T.T, on_U(2 * ca.mtimes(Jw.T, r)))
+
+    others = np.setdiff1d(np.arange(len(form.lbg)), form.dynamics_rows)
+    xlb, xub = model.x_bounds
+    bounded = np.flatnonzero(np.isfinite(xlb) | np.isfinite(xub))  # state rows with a bound (h >= 1)
+    c = on_U(ca.vertcat(form.g[others.tolist()], *[form.X[bounded.tolist(), h] for h in range(1, H + 1)]))
+    lbc = np.concatenate([form.lbg[others], np.tile(xlb[bounded], H)])
+    ubc = np.concatenate([form.ubg[others], np.tile(xub[bounded], H)])
+    violation = ca.sum1(ca.fmax(0, c - ubc) + ca.fmax(0, lbc - c)) if c.shape[0] else ca.SX(0)
+    return {"U": U, "H": ca.densify(hessian), "g": gradient, "c": c, "C": ca.jacobian(c, U), "lbc": lbc,
+            "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U}
+
+
+def compiler() -> str | None:
+    """The C compiler codegen uses (CC, default gcc), or None when there is none."""
+    return shutil.which(os.environ.get("CC", "gcc"))
+
+
+def compiled(function: ca.Function) -> ca.Function:
+    """`function` as generated C, compiled once into a shared library cached by the code's hash."""
+    generator = ca.CodeGenerator(f"{function.name()}.c")
+    generator.add(function)
+    code = generator.dump()
+    digest = hashlib.sha256(code.encode()).hexdigest()[:20]
+    cache = Path(os.environ.get("NBSDMPC_CACHE", Path.home() / ".cache" / "nbsdmpc"))
+    cache.mkdir(parents=True, exist_ok=True)
+    library = cache / f"{function.name()}_{digest}.so"
+    with open(cache / f"{library.name}.lock", "w") as lock:  # one compile per library, however many workers
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not library.exists():
+            with tempfile.TemporaryDirectory(dir=cache) as tmp:
+                source = Path(tmp) / f"{function.name()}.c"
+                source.write_text(code)
+                subprocess.run([compiler() or "gcc", "-O1", "-fPIC", "-shared", str(source), "-o",
+                                str(Path(tmp) / library.name)], check=True, capture_output=True)
+                os.replace(Path(tmp) / library.name, library)
+    return ca.external(function.name(), str(library))
+
+
+class GaussNewtonSQP(WarmStartedOCP):
+    """The local NLP of one agent solved by condensed Gauss-Newton SQP (module docstring); same interface
+    and warm starts as ocp.LocalOCP."""
+
+    def __init__(self, model: Model, shape: OCPShape, qp_solver: str = "daqp"):
+        if qp_solver not in QP_SOLVERS:
+            raise ValueError(f"qp_solver: expected one of {', '.join(QP_SOLVERS)}, got {qp_solver!r}")
+        form = formulate(model, shape)
+        super().__init__(model, shape, form)
+        pieces = condensed(form, model, shape)
+        U, p = pieces["U"], form.p
+        self.nU = U.shape[0]
+        self.lbc, self.ubc = pieces["lbc"], pieces["ubc"]
+        self.lbu, self.ubu = form.lbw[-self.nU:], form.ubw[-self.nU:]
+        build = compiled if shape.codegen else (lambda f: f)
+        names = ("H", "g", "c", "C")
+        self.qp_data = Buffered(build(ca.Function("gn_qp_data", [U, p], [pieces[n] for n in names], ["U", "p"], names)))
+        names = ("J", "P", "violation", "w")
+        self.evaluate = Buffered(build(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"],
+                                                   names)))
+        opts = {"error_on_fail": False, "verbose": False}
+        if qp_solver == "qpoases":
+            opts.update(printLevel="none", sparse=False)
+        sparsity = {"h": ca.Sparsity.dense(self.nU, self.nU), "a": pieces["C"].sparsity()}
+        self.qp = Buffered(ca.conic("gn_qp", qp_solver, sparsity, opts))
+
+    def _run(self, prob: LocalProblem, pvec: np.ndarray,
+             guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
+        start = time.perf_counter()
+        U = np.clip(np.asarray(guess["x"][-self.nU:], float), self.lbu, self.ubu)
+        try:
+            U, converged, status, iterations = self._iterate(U, pvec, prob.sigma_inv)
+        except RuntimeError as exc:  # CasADi raises when a Function or the QP cannot run: a failed solve
+            converged, status, iterations = False, f"error: {str(exc).splitlines()[0][:80]}", 0
+        out = self.evaluate(U=U, p=pvec)
+        w = out["w"].copy()
+        success = converged and bool(np.all(np.isfinite(w)))
+        solution = self._solution(prob, pvec, w, success, status, time.perf_counter() - start, iterations,
+                                  (float(out["J"][0]), float(out["P"][0])))
+        return solution, {"x": w, "lam_x": np.zeros(self.nw), "lam_g": np.zeros(len(self.lbg))}
+
+    def _merit(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[float, float]:
+        """The true objective J + P / sigma at U and the constraint violation."""
+        out = self.evaluate(U=U, p=pvec)
+        return float(out["J"][0] + sigma_inv * out["P"][0]), float(out["violation"][0])
+
+    def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[np.ndarray, bool, str, int]:
+        """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations).
+
+        Converged: the full step is below STEP_TOL, or the QP model predicts a decrease below
+        tol (1 + |f|) (Gauss-Newton converges only linearly where residuals stay large)."""
+        mu, n = 1.0, self.nU
+        f, viol = self._merit(U, pvec, sigma_inv)
+        for it in range(1, self.shape.max_iter + 1):
+            data = self.qp_data(U=U, p=pvec)
+            c = data["c"]
+            out = self.qp(h=data["H"], g=data["g"], a=data["C"], lbx=self.lbu - U, ubx=self.ubu - U,
+                          lba=self.lbc - c, uba=self.ubc - c)
+            if not self.qp.stats().get("success", False):
+                return U, False, f"QP failed: {self.qp.stats().get('return_status', '')}", it
+            d = out["x"].copy()
+            predicted = -float(data["g"] @ d + 0.5 * d @ data["H"].reshape(n, n) @ d)
+            small = float(np.max(np.abs(d))) <= STEP_TOL or predicted <= self.shape.tol * (1 + abs(f))
+            if out["lam_a"].size:
+                mu = max(mu, 2.0 * float(np.max(np.abs(out["lam_a"]))))
+            slope = min(float(data["g"] @ d) - mu * viol, 0.0)
+            alpha, f_new, viol_new = self._line_search(U, d, f + mu * viol, slope, mu, pvec, sigma_inv)
+            if alpha > 0:
+                U, f, viol = U + alpha * d, f_new, viol_new
+            if small or alpha == 0:
+                feasible = viol <= FEASIBILITY_TOL
+                status = ("converged" if feasible else "infeasible") if small else "line search failed"
+                return U, small and feasible, status, it
+        return U, False, "maximum iterations", self.shape.max_iter
+
+    def _line_search(self, U: np.ndarray, d: np.ndarray, merit: float, slope: float, mu: float,
+                     pvec: np.ndarray, sigma_inv: float) -> tuple[float, float, float]:
+        """Backtracking (Armijo) on the l1 merit from U along d: the step length (0 when none is accepted)
+        and the objective and violation there."""
+        alpha = 1.0
+        for _ in range(MAX_BACKTRACKS):
+            f, viol = self._merit(U + alpha * d, pvec, sigma_inv)
+            if f + mu * viol <= merit + ARMIJO * alpha * slope:
+                return alpha, f, viol
+            alpha *= 0.5
+        return 0.0, f, viol
