@@ -36,9 +36,9 @@ TAU_S = 0.1  # the control period the real-time goal refers to (seed 003)
 LENGTH_KEYS = ("radius", "spacing")
 ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or saves
     ("one process (workers = 1)", {"workers": 1}),
-    ("Ipopt tol 1e-4 (default 1e-6)", {"tol": 1e-4}),
-    ("Gauss-Newton SQP + DAQP (solver = gn-sqp)", {"solver": "gn-sqp"}),
-    ("GN-SQP, compiled (solver = gn-sqp, codegen = true)", {"solver": "gn-sqp", "codegen": True}),
+    ("Ipopt (solver = ipopt; the default before GN-SQP)", {"solver": "ipopt"}),
+    ("Ipopt, tol 1e-4 (default 1e-6)", {"solver": "ipopt", "tol": 1e-4}),
+    ("GN-SQP compiled (codegen = true)", {"codegen": True}),
 )
 
 
@@ -262,7 +262,7 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
                   "(same run)", "",
                   "| variant | step median (s) | vs default | local solve median (ms) | iterations mean | energy (kJ) "
                   "| tracking (m) | collisions |", "|---|---|---|---|---|---|---|---|"]
-        for r in [{**base, "variant": "default (one worker per core, tol 1e-6)"}, *ablations]:
+        for r in [{**base, "variant": "default (GN-SQP, one worker per core)"}, *ablations]:
             lines.append(f"| {r['variant']} | {r['step_median_s']:.3f} | {r['step_median_s'] / base['step_median_s']:.2f}× | "
                          f"{r['agent_solve_median_ms']:.2f} | {r['iterations_mean']:.2f} | {r['energy_kj']:.1f} | "
                          f"{r['tracking_error_m']:.3f} | {r['collision_pairs']} |")

@@ -39,7 +39,7 @@ class LocalSettings:
     right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
     max_iter: int = 200  # iterations per local solve (Ipopt or GN-SQP)
     tol: float = 1e-6  # Ipopt tolerance
-    solver: str = "ipopt"  # local solver: "ipopt" or "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py)
+    solver: str = "gn-sqp"  # local solver: "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py) or "ipopt"
     codegen: bool = False  # gn-sqp: compile its functions with the C compiler (once per shape, cached on disk)
     workers: int = 0  # worker processes (Ray actors); 0 = one per core, 1 = serial in this process
     executor: str = "local"  # local | ray (nbsdmpc.parallel)

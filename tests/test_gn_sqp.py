@@ -190,7 +190,7 @@ def test_nbs_run_with_gn_sqp_is_safe_by_the_checker(base, tmp_path):
 
 def test_bad_solver_settings_are_one_line_input_errors(tmp_path, capsys):
     for extra, message in (('solver = "fast"', 'planner.nbs.solver: unknown value "fast"'),
-                           ("codegen = true", 'planner.nbs.codegen: applies to solver = "gn-sqp" only')):
+                           ('solver = "ipopt"\ncodegen = true', 'planner.nbs.codegen: applies to solver = "gn-sqp" only')):
         path = write(tmp_path, TINY_UNICYCLE + f"\n[planner.nbs]\n{extra}\n")
         assert main(["run", str(path), "--out", str(tmp_path / "out"), "--steps", "1"]) == 2
         err = capsys.readouterr().err.strip()

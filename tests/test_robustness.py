@@ -14,6 +14,7 @@ import pytest
 from nbsdmpc import rundir, scenario
 from nbsdmpc.disturbance import Wind, WindField
 from nbsdmpc.faults import Faults, Links
+from nbsdmpc.gn_sqp import GaussNewtonSQP
 from nbsdmpc.models import make_model
 from nbsdmpc.ocp import LocalOCP
 from nbsdmpc.planning import make_planner
@@ -137,7 +138,7 @@ def test_comm_loss_run_logs_age_of_information(tmp_path):
 # ---------------------------------------------------------------- solver faults
 
 class FaultySolver:
-    """The real Ipopt solver of a LocalOCP, made to raise or return NaN on chosen calls (fault injection)."""
+    """A real solver (Ipopt of a LocalOCP, or GN-SQP's QP), made to raise or return NaN on chosen calls."""
 
     def __init__(self, solver, faults: dict[int, str]):
         self.solver, self.faults, self.calls = solver, faults, 0
@@ -157,17 +158,19 @@ class FaultySolver:
 
 
 @pytest.mark.parametrize("planner", ["decentral", "nbs"])
-def test_injected_solver_faults_fall_back_and_are_counted(tiny_unicycle, tmp_path, monkeypatch, planner):
+@pytest.mark.parametrize("solver", ["gn-sqp", "ipopt"])
+def test_injected_solver_faults_fall_back_and_are_counted(tiny_unicycle, tmp_path, monkeypatch, planner, solver):
     calls = {c: ("raise", "nan")[c % 2] for c in range(16, 40)}  # mid-run, every solve of several steps
-    original = LocalOCP.__init__
+    owner, attr = (LocalOCP, "solver") if solver == "ipopt" else (GaussNewtonSQP, "qp")  # Ipopt, or GN-SQP's QP
+    original = owner.__init__
 
     def faulty_init(self, *args, **kwargs):
         original(self, *args, **kwargs)
-        self.solver = FaultySolver(self.solver, calls)
+        setattr(self, attr, FaultySolver(getattr(self, attr), calls))
 
-    monkeypatch.setattr(LocalOCP, "__init__", faulty_init)
+    monkeypatch.setattr(owner, "__init__", faulty_init)
     sc = scenario.load(tiny_unicycle)
-    result = simulate(sc, make_planner(planner, workers=1), progress=False, n_steps=15)
+    result = simulate(sc, make_planner(planner, workers=1, solver=solver), progress=False, n_steps=15)
     assert result.complete and len(result.t) == 16 and np.all(np.isfinite(result.positions))
     values, _ = rundir.write(result, tmp_path / "run")
     assert values["failed_local_solves"] >= 10
@@ -192,7 +195,7 @@ def test_nan_planner_output_brakes_and_is_counted(tiny_unicycle, tmp_path):
 
 
 def test_sigterm_leaves_a_directory_that_check_reads(tmp_path):
-    path = write(tmp_path, TINY_UNICYCLE.replace("duration = 12.0", "duration = 300.0"))
+    path = write(tmp_path, TINY_UNICYCLE.replace("duration = 12.0", "duration = 3000.0"))
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "nbsdmpc", "run", str(path), "--planner", "decentral",
                              "--out", str(out), "--workers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
