@@ -245,9 +245,9 @@ def markdown(rows: dict, planners: list[str], figures: dict, started: str, note:
         "- **scheduled**: the scenario as built in (the reference reaches the square at 12 s, so no mission time "
         "can be shorter); **point-to-point**: seed 000's task, the targets given from t = 0",
         "- planners (one run each, in this process, one after another): " + ", ".join(f"`{p}`" for p in planners),
-        f"- started {started}; machine {info['platform']}, {info['cpu_count']} cores, shared with other jobs: "
+        f"- started {started}; machine {info['platform']}, {info['cpu_count']} cores; "
         f"{note}; per run the load is in `results.json`",
-        f"- versions: CasADi {info['casadi']} (QPs: DAQP through `casadi.conic`; NBS-DMPC: Ipopt), "
+        f"- versions: CasADi {info['casadi']} (QPs: DAQP through `casadi.conic`; NBS-DMPC: its default local solver, GN-SQP with DAQP), "
         f"NumPy {info['numpy']}, Python {info['python']}",
         "- separation, obstacle clearance, collisions and success come from the continuous-time checker "
         "(`nbsdmpc check runs/<case>-<planner>`)",
