@@ -197,15 +197,12 @@ def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
 def make_executor(spec, workers: int, n_agents: int, executor: str = "local", address: str = ""):
     """Local: serial for workers <= 1 or a single agent, else a process pool (workers = 0: one per core).
     Ray: `workers` actors (0: one per CPU of the cluster) on a local Ray or the cluster at `address`."""
+    if executor != "ray":
+        workers = min(workers or os.cpu_count() or 1, n_agents)
+    if (executor == "ray" or workers > 1) and hasattr(spec, "prepare"):
+        spec.prepare()  # compiled once here; workers and actors on this machine load it from the cache
     if executor == "ray":
-        if hasattr(spec, "prepare"):
-            spec.prepare()  # compiled once here; actors on this machine load it from the cache
         return _ray_executor(spec, workers, n_agents, address)
-    if workers == 0:
-        workers = os.cpu_count() or 1
-    workers = min(workers, n_agents)
-    if workers > 1 and hasattr(spec, "prepare"):
-        spec.prepare()
     return SerialExecutor(spec) if workers <= 1 else ProcessExecutor(spec, workers)
 
 
