@@ -34,11 +34,13 @@ class DecentralizedMPC:
         predictions, neighbors = fleet.begin_step(k, states)
         problems = fleet.problems(k, states, u_prev, predictions, neighbors, self.sigma_inv, new_step=True)
         solutions = fleet.solve(problems)
-        inputs, failures = fleet.accept(states, solutions)
+        inputs, failures, rejected = fleet.accept(states, solutions)
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
-        return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(), failed_solves=failures,
-                                detours=fleet.detouring(k), info_age=fleet.info_age())
+        return inputs, StepInfo(elapsed, solve_s, failures, fleet.plans.positions.copy(),
+                                failed_solves=failures - rejected, detours=fleet.detouring(k),
+                                info_age=fleet.info_age(), infeasible=fleet.slack[0], slack_m=fleet.slack[1],
+                                rejected=rejected)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""

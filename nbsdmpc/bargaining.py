@@ -158,11 +158,12 @@ class NBSDMPC:
                 break
 
         # 3. apply the first inputs of the final proposals
-        inputs, failures = fleet.accept(states, current)
+        inputs, failures, rejected = fleet.accept(states, current)
         self.last_step = StepProfiles(neighbors, disagreement, list(current))
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
-                                log=np.vstack(rows), info_age=fleet.info_age())
+                                log=np.vstack(rows), info_age=fleet.info_age(), infeasible=fleet.slack[0],
+                                slack_m=fleet.slack[1], rejected=rejected)
 
     # ---- pieces
     @staticmethod
@@ -210,6 +211,8 @@ class NBSDMPC:
             states.append((after if prob.drift is None else drifted(model, after, prob.drift[None]))[0])
         states = np.vstack(states)
         positions = model.positions(states, np.full(len(states), prob.altitude))
+        if self.fleet.hard and not self.fleet.safe(prob.agent, positions):
+            return new  # the blend of two safe unicycle plans can cross a plane; the solution itself cannot
         return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))
 
     def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,

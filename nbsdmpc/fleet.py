@@ -10,7 +10,7 @@ The deadlock rule (`plans.Detours`) replaces a stuck drone's reference by a deto
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,8 +23,10 @@ from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
+from .separation import TOLERANCE_M, chord_deviation, clearance, planes, scaling
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
+COLLISION_RULES = ("hard", "penalty")  # hard planes + comfort penalty (default), or the seed's penalty only
 
 
 @dataclass(frozen=True)
@@ -46,6 +48,7 @@ class LocalSettings:
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
     wind_estimate: bool = False  # predict with an estimate of the drift the wind causes (seed 003)
     wind_gain: float = 0.3  # per step, the estimate moves this fraction of the way to the latest residual
+    collision: str = "hard"  # "hard": separating planes, plans end at rest (separation.py); "penalty": seed 003
 
     @classmethod
     def from_table(cls, table: dict, where: str, extra: dict | None = None) -> tuple["LocalSettings", dict]:
@@ -60,6 +63,9 @@ class LocalSettings:
     def check(self, where: str) -> None:
         if self.solver not in LOCAL_SOLVERS:
             raise InputError(f'{where}.solver: unknown value "{self.solver}"; expected one of {", ".join(LOCAL_SOLVERS)}')
+        if self.collision not in COLLISION_RULES:
+            raise InputError(f'{where}.collision: unknown value "{self.collision}"; expected one of '
+                             f'{", ".join(COLLISION_RULES)}')
         if self.codegen and self.solver != "gn-sqp":
             raise InputError(f'{where}.codegen: applies to solver = "gn-sqp" only, got solver = "{self.solver}"')
         if self.codegen and compiler() is None:
@@ -126,18 +132,29 @@ class Fleet:
         self.n = scenario.n_agents
         self.M = min(settings.max_neighbors, self.n - 1)
         self.O = len(scenario.obstacles)
+        self.hard = settings.collision == "hard"
+        if self.hard and self.model.hover_error():
+            raise InputError(f'{scenario.source}: limits: collision = "hard" needs plans that can end at rest, but '
+                             f'{self.model.hover_error()}; expected v_min = 0 or collision = "penalty"')
         self.shape = shape = OCPShape(
             horizon=self.H, max_neighbors=self.M, max_obstacles=self.O, q=scenario.q, r=scenario.r,
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
             max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
             codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
-            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max,
+            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)
         self.altitude = scenario.starts[:, 2].copy()
-        self.plans = Plans(self.model, self.H, self.altitude)
+        self.plans = Plans(self.model, self.H, self.altitude, at_rest=self.hard)
+        self.scale = scaling(scenario.downwash)
+        self.delta = chord_deviation(self.model.accel_bound, scenario.dt, scenario.downwash)
+        self.required = scenario.d_safe / 2 + self.delta  # b: the half-gap each drone keeps (separation.py)
+        self.buffer = 1e-3 * scenario.d_safe  # the solver's rows ask this much more: room for its round-off
+        self.reach = self.model.v_max * max(self.scale) * scenario.dt  # scaled distance flown per step, at most
+        self.step_planes: list = []  # per drone this step: (neighbour ids, Planes, required b)
+        self.slack = (0, 0.0)  # this step: drones whose committed plans miss d_safe, the largest miss (m)
         self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
         faults = scenario.faults
         self.links = Links(faults, self.n, self.H, scenario.seed) if faults.comm_loss > 0 else None
@@ -151,12 +168,50 @@ class Fleet:
         self.dropped = self.scenario.faults.dropped(k * self.scenario.dt, self.n)
         if self.settings.wind_estimate:
             self._estimate_drift(states)
-        predictions = self.plans.shifted(states)
+        predictions = self.plans.shifted(states, self.drift if self.settings.wind_estimate else None)
         self.detours.update(k, predictions[:, 0], self.plans.positions)
         neighbors = self.neighbors(predictions[:, 0], predictions)
         if self.links is not None:
             self.links.exchange(predictions, neighbors)
+        if self.hard:
+            self._plan_planes(predictions, neighbors)
         return predictions, neighbors
+
+    # ---- hard collision constraints (separation.py)
+    def _seen_planes(self, i: int, ids: np.ndarray, predictions: np.ndarray) -> tuple:
+        """Drone i's planes to drones `ids` from the committed plans as its radio delivered them, and the
+        half-gap b it must keep to each: d_safe / 2 + delta, widened for a plan of age a by the distance
+        that neighbour can have flown since (v_max a dt)."""
+        seen = predictions[ids] if self.links is None else self.links.seen(i, ids, predictions)
+        own = self.plans.committed[1][i]
+        age = np.zeros(len(ids)) if self.links is None else self.links.age[i, ids]
+        return planes(own, seen, self.scale, ahead=ids > i), self.required + self.reach * age
+
+    def _plan_planes(self, predictions: np.ndarray, neighbors: list[np.ndarray]) -> None:
+        """This step's planes of every drone to its neighbours, and the slack of the committed plans."""
+        self.tree = cKDTree(predictions[:, 0] * self.scale)
+        self.step_planes, missed = [], []
+        for i, ids in enumerate(neighbors):
+            plane, required = self._seen_planes(i, ids, predictions)
+            self.step_planes.append((ids, plane, required))
+            if len(ids):
+                missed.append(float(np.max(required[:, None] - plane.half_gap)))
+        miss = np.maximum(np.array(missed), 0.0) if missed else np.zeros(0)
+        self.slack = (int(np.sum(miss > TOLERANCE_M)), 2 * float(miss.max()) if miss.size else 0.0)
+
+    def safe(self, i: int, positions: np.ndarray) -> bool:
+        """Whether plan `positions` (H+1, 3) of drone i keeps its side of the plane to every drone it could
+        reach, not only the M in its problem: a drone farther than 2 (b + D) + 2 v_max (H + 1) dt now, with D
+        the plan's largest departure from the committed plan, cannot be on the wrong side of its plane."""
+        committed = self.plans.committed[1][i]
+        departure = float(np.max(np.linalg.norm((positions - committed) * self.scale, axis=1)))
+        widest = self.required + (0 if self.links is None else self.reach * int(self.links.age[i].max()))
+        radius = 2 * (widest + departure) + 2 * self.reach * (self.H + 1)
+        ids = np.array(sorted(j for j in self.tree.query_ball_point(committed[0] * self.scale, radius) if j != i), int)
+        if len(ids) == 0:
+            return True
+        plane, required = self._seen_planes(i, ids, self.plans.committed[1])
+        return bool(clearance(plane, positions, plane.lower(required), self.scale).min() >= -TOLERANCE_M)
 
     def _estimate_drift(self, states: np.ndarray) -> None:
         """Move the drift estimate toward (measured - predicted position) / dt of the last fresh plans."""
@@ -244,6 +299,11 @@ class Fleet:
             scale = np.ones(self.M)
             if self.links is not None:
                 scale[: len(ids)] = np.where(self.links.stale(i, ids), self.stale_scale, 1.0)
+            normal = lower = None
+            if self.hard:
+                _, plane, required = self.step_planes[i]
+                normal, lower = np.zeros((self.M, self.H, 3)), np.full((self.M, self.H, 2), -1.0)
+                normal[: len(ids)], lower[: len(ids)] = plane.normal, plane.lower(required + self.buffer)
             offset = None
             if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
                 offset = np.zeros((self.M, self.H, 3))
@@ -257,6 +317,8 @@ class Fleet:
                 obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=offset,
                 waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
                 neighbor_scale=scale, drift=self.drift[i] if self.settings.wind_estimate else None,
+                plane_normal=normal, plane_lower=lower,
+                committed=self.plans.committed[0][i] if self.hard else None,
             ))
         return out
 
@@ -277,6 +339,16 @@ class Fleet:
                              inputs=inputs, positions=positions, J=0.0, P=0.0, Jhat=0.0,
                              solve_time_s=0.0, iterations=0)
 
-    def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int]:
-        """Adopt the solutions as the new plans (fallback for failed ones); inputs to apply and failures."""
-        return self.plans.accept(states, solutions)
+    def accept(self, states: np.ndarray, solutions: list[LocalSolution]) -> tuple[np.ndarray, int, int]:
+        """Adopt the solutions as the new plans; a failed solve, or with hard constraints a plan that is not
+        `safe`, flies the fallback. Inputs to apply, fallbacks, and of those the unsafe plans rejected."""
+        rejected = 0
+        if self.hard:
+            checked = []
+            for sol in solutions:
+                if sol.success and not self.dropped[sol.agent] and not self.safe(sol.agent, sol.positions):
+                    sol, rejected = replace(sol, success=False, status="unsafe"), rejected + 1
+                checked.append(sol)
+            solutions = checked
+        inputs, failures = self.plans.accept(states, solutions)
+        return inputs, failures, rejected

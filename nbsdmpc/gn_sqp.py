@@ -156,31 +156,44 @@ class GaussNewtonSQP(WarmStartedOCP):
     def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[np.ndarray, bool, str, int]:
         """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations).
 
-        Converged: the full step is below STEP_TOL, or the QP model predicts a decrease below
-        tol (1 + |f|) (Gauss-Newton converges only linearly where residuals stay large)."""
+        Converged: the full step is below STEP_TOL, or, at a feasible point, the QP model predicts a
+        decrease below tol (1 + |f|) (Gauss-Newton converges only linearly where residuals stay large).
+        With hard collision rows (`shape.hard`) a solve that does not converge returns its best feasible
+        iterate instead of failing: the start (the committed plan) is feasible, so a safe plan no worse
+        than it always exists."""
         mu, n = 1.0, self.nU
         f, viol = self._merit(U, pvec, sigma_inv)
+        best = (U, f) if self.shape.hard and viol <= FEASIBILITY_TOL else None
+        status = "maximum iterations"
         for it in range(1, self.shape.max_iter + 1):
             data = self.qp_data(U=U, p=pvec)
             c = data["c"]
             out = self.qp(h=data["H"], g=data["g"], a=data["C"], lbx=self.lbu - U, ubx=self.ubu - U,
                           lba=self.lbc - c, uba=self.ubc - c)
             if not self.qp.stats().get("success", False):
-                return U, False, f"QP failed: {self.qp.stats().get('return_status', '')}", it
+                status = f"QP failed: {self.qp.stats().get('return_status', '')}"
+                break
             d = out["x"].copy()
             predicted = -float(data["g"] @ d + 0.5 * d @ data["H"].reshape(n, n) @ d)
-            small = float(np.max(np.abs(d))) <= STEP_TOL or predicted <= self.shape.tol * (1 + abs(f))
+            small = float(np.max(np.abs(d))) <= STEP_TOL or (
+                predicted <= self.shape.tol * (1 + abs(f)) and viol <= FEASIBILITY_TOL)
             if out["lam_a"].size:
                 mu = max(mu, 2.0 * float(np.max(np.abs(out["lam_a"]))))
             slope = min(float(data["g"] @ d) - mu * viol, 0.0)
             alpha, f_new, viol_new = self._line_search(U, d, f + mu * viol, slope, mu, pvec, sigma_inv)
             if alpha > 0:
                 U, f, viol = U + alpha * d, f_new, viol_new
+                if best is not None and viol <= FEASIBILITY_TOL and f <= best[1]:
+                    best = (U, f)
             if small or alpha == 0:
                 feasible = viol <= FEASIBILITY_TOL
-                status = ("converged" if feasible else "infeasible") if small else "line search failed"
-                return U, small and feasible, status, it
-        return U, False, "maximum iterations", self.shape.max_iter
+                if small and feasible:
+                    return U, True, "converged", it
+                status = "infeasible" if small else "line search failed"
+                break
+        if best is not None:
+            return best[0], True, f"best feasible iterate ({status})", it
+        return U, False, status, it
 
     def _line_search(self, U: np.ndarray, d: np.ndarray, merit: float, slope: float, mu: float,
                      pvec: np.ndarray, sigma_inv: float) -> tuple[float, float, float]:

@@ -57,6 +57,13 @@ def mission_time(result: Result) -> float | None:
     return float(result.t[first])
 
 
+def deadlocked_drones(result: Result) -> int:
+    """Drones still flying the show that end the run farther than goal_tolerance from their slot (never
+    arrived: stuck or late), counted apart from collisions."""
+    final = tracking_errors(result)[-1]
+    return int(np.sum((final > result.scenario.goal_tolerance) & in_show(result)[-1]))
+
+
 def path_lengths(result: Result) -> np.ndarray:
     """(N,) flown path length of each drone: sum of sample-to-sample chords (O(dt^2) short of the arc)."""
     return np.linalg.norm(np.diff(result.positions, axis=0), axis=2).sum(axis=0)
@@ -99,6 +106,10 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "compute_time_per_step_p95_s": _pct(step_times, 95),
         "compute_time_per_agent_p95_ms": _pct(agent_ms, 95),
         "compute_time_total_s": float(step_times.sum()),  # the whole transition (seeds 002/004's computation time)
+        "infeasible_steps": int(sum(i.infeasible for i in infos)),
+        "slack_max_m": float(max((i.slack_m for i in infos), default=0.0)),
+        "unsafe_plans_rejected": int(sum(i.rejected for i in infos)),
+        "deadlocked_drones": deadlocked_drones(result),
     }
     if result.active is not None:
         metrics["dropped_drones"] = int((~result.active[-1]).sum())

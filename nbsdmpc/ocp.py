@@ -33,6 +33,7 @@ import casadi as ca
 import numpy as np
 
 from .buffered import Buffered
+from .disturbance import drifted
 from .models import Model
 
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -60,6 +61,7 @@ class OCPShape:
     v_ref: float = 1.0  # m/s, converts distance-to-waypoint into time-to-waypoint for the beta term
     solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
     codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
+    hard: bool = False  # hard collision rows (separating planes, separation.py) and a terminal rest condition
 
 
 @dataclass(frozen=True)
@@ -84,6 +86,9 @@ class LocalProblem:
     new_step: bool = True  # True: shift the warm start by one control step; False: same step again
     neighbor_scale: np.ndarray | None = None  # (M,) factor on the planning distance (stale plans), default 1
     drift: np.ndarray | None = None  # (3,) m/s disturbance estimate moving the position (wind), default 0
+    plane_normal: np.ndarray | None = None  # (M, H, 3) hard rows: separating-plane normals (scaled), 0 = unused
+    plane_lower: np.ndarray | None = None  # (M, H, 2) hard rows: n . q >= lower at each interval's start and end
+    committed: np.ndarray | None = None  # (H, nu) hard rows: the committed plan's inputs, a feasible first guess
 
 
 @dataclass(frozen=True)
@@ -190,6 +195,16 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
         J.add(ca.sqrt(R) * U[:, h])
 
         pos = m.sym_position(X[:, h + 1], p["altitude"])
+        if s.hard:  # the interval [t_h, t_h+1] on this drone's side of each plane (separation.py)
+            start = theta_inv * m.sym_position(X[:, h], p["altitude"])
+            for j in range(M):
+                normal, lower = p["plane_n"][j][:, h], p["plane_lo"][j][:, h]
+                rows = [ca.dot(normal, theta_inv * pos) - lower[1]]
+                if h > 0:  # the first interval starts at the measured state: a constant
+                    rows.append(ca.dot(normal, start) - lower[0])
+                g.append(ca.vertcat(*rows))
+                lbg.append(np.zeros(len(rows)))
+                ubg.append(np.full(len(rows), np.inf))
         J.add(p["p_ref"][:, h] - pos, weight=s.q)
         for j in range(M):
             rel = theta_inv * (pos - p["nbr"][j][:, h])
@@ -209,6 +224,11 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
             clearance = ca.sqrt(ca.sumsqr(flat) + 1e-9) - p["obs_r"][o]
             P.add_square(ca.fmax(0, s.margin * s.d_safe - clearance), p["obs_mask"][o])
         P.add(ca.fmax(0, lo - pos), ca.fmax(0, pos - hi))
+    if s.hard:  # the plan ends at rest, a safe invariant set: its shift is feasible next step
+        for expr, low, high in m.sym_terminal(X[:, H], U[:, H - 1]):
+            g.append(expr)
+            lbg.append(np.atleast_1d(low))
+            ubg.append(np.atleast_1d(high))
 
     xlb, xub = m.x_bounds
     ulb, uub = m.u_bounds
@@ -301,11 +321,17 @@ class WarmStartedOCP:
 
     def _pursuit_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
         """States and inputs of the model's pursuit law, zero multipliers."""
-        inputs = self.model.pursuit(prob.x0, prob.u_prev, prob.p_ref)
+        return self._flown_guess(prob, self.model.pursuit(prob.x0, prob.u_prev, prob.p_ref))
+
+    def _flown_guess(self, prob: LocalProblem, inputs: np.ndarray) -> dict[str, np.ndarray]:
+        """`inputs` (H, nu) flown from x0 (with the drift carry, as the NLP's dynamics), zero multipliers."""
         states = [np.asarray(prob.x0, float)]
         for u in inputs:
-            states.append(self.model.step(states[-1], u)[0])
-        w = np.concatenate([np.ravel(states), inputs.ravel()])
+            x = self.model.step(states[-1], u)[0]
+            if prob.drift is not None:
+                x = drifted(self.model, x[None], np.asarray(prob.drift)[None])[0]
+            states.append(x)
+        w = np.concatenate([np.ravel(states), np.ravel(inputs)])
         return {"x": w, "lam_x": np.zeros(self.nw), "lam_g": np.zeros(len(self.lbg))}
 
     def _initial_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
@@ -314,12 +340,18 @@ class WarmStartedOCP:
         H, nx, nu = self.shape.horizon, self.model.nx, self.model.nu
         ng = len(self.lbg)
         last = self._warm.get(prob.agent)
-        if last is None:
-            return self._pursuit_guess(prob)
-        if not prob.new_step:
+        if last is not None and not prob.new_step:
             return last
-        return {"x": _shift(last["x"], nx, nu, H, prob.x0), "lam_x": _shift_duals(last["lam_x"], nx, nu, H),
-                "lam_g": np.zeros(ng) if len(last["lam_g"]) != ng else last["lam_g"]}
+        if prob.committed is not None:  # feasible by construction: start every new step from it
+            guess = self._flown_guess(prob, prob.committed)
+        elif last is None:
+            return self._pursuit_guess(prob)
+        else:
+            guess = {"x": _shift(last["x"], nx, nu, H, prob.x0)}
+        if last is not None:
+            guess.update(lam_x=_shift_duals(last["lam_x"], nx, nu, H),
+                         lam_g=np.zeros(ng) if len(last["lam_g"]) != ng else last["lam_g"])
+        return guess
 
 
 class LocalOCP(WarmStartedOCP):
@@ -385,7 +417,7 @@ class _Params:
         self.sizes = {
             "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
             "conn_mask": M, "nbr_off": 3 * H * M, "waypoint": 3 * H, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
-            "nbr_scale": M, "drift": 3,
+            "nbr_scale": M, "drift": 3, "plane_n": 3 * H * M, "plane_lo": 2 * H * M,
         }
         self.vector = ca.SX.sym("p", sum(self.sizes.values()))
         self.symbols: dict = {}
@@ -399,6 +431,8 @@ class _Params:
         sym["nbr_off"] = [ca.reshape(sym["nbr_off"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
         sym["waypoint"] = ca.reshape(sym["waypoint"], 3, H)
         sym["obs"] = [ca.reshape(sym["obs"][3 * H * o:3 * H * (o + 1)], 3, H) for o in range(O)]
+        sym["plane_n"] = [ca.reshape(sym["plane_n"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
+        sym["plane_lo"] = [ca.reshape(sym["plane_lo"][2 * H * j:2 * H * (j + 1)], 2, H) for j in range(M)]
 
     def pack(self, prob: LocalProblem) -> np.ndarray:
         """The numeric p for one problem (column-major 3 x H blocks to match ca.reshape)."""
@@ -413,4 +447,8 @@ class _Params:
             prob.obstacle_radius, prob.obstacle_cylinder, prob.obstacle_mask, [prob.sigma_inv],
             np.ones(self.M) if prob.neighbor_scale is None else prob.neighbor_scale,
             np.zeros(3) if prob.drift is None else prob.drift,
+            np.zeros(3 * self.H * self.M) if prob.plane_normal is None
+            else np.asarray(prob.plane_normal, float).reshape(self.M, self.H, 3).ravel(),
+            np.full(2 * self.H * self.M, -1.0) if prob.plane_lower is None
+            else np.asarray(prob.plane_lower, float).reshape(self.M, self.H, 2).ravel(),
         ])

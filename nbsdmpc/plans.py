@@ -1,8 +1,13 @@
 """Every drone's current plan, its shift to the next step, the fallback when a solve fails, and the
 deadlock rule.
 
-    fallback: fly the drone's previous plan shifted by one step (its next planned input); once that
-    plan is used up, brake within the limits (`Model.brake`). Every fallback is counted.
+    committed plan (hard collision constraints, `at_rest = True`): the previous plan's inputs shifted by
+    one step, ended with the rest input (plans end at rest) and flown from the measured state. It is
+    what the separating planes are built from and a feasible point of the next local problem.
+
+    fallback: fly the committed plan (hard constraints; it is safe by construction and ends at rest).
+    Without them: the previous plan shifted by one step (its next planned input); once that plan is used
+    up, brake within the limits (`Model.brake`). Every fallback is counted.
 
     deadlock rule: a drone whose whole plan moves less than d_safe / 4 while its reference is more
     than d_safe ahead is stuck (drones head-on stop in front of each other, a local minimum of the
@@ -15,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .disturbance import drifted
 from .models import Model
 from .ocp import LocalSolution
 
@@ -22,16 +28,24 @@ from .ocp import LocalSolution
 class Plans:
     """The plans of N drones over a horizon H (inputs and positions), shared by all MPC planners."""
 
-    def __init__(self, model: Model, horizon: int, altitude: np.ndarray):
+    def __init__(self, model: Model, horizon: int, altitude: np.ndarray, at_rest: bool = False):
         self.model, self.H, self.altitude = model, horizon, np.asarray(altitude, float)
+        self.at_rest = at_rest  # plans end at rest: shift to the committed plan (module docstring)
         self.n = len(self.altitude)
         self.inputs: np.ndarray | None = None  # (N, H, nu) last accepted plans
         self.positions: np.ndarray | None = None  # (N, H+1, 3)
         self.used = np.zeros(self.n, int)  # steps each plan has been flown without a new solve
+        self.committed: tuple[np.ndarray, np.ndarray] | None = None  # this step's (inputs, positions)
 
-    def shifted(self, states: np.ndarray) -> np.ndarray:
-        """(N, H+1, 3) everyone's last plan moved to this step (times k..k+H), extrapolated at the end."""
+    def shifted(self, states: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
+        """(N, H+1, 3) everyone's last plan moved to this step (times k..k+H): the committed plan when
+        plans end at rest (flown with the wind estimate `drift`, m/s, if any), else extrapolated at the end."""
         here = self.model.positions(states, self.altitude)
+        if self.at_rest:
+            inputs = (np.repeat(self.model.rest_inputs(self.n)[:, None], self.H, axis=1) if self.inputs is None
+                      else np.concatenate([self.inputs[:, 1:], self.model.rest_inputs(self.n)[:, None]], axis=1))
+            self.committed = inputs, self._flown(states, inputs, drift)
+            return self.committed[1].copy()
         if self.positions is None:
             return np.repeat(here[:, None, :], self.H + 1, axis=1)
         old = self.positions
@@ -58,9 +72,22 @@ class Plans:
         self.inputs, self.positions = new_inputs, new_positions
         return inputs, failures
 
+    def _flown(self, states: np.ndarray, inputs: np.ndarray, drift: np.ndarray | None) -> np.ndarray:
+        """(N, H+1, 3) positions of every drone flying its inputs (N, H, nu) from its state."""
+        x, out = np.atleast_2d(states), [self.model.positions(states, self.altitude)]
+        for h in range(inputs.shape[1]):
+            x = self.model.step(x, inputs[:, h])
+            if drift is not None:
+                x = drifted(self.model, x, drift)
+            out.append(self.model.positions(x, self.altitude))
+        return np.stack(out, axis=1)
+
     def _fallback(self, i: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The previous plan shifted one step, or braking once it is used up (module docstring)."""
+        """The committed plan, or the previous plan shifted one step and braking once it is used up
+        (module docstring)."""
         self.used[i] += 1
+        if self.committed is not None:
+            return self.committed[0][i], self.committed[1][i]
         if self.inputs is not None and self.used[i] < self.H:
             rest = self.inputs[i, 1:]
             inputs = np.vstack([rest, rest[-1:]]) if len(rest) else self.inputs[i]

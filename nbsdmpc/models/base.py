@@ -78,6 +78,21 @@ class Model(ABC):
         """Constraints lb <= g(x, u) <= ub beyond the input box and rate limits (e.g. turn radius)."""
         return []
 
+    @abstractmethod
+    def sym_terminal(self, x_end: ca.SX, u_last: ca.SX) -> list[tuple[ca.SX, float, float]]:
+        """Rows lb <= g <= ub that end a plan at rest (the safe invariant set of the hard collision
+        constraints): from there the rest input `rest_inputs` keeps the drone where it is."""
+
+    @property
+    @abstractmethod
+    def accel_bound(self) -> float:
+        """Largest |acceleration| (m/s^2) within one control interval: bounds how far the motion between
+        two samples strays from the straight line between them, accel_bound dt^2 / 8."""
+
+    def hover_error(self) -> str | None:
+        """Why this model cannot come to rest with its limits (None when it can)."""
+        return None
+
     # ---- bounds ----
     @property
     @abstractmethod

@@ -38,6 +38,14 @@ class DoubleIntegrator(Model):
     def sym_position(self, x: ca.SX, altitude: ca.SX) -> ca.SX:
         return x[0:3]
 
+    def sym_terminal(self, x_end: ca.SX, u_last: ca.SX) -> list[tuple[ca.SX, float, float]]:
+        return [(x_end[3:6], np.zeros(3), np.zeros(3))]  # v = 0 at the end of the horizon
+
+    @property
+    def accel_bound(self) -> float:
+        """|a| <= sqrt(3) a_max (the box per axis)."""
+        return float(np.sqrt(3.0) * self.limits["a_max"])
+
     @property
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         a = self.limits["a_max"]

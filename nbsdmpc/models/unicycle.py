@@ -65,6 +65,19 @@ class Unicycle(Model):
         a = self.lateral_accel_max
         return [(u[0] * u[1], -a, a)]
 
+    def sym_terminal(self, x_end: ca.SX, u_last: ca.SX) -> list[tuple[ca.SX, float, float]]:
+        return [(u_last[0], 0.0, 0.0)]  # V = 0 over the last interval: the plan ends at rest
+
+    @property
+    def accel_bound(self) -> float:
+        """|V omega| (the arc's centripetal acceleration), bounded by V_max omega_max and the turn radius."""
+        return min(self.limits["v_max"] * self.limits["omega_max"], self.lateral_accel_max)
+
+    def hover_error(self) -> str | None:
+        if self.limits["v_min"] > 0:
+            return f"v_min = {self.limits['v_min']:g} > 0 cannot come to rest"
+        return None
+
     @property
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
