@@ -116,7 +116,7 @@ def test_formation_term_pulls_toward_the_reference_offset():
 def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp_path):
     from nbsdmpc.safety import check_run
     results = {}
-    for name, extra in (("nbs", []), ("blind", ["max_neighbors = 0"])):
+    for name, extra in (("nbs", []), ("blind", ["max_neighbors = 0", 'collision = "penalty"'])):
         text = TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n" + "\n".join(extra) + "\n"
         out = tmp_path / name
         main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)])

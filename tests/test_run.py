@@ -125,7 +125,7 @@ def test_interrupted_run_keeps_finished_steps(tiny_unicycle, tmp_path):
 def test_solver_failures_fall_back_and_are_counted(tiny_unicycle, tmp_path):
     """Ipopt stopped after one iteration fails every solve: the run still completes on the fallback."""
     text = tiny_unicycle.read_text().replace("[planner.decentral]\nworkers = 1",
-                                             "[planner.decentral]\nworkers = 1\nmax_iter = 1")
+                                             "[planner.decentral]\nworkers = 1\nmax_iter = 1\nsolver = \"ipopt\"")
     sc = scenario.load(write(tmp_path, text))
     result = simulate(sc, make_planner("decentral"), progress=False, n_steps=30)
     assert result.complete and len(result.t) == 31
