@@ -194,8 +194,8 @@ class Fleet:
         for i, ids in enumerate(neighbors):
             plane, required = self._seen_planes(i, ids, predictions)
             self.step_planes.append((ids, plane, required))
-            if len(ids):
-                missed.append(float(np.max(required[:, None] - plane.half_gap)))
+            if len(ids):  # against d_safe / 2 + delta itself, not the widening for stale plans
+                missed.append(float(np.max(self.required - plane.half_gap)))
         miss = np.maximum(np.array(missed), 0.0) if missed else np.zeros(0)
         self.slack = (int(np.sum(miss > TOLERANCE_M)), 2 * float(miss.max()) if miss.size else 0.0)
 
@@ -318,7 +318,7 @@ class Fleet:
                 waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
                 neighbor_scale=scale, drift=self.drift[i] if self.settings.wind_estimate else None,
                 plane_normal=normal, plane_lower=lower,
-                committed=self.plans.committed[0][i] if self.hard else None,
+                committed=(self.plans.committed[2][i], self.plans.committed[0][i]) if self.hard else None,
             ))
         return out
 

@@ -49,6 +49,7 @@ MAX_BACKTRACKS = 12
 STEP_TOL = 1e-4  # converged when the full step moves no input by more than this (m/s, rad/s, m/s^2)
 FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state rows of a success
 QP_SOLVERS = ("daqp", "qpoases")
+PLANE_ROWS_PER_STEP = 4  # QP working set: the 4 H plane rows nearest their bound (DAQP's cost grows with the rows)
 
 
 def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.SX]:
@@ -77,7 +78,9 @@ def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.
     lbc = np.concatenate([form.lbg[others], np.tile(xlb[bounded], H)])
     ubc = np.concatenate([form.ubg[others], np.tile(xub[bounded], H)])
     violation = ca.sum1(ca.fmax(0, c - ubc) + ca.fmax(0, lbc - c)) if c.shape[0] else ca.SX(0)
+    planes = np.flatnonzero(np.isin(others, form.plane_rows))  # rows of c that are separating planes
     return {"U": U, "H": ca.densify(hessian), "g": gradient, "c": c, "C": ca.jacobian(c, U), "lbc": lbc,
+            "planes": planes,
             "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U}
 
 
@@ -130,8 +133,28 @@ class GaussNewtonSQP(WarmStartedOCP):
         opts = {"error_on_fail": False, "verbose": False}
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
-        sparsity = {"h": ca.Sparsity.dense(self.nU, self.nU), "a": pieces["C"].sparsity()}
-        self.qp = Buffered(ca.conic("gn_qp", qp_solver, sparsity, opts))
+        C = pieces["C"].sparsity()
+        rows_C, cols_C = C.get_triplet()
+        self.flat_C = np.asarray(rows_C, int) * self.nU + np.asarray(cols_C, int)  # C's nonzeros in a dense C
+        planes = pieces["planes"]
+        self.fixed_rows = np.setdiff1d(np.arange(len(self.lbc)), planes)
+        self.plane_rows = planes
+        self.budget = min(len(planes), PLANE_ROWS_PER_STEP * shape.horizon)
+        a = (ca.Sparsity.dense(len(self.fixed_rows) + self.budget, self.nU) if len(planes) else C)
+        self.qp = Buffered(ca.conic("gn_qp", qp_solver, {"h": ca.Sparsity.dense(self.nU, self.nU), "a": a}, opts))
+
+    def _working_set(self, data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of c, dense rows of C) the QP holds: every rate, path and state row, and of the plane rows the
+        `budget` nearest their bound (a plane row the step breaks is caught by the merit's violation and
+        enters the next working set; the plan flown is checked against every row)."""
+        if not len(self.plane_rows):
+            return np.arange(len(self.lbc)), data["C"]
+        C = np.zeros((len(self.lbc), self.nU))
+        C.flat[self.flat_C] = data["C"]
+        room = data["c"][self.plane_rows] - self.lbc[self.plane_rows]
+        near = self.plane_rows[np.argpartition(room, self.budget - 1)[: self.budget]]
+        rows = np.concatenate([self.fixed_rows, np.sort(near)])
+        return rows, C[rows].ravel(order="F")
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,
              guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
@@ -141,6 +164,7 @@ class GaussNewtonSQP(WarmStartedOCP):
             U, converged, status, iterations = self._iterate(U, pvec, prob.sigma_inv)
         except RuntimeError as exc:  # CasADi raises when a Function or the QP cannot run: a failed solve
             converged, status, iterations = False, f"error: {str(exc).splitlines()[0][:80]}", 0
+        U = np.clip(U, self.lbu, self.ubu)  # the QP keeps the box only to its tolerance
         out = self.evaluate(U=U, p=pvec)
         w = out["w"].copy()
         success = converged and bool(np.all(np.isfinite(w)))
@@ -167,9 +191,10 @@ class GaussNewtonSQP(WarmStartedOCP):
         status = "maximum iterations"
         for it in range(1, self.shape.max_iter + 1):
             data = self.qp_data(U=U, p=pvec)
-            c = data["c"]
-            out = self.qp(h=data["H"], g=data["g"], a=data["C"], lbx=self.lbu - U, ubx=self.ubu - U,
-                          lba=self.lbc - c, uba=self.ubc - c)
+            rows, C = self._working_set(data)
+            c = data["c"][rows]
+            out = self.qp(h=data["H"], g=data["g"], a=C, lbx=self.lbu - U, ubx=self.ubu - U,
+                          lba=self.lbc[rows] - c, uba=self.ubc[rows] - c)
             if not self.qp.stats().get("success", False):
                 status = f"QP failed: {self.qp.stats().get('return_status', '')}"
                 break

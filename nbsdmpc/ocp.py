@@ -88,7 +88,8 @@ class LocalProblem:
     drift: np.ndarray | None = None  # (3,) m/s disturbance estimate moving the position (wind), default 0
     plane_normal: np.ndarray | None = None  # (M, H, 3) hard rows: separating-plane normals (scaled), 0 = unused
     plane_lower: np.ndarray | None = None  # (M, H, 2) hard rows: n . q >= lower at each interval's start and end
-    committed: np.ndarray | None = None  # (H, nu) hard rows: the committed plan's inputs, a feasible first guess
+    committed: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: the committed plan's states (H+1, nx) and
+    # inputs (H, nu), a feasible first guess
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,7 @@ class Formulation:
     U: ca.SX  # (nu, H) inputs
     x_next: ca.SX  # (nx, H) f(X_h, U_h) + the drift carry
     dynamics_rows: np.ndarray  # rows of g that fix X_0 and the dynamics (the rest: rate and path rows)
+    plane_rows: np.ndarray  # rows of g that are hard collision rows (separating planes)
     r_J: ca.SX  # residuals of J
     r_P: ca.SX  # residuals of P
 
@@ -170,7 +172,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
 
     J, P = _SumOfSquares(), _SumOfSquares()
     g, lbg, ubg = [X[:, 0] - p["x0"]], [np.zeros(nx)], [np.zeros(nx)]
-    dynamics_rows, x_next = [np.arange(nx)], []
+    dynamics_rows, x_next, plane_rows = [np.arange(nx)], [], []
     du = m.du_max
     rate_rows = np.flatnonzero(np.isfinite(du)).tolist()
     rows = [m.state_names.index(a) for a in ("x", "y", "z") if a in m.state_names]
@@ -203,6 +205,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
                 if h > 0:  # the first interval starts at the measured state: a constant
                     rows.append(ca.dot(normal, start) - lower[0])
                 g.append(ca.vertcat(*rows))
+                plane_rows.append(sum(map(len, lbg)) + np.arange(len(rows)))
                 lbg.append(np.zeros(len(rows)))
                 ubg.append(np.full(len(rows), np.inf))
         J.add(p["p_ref"][:, h] - pos, weight=s.q)
@@ -238,6 +241,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
         lbw=np.concatenate([np.tile(xlb, H + 1), np.tile(ulb, H)]),
         ubw=np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)]), params=par,
         X=X, U=U, x_next=ca.horzcat(*x_next), dynamics_rows=np.concatenate(dynamics_rows),
+        plane_rows=np.concatenate(plane_rows) if plane_rows else np.zeros(0, int),
         r_J=J.stacked(), r_P=P.stacked(),
     )
 
@@ -343,7 +347,7 @@ class WarmStartedOCP:
         if last is not None and not prob.new_step:
             return last
         if prob.committed is not None:  # feasible by construction: start every new step from it
-            guess = self._flown_guess(prob, prob.committed)
+            guess = {"x": np.concatenate([np.ravel(prob.committed[0]), np.ravel(prob.committed[1])])}
         elif last is None:
             return self._pursuit_guess(prob)
         else:

@@ -47,7 +47,7 @@ class StepInfo:
     detours: int = 0  # drones flying a detour of the deadlock rule in this step
     log: np.ndarray | None = None  # NBS: rows of bargaining.csv (columns nbsdmpc.bargaining.COLUMNS)
     info_age: tuple[float, int, float] | None = None  # comm. loss: mean, max age (steps) of neighbour plans, % lost
-    infeasible: int = 0  # hard constraints: drones whose committed plans missed d_safe to a neighbour (relaxed)
+    infeasible: int = 0  # hard constraints: drones whose committed plans came closer than d_safe (planes relaxed)
     slack_m: float = 0.0  # hard constraints: the largest separation given up by those relaxed planes (m)
     rejected: int = 0  # hard constraints: solved plans not safe against every drone in reach (fallback flown)
 

@@ -35,7 +35,7 @@ class Plans:
         self.inputs: np.ndarray | None = None  # (N, H, nu) last accepted plans
         self.positions: np.ndarray | None = None  # (N, H+1, 3)
         self.used = np.zeros(self.n, int)  # steps each plan has been flown without a new solve
-        self.committed: tuple[np.ndarray, np.ndarray] | None = None  # this step's (inputs, positions)
+        self.committed: tuple[np.ndarray, ...] | None = None  # this step's (inputs, positions, states)
 
     def shifted(self, states: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
         """(N, H+1, 3) everyone's last plan moved to this step (times k..k+H): the committed plan when
@@ -44,7 +44,10 @@ class Plans:
         if self.at_rest:
             inputs = (np.repeat(self.model.rest_inputs(self.n)[:, None], self.H, axis=1) if self.inputs is None
                       else np.concatenate([self.inputs[:, 1:], self.model.rest_inputs(self.n)[:, None]], axis=1))
-            self.committed = inputs, self._flown(states, inputs, drift)
+            flown = self._flown(states, inputs, drift)
+            self.committed = inputs, self.model.positions(flown.reshape(-1, flown.shape[-1]),
+                                                          np.repeat(self.altitude, self.H + 1)).reshape(
+                self.n, self.H + 1, 3), flown
             return self.committed[1].copy()
         if self.positions is None:
             return np.repeat(here[:, None, :], self.H + 1, axis=1)
@@ -73,13 +76,13 @@ class Plans:
         return inputs, failures
 
     def _flown(self, states: np.ndarray, inputs: np.ndarray, drift: np.ndarray | None) -> np.ndarray:
-        """(N, H+1, 3) positions of every drone flying its inputs (N, H, nu) from its state."""
-        x, out = np.atleast_2d(states), [self.model.positions(states, self.altitude)]
+        """(N, H+1, nx) states of every drone flying its inputs (N, H, nu) from its state."""
+        x, out = np.atleast_2d(states), [np.atleast_2d(states)]
         for h in range(inputs.shape[1]):
             x = self.model.step(x, inputs[:, h])
             if drift is not None:
                 x = drifted(self.model, x, drift)
-            out.append(self.model.positions(x, self.altitude))
+            out.append(x)
         return np.stack(out, axis=1)
 
     def _fallback(self, i: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -53,8 +53,10 @@ def scaling(downwash: float) -> np.ndarray:
 
 def planes(own: np.ndarray, others: np.ndarray, scale: np.ndarray, ahead: np.ndarray | None = None) -> Planes:
     """The planes between drone i's committed positions `own` (H+1, 3) or (P, H+1, 3) and those of the
-    others (P, H+1, 3) (module docstring). `ahead` (P,) bool breaks the tie of plans that meet (|r*| = 0):
-    True where i has the lower index (n = +x), so the two drones still pick opposite sides."""
+    others (P, H+1, 3) (module docstring). Where the chord passes through the origin (|r*| = 0: the
+    committed plans meet) the normal is horizontal and across the chord, so n . r = 0 = 2 b on it and the
+    committed plans still satisfy their planes; `ahead` (P,) bool breaks the last tie (a chord that is a
+    point or vertical): True where i has the lower index (n = +x), so the drones pick opposite sides."""
     q_i = np.broadcast_to(own * scale, others.shape)
     q_j = others * scale
     r = q_i - q_j  # (P, H+1, 3)
@@ -67,10 +69,13 @@ def planes(own: np.ndarray, others: np.ndarray, scale: np.ndarray, ahead: np.nda
     dist = np.linalg.norm(closest, axis=2)
     normal = np.divide(closest, dist[..., None], out=np.zeros_like(closest), where=dist[..., None] > 1e-9)
     degenerate = dist <= 1e-9
-    if degenerate.any():
-        fallback = np.zeros((len(r), 3))
-        fallback[:, 0] = 1.0 if ahead is None else np.where(ahead, 1.0, -1.0)
-        normal[degenerate] = np.broadcast_to(fallback[:, None], normal.shape)[degenerate]
+    if degenerate.any():  # the chord passes through the origin: a normal across it keeps n . r(s) = 0 = |r*|
+        across = np.stack([step[..., 1], -step[..., 0], np.zeros_like(step2)], axis=-1)
+        size = np.linalg.norm(across, axis=-1, keepdims=True)
+        fallback = np.zeros_like(closest)
+        fallback[..., 0] = 1.0 if ahead is None else np.where(ahead, 1.0, -1.0)[:, None]
+        across = np.where(size > 1e-9, across / np.maximum(size, 1e-300), fallback)
+        normal[degenerate] = across[degenerate]
     m = (q_i + q_j) / 2.0
     mid = np.stack([np.einsum("phk,phk->ph", normal, m[:, :-1]), np.einsum("phk,phk->ph", normal, m[:, 1:])],
                    axis=2)
