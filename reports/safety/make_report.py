@@ -1,6 +1,6 @@
 """Safety of the hard collision constraints (issue 16): every case judged by the continuous-time checker.
 
-    python reports/safety/make_report.py [--only PREFIX] [--processes 2]
+    python reports/safety/make_report.py [--only PREFIX] [--processes 2] [--report-only]
 
 Runs each case once (resumable: a case whose runs/<case>/metrics.json exists is read, not re-run),
 two at a time in separate processes (each run serial: Ipopt must not share a process between threads),
@@ -160,10 +160,11 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="run only the cases whose name starts with this")
     parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--report-only", action="store_true", help="write the report from the finished runs")
     args = parser.parse_args(argv)
-    todo = [c for c in cases() if c[0].startswith(args.only)]
+    todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only)]
     rows = {}
-    with ProcessPoolExecutor(args.processes) as pool:
+    with ProcessPoolExecutor(max(args.processes, 1)) as pool:
         futures = {pool.submit(run_case, *c): c[0] for c in todo}
         for future, case in futures.items():
             rows[case] = future.result()
