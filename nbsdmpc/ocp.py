@@ -352,7 +352,9 @@ class WarmStartedOCP:
             return self._pursuit_guess(prob)
         else:
             guess = {"x": _shift(last["x"], nx, nu, H, prob.x0)}
-        if last is not None:
+        if last is None:
+            guess.update(lam_x=np.zeros(self.nw), lam_g=np.zeros(ng))
+        else:
             guess.update(lam_x=_shift_duals(last["lam_x"], nx, nu, H),
                          lam_g=np.zeros(ng) if len(last["lam_g"]) != ng else last["lam_g"])
         return guess
