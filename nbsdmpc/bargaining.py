@@ -211,7 +211,7 @@ class NBSDMPC:
             states.append((after if prob.drift is None else drifted(model, after, prob.drift[None]))[0])
         states = np.vstack(states)
         positions = model.positions(states, np.full(len(states), prob.altitude))
-        if self.fleet.hard and not self.fleet.safe(prob.agent, positions):
+        if self.fleet.hard and not self.fleet.safe([prob.agent], positions[None])[0]:
             return new  # the blend of two safe unicycle plans can cross a plane; the solution itself cannot
         return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))
 

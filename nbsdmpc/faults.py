@@ -99,11 +99,14 @@ class Links:
         """(len(ids), H+1, 3) what receiver i knows of drones `ids`: `fresh` where the link delivered this
         step, else the last received plan shifted by its age (last point held past its end) and moved to
         start at j's measured position, fresh[j, 0]."""
-        out = fresh[ids].copy()
-        for row, j in enumerate(ids):
+        return self.seen_pairs(np.full(len(ids), i), np.asarray(ids, int), fresh)
+
+    def seen_pairs(self, receivers: np.ndarray, senders: np.ndarray, fresh: np.ndarray) -> np.ndarray:
+        """`seen` for the links receivers[r] <- senders[r], (len(senders), H+1, 3)."""
+        out = fresh[senders].copy()
+        for row in np.flatnonzero(self.age[receivers, senders]):
+            i, j = receivers[row], senders[row]
             age = int(self.age[i, j])
-            if age == 0:
-                continue
             old = self.history[min(age, len(self.history) - 1)][j]
             shift = min(age, self.H)
             stale = np.concatenate([old[shift:], np.repeat(old[-1:], shift, axis=0)])

@@ -23,7 +23,7 @@ from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
-from .separation import TOLERANCE_M, chord_deviation, clearance, planes, scaling
+from .separation import TOLERANCE_M, Planes, chord_deviation, clearance, planes, scaling
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 COLLISION_RULES = ("hard", "penalty")  # hard planes + comfort penalty (default), or the seed's penalty only
@@ -36,6 +36,7 @@ class LocalSettings:
     sigma: float = 0.01  # sigma: the penalty weight is 1/sigma (seed 003)
     d_com: float = 60.0  # m, communication range: only drones this close are neighbours
     max_neighbors: int = 8  # neighbours with a collision term in each local NLP
+    plane_neighbors: int = 24  # hard: neighbours with separating-plane rows (the closest; >= max_neighbors)
     margin: float = 0.2  # the penalty acts below d_safe (1 + margin)
     keep_connected: bool = False  # penalize leaving d_com of the neighbours (seed 003 formation integrity)
     right_hand_bias: float = 0.1  # neighbours are seen shifted left by this fraction of d_safe (tie-break)
@@ -81,6 +82,9 @@ class LocalSettings:
                 raise InputError(f"{where}.{key}: expected a number >= 0, got {getattr(self, key):g}")
         if self.max_neighbors < 0 or self.max_iter < 1 or self.workers < 0:
             raise InputError(f"{where}: expected max_neighbors >= 0, max_iter >= 1, workers >= 0")
+        if self.collision == "hard" and self.plane_neighbors < self.max_neighbors:
+            raise InputError(f"{where}.plane_neighbors: expected a number >= max_neighbors ({self.max_neighbors}), "
+                             f"got {self.plane_neighbors}")
         check_executor(self.executor, self.address, where)
 
 
@@ -122,6 +126,39 @@ def obstacle_tracks(scenario: Scenario, k: int, horizon: int) -> np.ndarray:
     return np.array([o.at(times) for o in scenario.obstacles]).reshape(len(scenario.obstacles), horizon, 3)
 
 
+def pair_slots(counts) -> tuple[np.ndarray, np.ndarray]:
+    """For lists of counts[i] neighbours of drone i, flattened: each pair's drone and its slot in the list."""
+    counts = np.asarray(counts, int)
+    owners = np.repeat(np.arange(len(counts)), counts)
+    return owners, np.arange(len(owners)) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
+@dataclass(frozen=True)
+class StepPlanes:
+    """One step's planes of every drone i to its neighbours, pairs offsets[i]:offsets[i + 1]."""
+
+    offsets: np.ndarray  # (N + 1,)
+    others: np.ndarray  # (P,) the neighbour of each pair
+    planes: Planes  # (P, ...) seen from the drone
+    required: np.ndarray  # (P,) the half-gap b the drone keeps
+
+    def rows(self, agents: np.ndarray, slots: int, buffer: float) -> tuple[np.ndarray, np.ndarray]:
+        """(N, slots, H, 3) normals and (N, slots, H, 2) lower bounds (asking `buffer` more than b) of the
+        plane rows of `agents`; unused slots (and other drones) hold rows that never bind."""
+        n, H = len(self.offsets) - 1, self.planes.half_gap.shape[1]
+        owners, slot = pair_slots(np.diff(self.offsets))
+        pick = np.isin(owners, agents)
+        normal, lower = np.zeros((n, slots, H, 3)), np.full((n, slots, H, 2), -1.0)
+        normal[owners[pick], slot[pick]] = self.planes.normal[pick]
+        lower[owners[pick], slot[pick]] = self.planes.lower(self.required + buffer)[pick]
+        return normal, lower
+
+    def of(self, i: int) -> tuple[np.ndarray, Planes, np.ndarray]:
+        """Drone i's neighbour ids, planes and half-gaps."""
+        pairs = slice(self.offsets[i], self.offsets[i + 1])
+        return self.others[pairs], self.planes.take(pairs), self.required[pairs]
+
+
 class Fleet:
     """Plans, neighbours, problems and fallbacks of all drones of one run."""
 
@@ -131,8 +168,9 @@ class Fleet:
         self.H = scenario.horizon
         self.n = scenario.n_agents
         self.M = min(settings.max_neighbors, self.n - 1)
-        self.O = len(scenario.obstacles)
         self.hard = settings.collision == "hard"
+        self.Mp = min(settings.plane_neighbors, self.n - 1) if self.hard else 0  # neighbours with plane rows
+        self.O = len(scenario.obstacles)
         if self.hard and self.model.hover_error():
             raise InputError(f'{scenario.source}: limits: collision = "hard" needs plans that can end at rest, but '
                              f'{self.model.hover_error()}; expected v_min = 0 or collision = "penalty"')
@@ -142,7 +180,7 @@ class Fleet:
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
             max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
             codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
-            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard,
+            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard, plane_neighbors=self.Mp,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)
@@ -153,7 +191,7 @@ class Fleet:
         self.required = scenario.d_safe / 2 + self.delta  # b: the half-gap each drone keeps (separation.py)
         self.buffer = 1e-3 * scenario.d_safe  # the solver's rows ask this much more: room for its round-off
         self.reach = self.model.v_max * max(self.scale) * scenario.dt  # scaled distance flown per step, at most
-        self.step_planes: list = []  # per drone this step: (neighbour ids, Planes, required b)
+        self.step_planes: StepPlanes | None = None  # this step's planes of every drone to its neighbours
         self.slack = (0, 0.0)  # this step: drones whose committed plans miss d_safe, the largest miss (m)
         self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
         faults = scenario.faults
@@ -170,48 +208,59 @@ class Fleet:
             self._estimate_drift(states)
         predictions = self.plans.shifted(states, self.drift if self.settings.wind_estimate else None)
         self.detours.update(k, predictions[:, 0], self.plans.positions)
-        neighbors = self.neighbors(predictions[:, 0], predictions)
+        ranked = self.ranked(predictions[:, 0], predictions, max(self.M, self.Mp))
+        neighbors = [np.sort(ids[: self.M]) for ids in ranked]
         if self.links is not None:
             self.links.exchange(predictions, neighbors)
         if self.hard:
-            self._plan_planes(predictions, neighbors)
+            self._plan_planes(predictions, [np.sort(ids[: self.Mp]) for ids in ranked])
         return predictions, neighbors
 
     # ---- hard collision constraints (separation.py)
-    def _seen_planes(self, i: int, ids: np.ndarray, predictions: np.ndarray) -> tuple:
-        """Drone i's planes to drones `ids` from the committed plans as its radio delivered them, and the
-        half-gap b it must keep to each: d_safe / 2 + delta, widened for a plan of age a by the distance
-        that neighbour can have flown since (v_max a dt)."""
-        seen = predictions[ids] if self.links is None else self.links.seen(i, ids, predictions)
-        own = self.plans.committed[1][i]
-        age = np.zeros(len(ids)) if self.links is None else self.links.age[i, ids]
-        return planes(own, seen, self.scale, ahead=ids > i), self.required + self.reach * age
+    def _pair_planes(self, owners: np.ndarray, others: np.ndarray, fresh: np.ndarray) -> tuple[Planes, np.ndarray]:
+        """The planes of drones `owners` to drones `others` (pairwise) from the committed plans `fresh` as each
+        owner's radio delivered them, and the half-gap b each owner must keep: d_safe / 2 + delta, widened for
+        a plan of age a by the distance that neighbour can have flown since (v_max a dt)."""
+        own = self.plans.committed[1][owners]
+        if self.links is None:
+            return planes(own, fresh[others], self.scale, ahead=others > owners), np.full(len(others), self.required)
+        seen = self.links.seen_pairs(owners, others, fresh)
+        required = self.required + self.reach * self.links.age[owners, others]
+        return planes(own, seen, self.scale, ahead=others > owners), required
 
     def _plan_planes(self, predictions: np.ndarray, neighbors: list[np.ndarray]) -> None:
-        """This step's planes of every drone to its neighbours, and the slack of the committed plans."""
+        """This step's planes of every drone to its neighbours (one batch), and the slack of the committed plans."""
         self.tree = cKDTree(predictions[:, 0] * self.scale)
-        self.step_planes, missed = [], []
-        for i, ids in enumerate(neighbors):
-            plane, required = self._seen_planes(i, ids, predictions)
-            self.step_planes.append((ids, plane, required))
-            if len(ids):  # against d_safe / 2 + delta itself, not the widening for stale plans
-                missed.append(float(np.max(self.required - plane.half_gap)))
-        miss = np.maximum(np.array(missed), 0.0) if missed else np.zeros(0)
-        self.slack = (int(np.sum(miss > TOLERANCE_M)), 2 * float(miss.max()) if miss.size else 0.0)
+        counts = [len(ids) for ids in neighbors]
+        owners, _ = pair_slots(counts)
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        plane, required = self._pair_planes(owners, others, predictions)
+        self.step_planes = StepPlanes(np.concatenate([[0], np.cumsum(counts)]).astype(int), others, plane, required)
+        miss = np.zeros(self.n)  # against d_safe / 2 + delta itself, not the widening for stale plans
+        if len(owners):
+            np.maximum.at(miss, owners, np.max(self.required - plane.half_gap, axis=1))
+        self.slack = (int(np.sum(miss > TOLERANCE_M)), 2 * float(miss.max()) if self.n else 0.0)
 
-    def safe(self, i: int, positions: np.ndarray) -> bool:
-        """Whether plan `positions` (H+1, 3) of drone i keeps its side of the plane to every drone it could
-        reach, not only the M in its problem: a drone farther than 2 (b + D) + 2 v_max (H + 1) dt now, with D
-        the plan's largest departure from the committed plan, cannot be on the wrong side of its plane."""
-        committed = self.plans.committed[1][i]
-        departure = float(np.max(np.linalg.norm((positions - committed) * self.scale, axis=1)))
-        widest = self.required + (0 if self.links is None else self.reach * int(self.links.age[i].max()))
+    def safe(self, agents: np.ndarray, positions: np.ndarray) -> np.ndarray:
+        """(len(agents),) bool: whether plan positions[r] (H+1, 3) of drone agents[r] keeps its side of the
+        plane to every drone it could reach, not only the M in its problem: a drone farther than
+        2 (b + D) + 2 v_max (H + 1) dt now, with D the plan's largest departure from the committed plan,
+        cannot be on the wrong side of its plane."""
+        agents = np.asarray(agents, int)
+        committed = self.plans.committed[1]
+        departure = np.max(np.linalg.norm((positions - committed[agents]) * self.scale, axis=2), axis=1)
+        widest = self.required + (0 if self.links is None else self.reach * self.links.age[agents].max(axis=1))
         radius = 2 * (widest + departure) + 2 * self.reach * (self.H + 1)
-        ids = np.array(sorted(j for j in self.tree.query_ball_point(committed[0] * self.scale, radius) if j != i), int)
-        if len(ids) == 0:
-            return True
-        plane, required = self._seen_planes(i, ids, self.plans.committed[1])
-        return bool(clearance(plane, positions, plane.lower(required), self.scale).min() >= -TOLERANCE_M)
+        near = self.tree.query_ball_point(committed[agents, 0] * self.scale, radius)
+        rows = np.repeat(np.arange(len(agents)), [len(ids) for ids in near])
+        others = np.concatenate([np.asarray(ids, int) for ids in near] + [np.zeros(0, int)])
+        keep = others != agents[rows]
+        rows, others = rows[keep], others[keep]
+        worst = np.full(len(agents), np.inf)
+        if len(rows):
+            plane, required = self._pair_planes(agents[rows], others, committed)
+            np.minimum.at(worst, rows, clearance(plane, positions[rows], plane.lower(required), self.scale))
+        return worst >= -TOLERANCE_M
 
     def _estimate_drift(self, states: np.ndarray) -> None:
         """Move the drift estimate toward (measured - predicted position) / dt of the last fresh plans."""
@@ -240,23 +289,22 @@ class Fleet:
         self.executor.close()
 
     # ---- predictions and neighbours
-    def neighbors(self, positions: np.ndarray, predictions: np.ndarray) -> list[np.ndarray]:
-        """For each drone the (up to M) neighbours within d_com whose predicted paths come closest."""
-        if self.M == 0:
+    def ranked(self, positions: np.ndarray, predictions: np.ndarray, count: int) -> list[np.ndarray]:
+        """For each drone the (up to `count`) drones within d_com whose predicted paths come closest, closest
+        first: the first M are its neighbours, the first Mp those it has separating planes to."""
+        if count == 0:
             return [np.zeros(0, int) for _ in range(self.n)]
         tree = cKDTree(positions)
-        scale = np.array([1.0, 1.0, 1.0 / self.scenario.downwash])
         result = []
         for i, candidates in enumerate(tree.query_ball_point(positions, self.settings.d_com)):
-            cand = np.array([j for j in candidates if j != i], int)
-            if len(cand) > self.M:
-                gap = np.linalg.norm((predictions[cand] - predictions[i]) * scale, axis=2).min(axis=1)
-                cand = cand[np.argsort(gap, kind="stable")[: self.M]]
-            result.append(np.sort(cand))
+            cand = np.array(sorted(j for j in candidates if j != i), int)
+            gap = np.linalg.norm((predictions[cand] - predictions[i]) * self.scale, axis=2).min(axis=1)
+            result.append(cand[np.argsort(gap, kind="stable")[:count]])
         return result
 
     def _biased(self, own: np.ndarray, others: np.ndarray) -> np.ndarray:
-        """Right-hand rule: shift each neighbour's predicted position to this drone's left, horizontally.
+        """Right-hand rule: shift each neighbour's predicted position `others` (..., H, 3) to the left of the
+        drone at `own` (same shape), horizontally.
 
         Two drones flying head-on are a symmetric saddle of the penalized cost where both stop; with
         every drone seeing the others slightly to its left, all pass on the right (the shift is covered
@@ -264,7 +312,7 @@ class Fleet:
         bias = self.settings.right_hand_bias * self.scenario.d_safe
         if bias == 0 or len(others) == 0:
             return others
-        rel = others[..., :2] - own[None, :, :2]
+        rel = others[..., :2] - own[..., :2]
         norm = np.linalg.norm(rel, axis=-1, keepdims=True)
         left = np.stack([-rel[..., 1], rel[..., 0]], axis=-1) / np.maximum(norm, 1e-9)
         out = others.copy()
@@ -287,40 +335,52 @@ class Fleet:
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
         waypoints = self.reference.waypoints(times) if self.scenario.beta > 0 else None
-        agents = np.arange(self.n) if agents is None else agents
+        agents = np.arange(self.n) if agents is None else np.asarray(agents, int)
+        table = self._neighbor_table(predictions, neighbors, agents, true_refs)
         out = []
         for i in agents:
-            nbr = np.zeros((self.M, self.H, 3))
-            mask = np.zeros(self.M)
-            ids = neighbors[i]
-            seen = predictions[ids] if self.links is None else self.links.seen(i, ids, predictions)
-            nbr[: len(ids)] = self._biased(predictions[i, 1:], seen[:, 1:])
-            mask[: len(ids)] = 1.0
-            scale = np.ones(self.M)
-            if self.links is not None:
-                scale[: len(ids)] = np.where(self.links.stale(i, ids), self.stale_scale, 1.0)
-            normal = lower = None
-            if self.hard:
-                _, plane, required = self.step_planes[i]
-                normal, lower = np.zeros((self.M, self.H, 3)), np.full((self.M, self.H, 2), -1.0)
-                normal[: len(ids)], lower[: len(ids)] = plane.normal, plane.lower(required + self.buffer)
-            offset = None
-            if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
-                offset = np.zeros((self.M, self.H, 3))
-                offset[: len(ids)] = (true_refs[:, i][None] - true_refs[:, ids].transpose(1, 0, 2)
-                                      - (nbr[: len(ids)] - seen[:, 1:]))
             out.append(LocalProblem(
                 agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
-                p_ref=refs[:, i], neighbors=nbr, neighbor_mask=mask,
-                connect_mask=mask if self.settings.keep_connected else np.zeros(self.M),
+                p_ref=refs[:, i], neighbors=table["nbr"][i], neighbor_mask=table["mask"][i],
+                connect_mask=table["mask"][i] if self.settings.keep_connected else np.zeros(self.M),
                 obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
-                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=offset,
+                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=table["offset"][i],
                 waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
-                neighbor_scale=scale, drift=self.drift[i] if self.settings.wind_estimate else None,
-                plane_normal=normal, plane_lower=lower,
+                neighbor_scale=table["scale"][i], drift=self.drift[i] if self.settings.wind_estimate else None,
+                plane_normal=table["normal"][i], plane_lower=table["lower"][i],
                 committed=(self.plans.committed[2][i], self.plans.committed[0][i]) if self.hard else None,
             ))
         return out
+
+    def _neighbor_table(self, predictions: np.ndarray, neighbors: list[np.ndarray], agents: np.ndarray,
+                        true_refs: np.ndarray) -> dict[str, np.ndarray]:
+        """The neighbour rows of every local problem at once, (N, M, ...) arrays by drone and neighbour slot:
+        predictions as the radio delivered them and shifted by the right-hand rule, masks, stale-plan
+        factors, planes (hard) and formation offsets; rows of drones not in `agents` stay empty."""
+        N, M, H = self.n, self.M, self.H
+        owners, slots = pair_slots([len(ids) for ids in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        pick = np.isin(owners, agents)
+        seen = predictions[others] if self.links is None else self.links.seen_pairs(owners, others, predictions)
+        nbr = self._biased(predictions[owners, 1:], seen[:, 1:])
+        table = {"nbr": np.zeros((N, M, H, 3)), "mask": np.zeros((N, M)), "scale": np.ones((N, M)),
+                 "normal": None, "lower": None, "offset": None}
+        o, s = owners[pick], slots[pick]
+        table["nbr"][o, s], table["mask"][o, s] = nbr[pick], 1.0
+        if self.links is not None:
+            stale = self.links.age[owners, others] > self.scenario.faults.stale_after
+            table["scale"][o, s] = np.where(stale, self.stale_scale, 1.0)[pick]
+        if self.hard:
+            table["normal"], table["lower"] = self.step_planes.rows(agents, self.Mp, self.buffer)
+        if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
+            offset = (true_refs[:, owners].transpose(1, 0, 2) - true_refs[:, others].transpose(1, 0, 2)
+                      - (nbr - seen[:, 1:]))
+            table["offset"] = np.zeros((N, M, H, 3))
+            table["offset"][o, s] = offset[pick]
+        for key in ("normal", "lower", "offset"):
+            if table[key] is None:
+                table[key] = [None] * N
+        return table
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
         """Solve the problems; dropped drones do not plan: their 'solution' is braking to a hover."""
@@ -343,12 +403,13 @@ class Fleet:
         """Adopt the solutions as the new plans; a failed solve, or with hard constraints a plan that is not
         `safe`, flies the fallback. Inputs to apply, fallbacks, and of those the unsafe plans rejected."""
         rejected = 0
-        if self.hard:
-            checked = []
-            for sol in solutions:
-                if sol.success and not self.dropped[sol.agent] and not self.safe(sol.agent, sol.positions):
-                    sol, rejected = replace(sol, success=False, status="unsafe"), rejected + 1
-                checked.append(sol)
-            solutions = checked
+        check = [r for r, sol in enumerate(solutions) if sol.success and not self.dropped[sol.agent]]
+        if self.hard and check:
+            safe = self.safe(np.array([solutions[r].agent for r in check]),
+                             np.array([solutions[r].positions for r in check]))
+            solutions = list(solutions)
+            for r in np.array(check)[~safe]:
+                solutions[r] = replace(solutions[r], success=False, status="unsafe")
+            rejected = int(np.sum(~safe))
         inputs, failures = self.plans.accept(states, solutions)
         return inputs, failures, rejected

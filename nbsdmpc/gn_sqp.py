@@ -13,7 +13,8 @@ and each iteration solves the dense QP
     s.t.   u_lb - U <= d <= u_ub - U,   lb_c - c(U) <= C(U) d <= ub_c - c(U)
 
 with c the input-rate rows (linear), the model's path constraints and the finite state bounds
-(linearized), by DAQP (or qpOASES) through `casadi.conic`, built once. One CasADi Function returns
+(linearized), and with hard collision constraints a working set of the separating-plane rows (linear in
+the scaled positions q, evaluated in numpy from q(U) and its Jacobian: `PlaneRows`), by DAQP (or qpOASES) through `casadi.conic`, built once. One CasADi Function returns
 H, g, c and C in one call; it and the QP are called through CasADi's zero-copy buffers, so Python only
 runs the loop. A backtracking line search on the l1 merit J + P / sigma + mu ||violation||_1 globalizes
 the step. The solve has converged when the full step is small (max |d| <= STEP_TOL) at a feasible point
@@ -49,7 +50,8 @@ MAX_BACKTRACKS = 12
 STEP_TOL = 1e-4  # converged when the full step moves no input by more than this (m/s, rad/s, m/s^2)
 FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state rows of a success
 QP_SOLVERS = ("daqp", "qpoases")
-PLANE_ROWS_PER_STEP = 4  # QP working set: the 4 H plane rows nearest their bound (DAQP's cost grows with the rows)
+WORKING_SETS = (0, 1, 2, 4)  # x H plane rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
+PLANE_WINDOW = 0.1  # x d_safe: plane rows with less room than this to their bound enter the QP's working set
 
 
 def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.SX]:
@@ -71,17 +73,56 @@ def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.
     hessian = ca.mtimes(T.T, ca.mtimes(on_U(2 * ca.mtimes(Jw.T, Jw)), T)) + REGULARIZATION * ca.SX.eye(U.shape[0])
     gradient = ca.mtimes(T.T, on_U(2 * ca.mtimes(Jw.T, r)))
 
-    others = np.setdiff1d(np.arange(len(form.lbg)), form.dynamics_rows)
+    others = np.setdiff1d(np.arange(len(form.lbg)), np.concatenate([form.dynamics_rows, form.plane_rows]))
     xlb, xub = model.x_bounds
     bounded = np.flatnonzero(np.isfinite(xlb) | np.isfinite(xub))  # state rows with a bound (h >= 1)
     c = on_U(ca.vertcat(form.g[others.tolist()], *[form.X[bounded.tolist(), h] for h in range(1, H + 1)]))
     lbc = np.concatenate([form.lbg[others], np.tile(xlb[bounded], H)])
     ubc = np.concatenate([form.ubg[others], np.tile(xub[bounded], H)])
     violation = ca.sum1(ca.fmax(0, c - ubc) + ca.fmax(0, lbc - c)) if c.shape[0] else ca.SX(0)
-    planes = np.flatnonzero(np.isin(others, form.plane_rows))  # rows of c that are separating planes
-    return {"U": U, "H": ca.densify(hessian), "g": gradient, "c": c, "C": ca.jacobian(c, U), "lbc": lbc,
-            "planes": planes,
-            "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U}
+    theta_inv = ca.DM([1.0, 1.0, 1.0 / shape.downwash])
+    q = on_U(ca.vertcat(*[theta_inv * model.sym_position(form.X[:, h], p["altitude"]) for h in range(1, H + 1)]))
+    return {"U": U, "H": ca.densify(hessian), "g": gradient, "c": c, "C": ca.densify(ca.jacobian(c, U)),
+            "lbc": lbc, "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U,
+            "q": q, "Q": ca.densify(ca.jacobian(q, U))}
+
+
+class PlaneRows:
+    """The separating-plane rows of one problem, G q >= lower, with q the scaled positions q(t), t = 1..H
+    (3 H,): they change with every problem while the rest of the QP does not, so they are evaluated in
+    numpy from q(U) and its Jacobian, and only a working set of them enters the QP."""
+
+    def __init__(self, horizon: int, neighbors: int):
+        H, M = horizon, neighbors
+        m, h = np.meshgrid(np.arange(M), np.arange(H), indexing="ij")
+        # interval h ends at t = h + 1 (lower row 1) and, for h >= 1, starts at t = h (row 0; h = 0 starts at x0)
+        pair = np.concatenate([(m * H + h).ravel(), (m * H + h)[:, 1:].ravel()])  # into the (M H) planes
+        t = np.concatenate([h.ravel() + 1, h[:, 1:].ravel()]) - 1  # into the H positions
+        self.lower_index = pair * 2 + np.concatenate([np.ones(M * H, int), np.zeros(M * (H - 1), int)])
+        self.normal_index = (pair[:, None] * 3 + np.arange(3)).ravel()
+        rows = len(pair)
+        self.G_index = (np.arange(rows)[:, None] * 3 * H + 3 * t[:, None] + np.arange(3)).ravel()
+        self.G = np.zeros((rows, 3 * H))
+        self.lower = np.zeros(rows)
+
+    def set(self, prob: LocalProblem) -> None:
+        """Take the planes of `prob` (none: no rows bind)."""
+        if prob.plane_normal is None:
+            self.G[:], self.lower[:] = 0.0, -1.0
+            return
+        self.G.flat[self.G_index] = np.ravel(prob.plane_normal)[self.normal_index]
+        self.lower[:] = np.ravel(prob.plane_lower)[self.lower_index]
+
+    def room(self, q: np.ndarray) -> np.ndarray:
+        """(R,) n . q(t) - lower of the scaled positions q (3 H,)."""
+        return self.G @ q - self.lower
+
+    def violation(self, q: np.ndarray) -> float:
+        return float(np.maximum(0.0, -self.room(q)).sum())
+
+    def jacobian(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
+        """(len(rows), n_U) the rows' gradients from the dense Jacobian Q (3 H x n_U, column-major) of q."""
+        return self.G[rows] @ Q.reshape(-1, self.G.shape[1]).T
 
 
 def compiler() -> str | None:
@@ -110,6 +151,16 @@ def compiled(function: ca.Function) -> ca.Function:
     return ca.external(function.name(), str(library))
 
 
+class DenseQP:
+    """A dense QP of fixed size, built once: its solver (through the zero-copy buffers) and its row data."""
+
+    def __init__(self, qp_solver: str, n_u: int, rows: int, opts: dict):
+        self.A = np.zeros((rows, n_u))
+        self.lba, self.uba = np.full(rows, -np.inf), np.full(rows, np.inf)
+        self.solver = Buffered(ca.conic(f"gn_qp_{rows}", qp_solver, {"h": ca.Sparsity.dense(n_u, n_u),
+                                                                     "a": ca.Sparsity.dense(rows, n_u)}, opts))
+
+
 class GaussNewtonSQP(WarmStartedOCP):
     """The local NLP of one agent solved by condensed Gauss-Newton SQP (module docstring); same interface
     and warm starts as ocp.LocalOCP."""
@@ -125,40 +176,64 @@ class GaussNewtonSQP(WarmStartedOCP):
         self.lbc, self.ubc = pieces["lbc"], pieces["ubc"]
         self.lbu, self.ubu = form.lbw[-self.nU:], form.ubw[-self.nU:]
         build = compiled if shape.codegen else (lambda f: f)
-        names = ("H", "g", "c", "C")
+        names = ("H", "g", "c", "C", "q", "Q")
         self.qp_data = Buffered(build(ca.Function("gn_qp_data", [U, p], [pieces[n] for n in names], ["U", "p"], names)))
-        names = ("J", "P", "violation", "w")
+        names = ("J", "P", "violation", "w", "q")
         self.evaluate = Buffered(build(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"],
                                                    names)))
         opts = {"error_on_fail": False, "verbose": False}
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
-        C = pieces["C"].sparsity()
-        rows_C, cols_C = C.get_triplet()
-        self.flat_C = np.asarray(rows_C, int) * self.nU + np.asarray(cols_C, int)  # C's nonzeros in a dense C
-        planes = pieces["planes"]
-        self.fixed_rows = np.setdiff1d(np.arange(len(self.lbc)), planes)
-        self.plane_rows = planes
-        self.budget = min(len(planes), PLANE_ROWS_PER_STEP * shape.horizon)
-        a = (ca.Sparsity.dense(len(self.fixed_rows) + self.budget, self.nU) if len(planes) else C)
-        self.qp = Buffered(ca.conic("gn_qp", qp_solver, {"h": ca.Sparsity.dense(self.nU, self.nU), "a": a}, opts))
+        self.n_fixed = len(self.lbc)
+        sizes = [f * shape.horizon for f in WORKING_SETS] if shape.hard else [0]
+        self.qps = {k: DenseQP(qp_solver, self.nU, self.n_fixed + k, opts) for k in sizes}
+        self.budget = max(sizes)
+        self.window = PLANE_WINDOW * shape.d_safe
+        self.planes = PlaneRows(shape.horizon, form.params.Mp)  # the plane rows of the problem being solved
 
-    def _working_set(self, data: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """(rows of c, dense rows of C) the QP holds: every rate, path and state row, and of the plane rows the
-        `budget` nearest their bound (a plane row the step breaks is caught by the merit's violation and
-        enters the next working set; the plan flown is checked against every row)."""
-        if not len(self.plane_rows):
-            return np.arange(len(self.lbc)), data["C"]
-        C = np.zeros((len(self.lbc), self.nU))
-        C.flat[self.flat_C] = data["C"]
-        room = data["c"][self.plane_rows] - self.lbc[self.plane_rows]
-        near = self.plane_rows[np.argpartition(room, self.budget - 1)[: self.budget]]
-        rows = np.concatenate([self.fixed_rows, np.sort(near)])
-        return rows, C[rows].ravel(order="F")
+    def _step(self, data: dict[str, np.ndarray], U: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray]:
+        """The QP step from U (step, solver stats, multipliers of the rows). Of the plane rows the QP holds a
+        working set, generated lazily: first those with less room than `window` to their bound, then, solve
+        by solve, the rows the step breaks (linearized) until it breaks none or `budget` rows are in (the
+        nearest); DAQP's cost grows with its rows, and most plane rows are far from binding."""
+        if not self.budget:
+            return self._solve_qp(data, U, np.zeros(0, int), None)
+        room = self.planes.room(data["q"])
+        rows = np.flatnonzero(room < self.window)
+        Q = data["Q"].reshape(self.nU, -1).T
+        while True:
+            if len(rows) > self.budget:
+                rows = rows[np.argpartition(room[rows], self.budget - 1)[: self.budget]]
+            d, stats, lam = self._solve_qp(data, U, rows, room)
+            if not stats.get("success", False) or len(rows) == self.budget:
+                return d, stats, lam
+            broken = room + self.planes.G @ (Q @ d) < -FEASIBILITY_TOL
+            broken[rows] = False
+            if not broken.any():
+                return d, stats, lam
+            rows = np.concatenate([rows, np.flatnonzero(broken)])
+
+    def _solve_qp(self, data: dict[str, np.ndarray], U: np.ndarray, rows: np.ndarray,
+                  room: np.ndarray | None) -> tuple[np.ndarray, dict, np.ndarray]:
+        """The smallest QP that holds every rate, path and state row of c and the plane rows `rows`, solved."""
+        nf, c = self.n_fixed, data["c"]
+        qp = self.qps[min(k for k in self.qps if k >= len(rows))]
+        qp.A[:nf] = data["C"].reshape(self.nU, nf).T
+        qp.lba[:nf], qp.uba[:nf] = self.lbc - c, self.ubc - c
+        k = nf + len(rows)
+        if len(rows):
+            qp.A[nf:k] = self.planes.jacobian(rows, data["Q"])
+            qp.lba[nf:k] = -room[rows]
+        qp.A[k:], qp.lba[k:] = 0.0, -np.inf
+        out = qp.solver(h=data["H"], g=data["g"], a=qp.A.ravel(order="F"), lbx=self.lbu - U, ubx=self.ubu - U,
+                        lba=qp.lba, uba=qp.uba)
+        return out["x"].copy(), qp.solver.stats(), out["lam_a"]
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,
              guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
         start = time.perf_counter()
+        if self.budget:
+            self.planes.set(prob)
         U = np.clip(np.asarray(guess["x"][-self.nU:], float), self.lbu, self.ubu)
         try:
             U, converged, status, iterations = self._iterate(U, pvec, prob.sigma_inv)
@@ -175,7 +250,8 @@ class GaussNewtonSQP(WarmStartedOCP):
     def _merit(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[float, float]:
         """The true objective J + P / sigma at U and the constraint violation."""
         out = self.evaluate(U=U, p=pvec)
-        return float(out["J"][0] + sigma_inv * out["P"][0]), float(out["violation"][0])
+        violation = float(out["violation"][0]) + (self.planes.violation(out["q"]) if self.budget else 0.0)
+        return float(out["J"][0] + sigma_inv * out["P"][0]), violation
 
     def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[np.ndarray, bool, str, int]:
         """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations).
@@ -191,19 +267,15 @@ class GaussNewtonSQP(WarmStartedOCP):
         status = "maximum iterations"
         for it in range(1, self.shape.max_iter + 1):
             data = self.qp_data(U=U, p=pvec)
-            rows, C = self._working_set(data)
-            c = data["c"][rows]
-            out = self.qp(h=data["H"], g=data["g"], a=C, lbx=self.lbu - U, ubx=self.ubu - U,
-                          lba=self.lbc[rows] - c, uba=self.ubc[rows] - c)
-            if not self.qp.stats().get("success", False):
-                status = f"QP failed: {self.qp.stats().get('return_status', '')}"
+            d, stats, lam = self._step(data, U)
+            if not stats.get("success", False):
+                status = f"QP failed: {stats.get('return_status', '')}"
                 break
-            d = out["x"].copy()
             predicted = -float(data["g"] @ d + 0.5 * d @ data["H"].reshape(n, n) @ d)
             small = float(np.max(np.abs(d))) <= STEP_TOL or (
                 predicted <= self.shape.tol * (1 + abs(f)) and viol <= FEASIBILITY_TOL)
-            if out["lam_a"].size:
-                mu = max(mu, 2.0 * float(np.max(np.abs(out["lam_a"]))))
+            if lam.size:
+                mu = max(mu, 2.0 * float(np.max(np.abs(lam))))
             slope = min(float(data["g"] @ d) - mu * viol, 0.0)
             alpha, f_new, viol_new = self._line_search(U, d, f + mu * viol, slope, mu, pvec, sigma_inv)
             if alpha > 0:

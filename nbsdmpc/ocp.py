@@ -62,6 +62,7 @@ class OCPShape:
     solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
     codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
     hard: bool = False  # hard collision rows (separating planes, separation.py) and a terminal rest condition
+    plane_neighbors: int = 0  # hard: the neighbours with separating-plane rows (>= max_neighbors)
 
 
 @dataclass(frozen=True)
@@ -86,8 +87,8 @@ class LocalProblem:
     new_step: bool = True  # True: shift the warm start by one control step; False: same step again
     neighbor_scale: np.ndarray | None = None  # (M,) factor on the planning distance (stale plans), default 1
     drift: np.ndarray | None = None  # (3,) m/s disturbance estimate moving the position (wind), default 0
-    plane_normal: np.ndarray | None = None  # (M, H, 3) hard rows: separating-plane normals (scaled), 0 = unused
-    plane_lower: np.ndarray | None = None  # (M, H, 2) hard rows: n . q >= lower at each interval's start and end
+    plane_normal: np.ndarray | None = None  # (Mp, H, 3) hard rows: separating-plane normals (scaled), 0 = unused
+    plane_lower: np.ndarray | None = None  # (Mp, H, 2) hard rows: n . q >= lower at each interval's start and end
     committed: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: the committed plan's states (H+1, nx) and
     # inputs (H, nu), a feasible first guess
 
@@ -162,7 +163,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
     H, M, O, nx, nu = s.horizon, s.max_neighbors, s.max_obstacles, m.nx, m.nu
     X = ca.SX.sym("X", nx, H + 1)
     U = ca.SX.sym("U", nu, H)
-    par = _Params(nx, nu, H, M, O)
+    par = _Params(nx, nu, H, M, O, s.plane_neighbors if s.hard else 0)
     p = par.symbols
 
     theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
@@ -199,7 +200,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
         pos = m.sym_position(X[:, h + 1], p["altitude"])
         if s.hard:  # the interval [t_h, t_h+1] on this drone's side of each plane (separation.py)
             start = theta_inv * m.sym_position(X[:, h], p["altitude"])
-            for j in range(M):
+            for j in range(par.Mp):
                 normal, lower = p["plane_n"][j][:, h], p["plane_lo"][j][:, h]
                 rows = [ca.dot(normal, theta_inv * pos) - lower[1]]
                 if h > 0:  # the first interval starts at the measured state: a constant
@@ -418,12 +419,12 @@ def _shift_duals(lam: np.ndarray, nx: int, nu: int, H: int) -> np.ndarray:
 class _Params:
     """Layout of the parameter vector p: named symbolic slices and the matching numeric packing."""
 
-    def __init__(self, nx: int, nu: int, H: int, M: int, O: int):
-        self.H, self.M, self.O = H, M, O
+    def __init__(self, nx: int, nu: int, H: int, M: int, O: int, Mp: int):
+        self.H, self.M, self.O, self.Mp = H, M, O, Mp
         self.sizes = {
             "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
             "conn_mask": M, "nbr_off": 3 * H * M, "waypoint": 3 * H, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
-            "nbr_scale": M, "drift": 3, "plane_n": 3 * H * M, "plane_lo": 2 * H * M,
+            "nbr_scale": M, "drift": 3, "plane_n": 3 * H * Mp, "plane_lo": 2 * H * Mp,
         }
         self.vector = ca.SX.sym("p", sum(self.sizes.values()))
         self.symbols: dict = {}
@@ -437,8 +438,8 @@ class _Params:
         sym["nbr_off"] = [ca.reshape(sym["nbr_off"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
         sym["waypoint"] = ca.reshape(sym["waypoint"], 3, H)
         sym["obs"] = [ca.reshape(sym["obs"][3 * H * o:3 * H * (o + 1)], 3, H) for o in range(O)]
-        sym["plane_n"] = [ca.reshape(sym["plane_n"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(M)]
-        sym["plane_lo"] = [ca.reshape(sym["plane_lo"][2 * H * j:2 * H * (j + 1)], 2, H) for j in range(M)]
+        sym["plane_n"] = [ca.reshape(sym["plane_n"][3 * H * j:3 * H * (j + 1)], 3, H) for j in range(Mp)]
+        sym["plane_lo"] = [ca.reshape(sym["plane_lo"][2 * H * j:2 * H * (j + 1)], 2, H) for j in range(Mp)]
 
     def pack(self, prob: LocalProblem) -> np.ndarray:
         """The numeric p for one problem (column-major 3 x H blocks to match ca.reshape)."""
@@ -453,8 +454,8 @@ class _Params:
             prob.obstacle_radius, prob.obstacle_cylinder, prob.obstacle_mask, [prob.sigma_inv],
             np.ones(self.M) if prob.neighbor_scale is None else prob.neighbor_scale,
             np.zeros(3) if prob.drift is None else prob.drift,
-            np.zeros(3 * self.H * self.M) if prob.plane_normal is None
-            else np.asarray(prob.plane_normal, float).reshape(self.M, self.H, 3).ravel(),
-            np.full(2 * self.H * self.M, -1.0) if prob.plane_lower is None
-            else np.asarray(prob.plane_lower, float).reshape(self.M, self.H, 2).ravel(),
+            np.zeros(3 * self.H * self.Mp) if prob.plane_normal is None or not self.Mp
+            else np.asarray(prob.plane_normal, float).reshape(self.Mp, self.H, 3).ravel(),
+            np.full(2 * self.H * self.Mp, -1.0) if prob.plane_lower is None or not self.Mp
+            else np.asarray(prob.plane_lower, float).reshape(self.Mp, self.H, 2).ravel(),
         ])

@@ -35,6 +35,10 @@ class Planes:
     mid: np.ndarray  # (P, H, 2) n . m at the interval's start and end sample
     half_gap: np.ndarray  # (P, H) |r*| / 2: the half-gap the committed plans keep
 
+    def take(self, rows: slice | np.ndarray) -> "Planes":
+        """The planes of the pairs `rows`."""
+        return Planes(self.normal[rows], self.mid[rows], self.half_gap[rows])
+
     def lower(self, required: np.ndarray | float) -> np.ndarray:
         """(P, H, 2) right-hand sides n . m + b with b = min(required, |r*| / 2)."""
         b = np.minimum(np.asarray(required, float).reshape(-1, 1), self.half_gap)

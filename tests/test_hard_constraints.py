@@ -391,7 +391,7 @@ class Checked:
             states = self.rollout(x[i], c_inputs[i])
             np.testing.assert_allclose(model.positions(states, fleet.altitude[i]), c_positions[i], atol=1e-9)
             # the planes the problem holds are those of the committed plans (as the radio delivered them)
-            ids, plane, required = fleet.step_planes[i]
+            ids, plane, required = fleet.step_planes.of(i)
             seen = c_positions[ids] if fleet.links is None else fleet.links.seen(i, ids, c_positions)
             again = planes(c_positions[i], seen, fleet.scale, ahead=ids > i)
             np.testing.assert_allclose(prob.plane_normal[: len(ids)], again.normal, atol=1e-12)
@@ -520,14 +520,14 @@ def test_penalty_shape_has_no_plane_or_terminal_rows(name, M, terminal):
     model = make_model(name, 0.1, {})
     H = 8
     shape = OCPShape(H, M, 0, 1.0, (0.1,) * model.nu, 5.0, 2.0, 0.2, 60.0, (-50.0,) * 3, (50.0,) * 3, hard=False)
-    soft, hard = formulate(model, shape), formulate(model, dataclasses.replace(shape, hard=True))
-    assert len(hard.lbg) - len(soft.lbg) == M * (2 * H - 1) + terminal
+    Mp = M + 2  # the plane rows have their own neighbour slots
+    soft, hard = formulate(model, shape), formulate(model, dataclasses.replace(shape, hard=True, plane_neighbors=Mp))
+    assert len(hard.lbg) - len(soft.lbg) == Mp * (2 * H - 1) + terminal
     # plane_n and plane_lo are the last slices of p: only the hard rows depend on them
-    assert not ca.depends_on(soft.g, soft.params.vector[-5 * H * M:])
-    assert ca.depends_on(hard.g, hard.params.vector[-5 * H * M:])
-    assert ca.jacobian(hard.g, hard.params.vector[-5 * H * M:]).nnz() == M * (2 * H - 1) * 4
-    assert soft.params.sizes["plane_n"] + soft.params.sizes["plane_lo"] == 5 * H * M
-    assert list(soft.params.sizes)[-2:] == ["plane_n", "plane_lo"]
+    assert soft.params.sizes["plane_n"] + soft.params.sizes["plane_lo"] == 0
+    assert ca.depends_on(hard.g, hard.params.vector[-5 * H * Mp:])
+    assert ca.jacobian(hard.g, hard.params.vector[-5 * H * Mp:]).nnz() == Mp * (2 * H - 1) * 4
+    assert list(hard.params.sizes)[-2:] == ["plane_n", "plane_lo"]
 
 
 class Spy:
@@ -640,7 +640,7 @@ def test_accept_rejects_a_plan_that_crosses_a_plane_and_flies_the_committed_plan
             positions = model.positions(np.vstack(states), fleet.altitude[i])
             solutions.append(LocalSolution(i, True, "crafted", np.vstack(states), inputs, positions, 0.0, 0.0, 0.0,
                                            0.0, 1))
-        assert not fleet.safe(0, solutions[0].positions) and fleet.safe(1, solutions[1].positions)
+        assert list(fleet.safe([0, 1], np.array([s.positions for s in solutions]))) == [False, True]
         applied, failures, rejected = fleet.accept(x, solutions)
         assert rejected == 1 and failures == 1
         np.testing.assert_array_equal(fleet.plans.inputs[0], committed_inputs[0])

@@ -2,6 +2,7 @@
 fail; the run keeps going, counts what happened, and the checker still sees the true motion."""
 
 import dataclasses
+import itertools
 import json
 import signal
 import subprocess
@@ -138,14 +139,14 @@ def test_comm_loss_run_logs_age_of_information(tmp_path):
 # ---------------------------------------------------------------- solver faults
 
 class FaultySolver:
-    """A real solver (Ipopt of a LocalOCP, or GN-SQP's QP), made to raise or return NaN on chosen calls."""
+    """A real solver (Ipopt of a LocalOCP, or GN-SQP's QPs), made to raise or return NaN on chosen calls
+    (counted by `calls`, shared by the QPs of one GN-SQP)."""
 
-    def __init__(self, solver, faults: dict[int, str]):
-        self.solver, self.faults, self.calls = solver, faults, 0
+    def __init__(self, solver, faults: dict[int, str], calls):
+        self.solver, self.faults, self.calls = solver, faults, calls
 
     def __call__(self, **kwargs):
-        self.calls += 1
-        kind = self.faults.get(self.calls)
+        kind = self.faults.get(next(self.calls))
         if kind == "raise":
             raise RuntimeError("injected: Error in Function::call for 'local_ocp' [IpoptInterface]")
         out = self.solver(**kwargs)
@@ -161,12 +162,14 @@ class FaultySolver:
 @pytest.mark.parametrize("solver", ["gn-sqp", "ipopt"])
 def test_injected_solver_faults_fall_back_and_are_counted(tiny_unicycle, tmp_path, monkeypatch, planner, solver):
     calls = {c: ("raise", "nan")[c % 2] for c in range(16, 40)}  # mid-run, every solve of several steps
-    owner, attr = (LocalOCP, "solver") if solver == "ipopt" else (GaussNewtonSQP, "qp")  # Ipopt, or GN-SQP's QP
+    owner = LocalOCP if solver == "ipopt" else GaussNewtonSQP  # Ipopt, or GN-SQP's QPs
     original = owner.__init__
 
     def faulty_init(self, *args, **kwargs):
         original(self, *args, **kwargs)
-        setattr(self, attr, FaultySolver(getattr(self, attr), calls))
+        counter = itertools.count(1)
+        for holder in [self] if solver == "ipopt" else self.qps.values():
+            holder.solver = FaultySolver(holder.solver, calls, counter)
 
     monkeypatch.setattr(owner, "__init__", faulty_init)
     sc = scenario.load(tiny_unicycle)
