@@ -39,6 +39,7 @@ ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or sa
     ("Ipopt (solver = ipopt; the default before GN-SQP)", {"solver": "ipopt"}),
     ("Ipopt, tol 1e-4 (default 1e-6)", {"solver": "ipopt", "tol": 1e-4}),
     ("GN-SQP compiled (codegen = true)", {"codegen": True}),
+    ("penalty only (collision = penalty; the default before the hard constraints)", {"collision": "penalty"}),
 )
 
 

@@ -126,6 +126,15 @@ def obstacle_tracks(scenario: Scenario, k: int, horizon: int) -> np.ndarray:
     return np.array([o.at(times) for o in scenario.obstacles]).reshape(len(scenario.obstacles), horizon, 3)
 
 
+def within_reach(refs: np.ndarray, here: np.ndarray, reach: float) -> np.ndarray:
+    """(H, N, 3) horizon references pulled into the ball of radius `reach` (what a drone can fly in one
+    horizon) about each drone's position `here` (N, 3): a blocked drone's reference runs on with the show's
+    clock, and without the cap its tracking pull would grow with the lag (metrics keep the true reference)."""
+    gap = refs - here[None]
+    norm = np.linalg.norm(gap, axis=2, keepdims=True)
+    return here[None] + gap * np.minimum(1.0, reach / np.maximum(norm, 1e-12))
+
+
 def pair_slots(counts) -> tuple[np.ndarray, np.ndarray]:
     """For lists of counts[i] neighbours of drone i, flattened: each pair's drone and its slot in the list."""
     counts = np.asarray(counts, int)
@@ -330,7 +339,8 @@ class Fleet:
         """The local problems of `agents` (default all) against the given neighbour predictions."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
         true_refs = self.reference.positions(times)  # (H, N, 3)
-        refs = self.detours.apply(k, true_refs)
+        refs = within_reach(self.detours.apply(k, true_refs), self.model.positions(states, self.altitude),
+                            self.model.v_max * self.H * self.scenario.dt)
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)

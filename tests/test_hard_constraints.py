@@ -649,3 +649,72 @@ def test_accept_rejects_a_plan_that_crosses_a_plane_and_flies_the_committed_plan
         np.testing.assert_array_equal(fleet.plans.inputs[1], good)
     finally:
         fleet.close()
+
+
+# ---------------------------------------------------------------- plane neighbours and the reference cap
+
+def test_plane_neighbors_below_max_neighbors_is_rejected(tmp_path, capsys):
+    path = write(tmp_path, unicycle_swap(extra="max_neighbors = 8\nplane_neighbors = 4"))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--planner", "nbs", "--out", str(out), "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "planner.nbs.plane_neighbors" in err and ">= max_neighbors" in err, err
+    assert not out.exists()
+
+
+def test_planes_reach_more_drones_than_the_penalty_and_the_guard_rarely_refuses(tmp_path):
+    """In a dense 3-D swap (27 double integrators in a 2.4 m cube) a drone's plan can cross the plane of a
+    drone outside its M = 4 penalty neighbours: the plane rows go to the plane_neighbors closest, so the
+    solutions are flown, not refused by the guard (with planes only to the M, most were)."""
+    grid = np.stack(np.meshgrid(*[np.linspace(-1.2, 1.2, 3)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    starts = grid + [0.0, 0.0, 2.0]
+    goals = starts[::-1]
+    text = f"""\
+name = "cube27"
+model = "double_integrator"
+dt = 0.2
+horizon = 15
+duration = 6.0
+seed = 1
+goal_tolerance = 0.05
+[limits]
+v_max = 2.0
+a_max = 1.0
+[safety]
+d_safe = 0.35
+downwash = 2.0
+[workspace]
+min = [-3.0, -3.0, 0.0]
+max = [3.0, 3.0, 5.0]
+[agents]
+count = 27
+start = {{ pattern = "points", positions = {_points(starts)} }}
+[[show]]
+at = 0.0
+formation = {{ pattern = "points", positions = {_points(goals)} }}
+profile = "step"
+[assignment]
+method = "fixed"
+[planner.decentral]
+margin = 0.5
+max_neighbors = 4
+"""
+    sc = scenario.load(write(tmp_path, text))
+    runs = {}
+    for planes_to in (4, 24):
+        planner = make_planner("decentral", workers=1, plane_neighbors=planes_to)
+        result = simulate(sc, planner, progress=False)
+        rundir.write(result, tmp_path / f"run{planes_to}")
+        assert check_run(tmp_path / f"run{planes_to}").n_collision_pairs == 0
+        runs[planes_to] = sum(info.rejected for info in result.infos)
+    assert runs[24] < runs[4] / 4, runs
+
+
+def test_within_reach_caps_the_pull_of_a_reference_that_ran_ahead():
+    from nbsdmpc.fleet import within_reach
+
+    here = np.array([[0.0, 0.0, 10.0], [5.0, 0.0, 10.0]])
+    refs = np.array([[[30.0, 40.0, 10.0], [6.0, 0.0, 10.0]]] * 3)  # (H, N, 3): 50 m and 1 m ahead
+    capped = within_reach(refs, here, reach=20.0)
+    np.testing.assert_allclose(capped[:, 0], [[12.0, 16.0, 10.0]] * 3)  # on the way, 20 m out
+    np.testing.assert_array_equal(capped[:, 1], refs[:, 1])  # within reach: untouched

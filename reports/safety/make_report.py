@@ -18,6 +18,7 @@ import copy
 import csv
 import json
 import os
+import re
 import sys
 import time
 import tomllib
@@ -149,11 +150,32 @@ def write_report(rows: list[dict]) -> None:
                      f"{f(r['min_separation_m'])} | {f(r['mission_time_s'], '{:.1f}')} | {r['deadlocked_drones']} | "
                      f"{r['solver_failures']} | {r['infeasible_steps']} | {f(r['slack_max_m'], '{:.3f}')} | "
                      f"{r['unsafe_plans_rejected']} | {f(r['compute_time_per_step_s'], '{:.3f}')} |")
+    lines += spread(rows)
     hard = [r for r in rows if "penalty" not in r["case"]]
     lines += ["", f"Hard-constraint cases: {len(hard)}, with a collision: "
               f"{sum(int(r['collision_pairs'] or 0) > 0 for r in hard)}; not arrived: "
               f"{sum(int(r['deadlocked_drones'] or 0) > 0 for r in hard)}."]
     (HERE / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def spread(rows: list[dict]) -> list[str]:
+    """Markdown lines: over the seeds of each repeated case (names with -seedN-), how many succeeded and
+    collided, and the minimum separation's mean, standard deviation and smallest value."""
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        if re.search(r"-seed\d+-", r["case"]):
+            groups.setdefault(re.sub(r"-seed\d+-", "-seed*-", r["case"]), []).append(r)
+    if not groups:
+        return []
+    out = ["", "Over the seeds of the repeated cases (one run is one draw):", "",
+           "| cases | runs | success | with a collision | min sep. mean ± sd (m) | min sep. smallest (m) |",
+           "|---|---|---|---|---|---|"]
+    for name, group in groups.items():
+        sep = np.array([float(r["min_separation_m"]) for r in group])
+        out.append(f"| {name} | {len(group)} | {sum(str(r['success']) == 'True' for r in group)} | "
+                   f"{sum(int(r['collision_pairs'] or 0) > 0 for r in group)} | {sep.mean():.2f} ± {sep.std(ddof=1) if len(sep) > 1 else 0:.2f} | "
+                   f"{sep.min():.2f} |")
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
