@@ -1,9 +1,13 @@
 """Centralized NMPC (seed 003's optimality reference): one Ipopt NLP over all drones.
 
-The same tracking and effort costs, limits and workspace penalty as the local MPC, but collisions are
-HARD constraints ||Theta^-1 (p_i - p_j)||^2 >= (d_safe (1 + margin))^2 at every horizon step for every
-pair that can meet within the horizon (start distance <= 2 v_max H dt + d_safe (1 + margin)), and
-obstacles are hard constraints too. The NLP is rebuilt only when a pair within reach is missing from
+The same tracking and effort costs, limits and workspace penalty as the local MPC; collisions are hard
+constraints for every pair that can meet within the horizon (start distance <= 2 v_max H dt + d_safe
+(1 + margin)), under the same rule as the local MPC by default (`collision = "hard"`): the separating
+planes of the pair's committed plans (nbsdmpc/separation.py), joint here, n . (q_i - q_j) >= 2 b at both
+ends of every interval, and every plan ends at rest, so the pair is d_safe apart in continuous time and
+the committed plans are a feasible point of the next NLP. `collision = "distance"` is the earlier rule,
+||Theta^-1 (p_i - p_j)||^2 >= (d_safe (1 + margin))^2 at the samples only. Obstacles are hard
+constraints at the samples. The NLP is rebuilt only when a pair within reach is missing from
 the current pair set, which holds every pair within `pair_slack` times the reach; otherwise it is
 reused with new parameters and warm-started from the shifted previous solution.
 A failed solve flies every drone's previous plan, and a symmetric standoff (drones stopped in front of
@@ -27,6 +31,7 @@ from nbsdmpc.planning import StepInfo
 from nbsdmpc.plans import Detours, Plans
 from nbsdmpc.reference import Reference
 from nbsdmpc.scenario import Scenario
+from nbsdmpc.separation import TOLERANCE_M, chord_deviation, planes, scaling
 
 
 @dataclass(frozen=True)
@@ -36,8 +41,11 @@ class CentralSettings:
     pair_slack: float = 1.5  # the NLP holds every pair within pair_slack x reach
     max_iter: int = 500
     tol: float = 1e-6
+    collision: str = "hard"  # "hard": separating planes of the committed plans, plans end at rest; "distance"
 
     def check(self, where: str) -> None:
+        if self.collision not in ("hard", "distance"):
+            raise InputError(f'{where}.collision: unknown value "{self.collision}"; expected one of hard, distance')
         if not (self.sigma > 0 and self.margin >= 0 and self.pair_slack >= 1 and self.max_iter >= 1
                 and self.tol > 0):
             raise InputError(f"{where}: expected sigma > 0, margin >= 0, pair_slack >= 1, max_iter >= 1, tol > 0")
@@ -66,9 +74,16 @@ class CentralizedMPC:
         self.model = scenario.make_model()
         self.n, self.H = scenario.n_agents, scenario.horizon
         self.altitude = scenario.starts[:, 2].copy()
-        self.plans = Plans(self.model, self.H, self.altitude)
+        self.hard = self.settings.collision == "hard"
+        if self.hard and self.model.hover_error():
+            raise InputError(f'{scenario.source}: limits: collision = "hard" needs plans that can end at rest, but '
+                             f'{self.model.hover_error()}; expected v_min = 0 or collision = "distance"')
+        self.plans = Plans(self.model, self.H, self.altitude, at_rest=self.hard)
         self.detours = Detours(self.n, self.H, scenario.d_safe, scenario.dt, reference)
         self.d_hard = scenario.d_safe * (1 + self.settings.margin)
+        self.scale = scaling(scenario.downwash)
+        delta = chord_deviation(self.model.accel_bound, scenario.dt, scenario.downwash)
+        self.required = scenario.d_safe / 2 + delta + 1e-3 * scenario.d_safe  # b, with the local MPC's buffer
         self.reach = 2 * self.model.v_max * self.H * scenario.dt + self.d_hard
         self.pairs: frozenset = frozenset()
         self.nlp = None
@@ -92,6 +107,9 @@ class CentralizedMPC:
         alt = ca.SX.sym("alt", n)
         p_ref = ca.SX.sym("p_ref", 3 * H, n)
         obs = ca.SX.sym("obs", 3 * H, max(O, 1))
+        order = sorted(pairs)
+        plane_n = ca.SX.sym("plane_n", 3 * H, len(order) if self.hard else 0)
+        plane_b = ca.SX.sym("plane_b", H, len(order) if self.hard else 0)
         lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
         R = ca.DM(s.r)
         du = m.du_max
@@ -121,13 +139,22 @@ class CentralizedMPC:
                     if ob.shape == "cylinder":
                         rel = rel[0:2]
                     add(ca.sumsqr(rel), (ob.radius + self.settings.margin * s.d_safe) ** 2, np.inf)
+            if self.hard:  # the plan ends at rest
+                for expr, low, high in m.sym_terminal(X[i][:, H], U[i][:, H - 1]):
+                    add(expr, low, high)
         theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
-        for i, j in sorted(pairs):
+        for r, (i, j) in enumerate(order):
             for h in range(1, H + 1):
-                add(ca.sumsqr(theta_inv * (pos[i][h] - pos[j][h])), self.d_hard**2, np.inf)
+                rel = theta_inv * (pos[i][h] - pos[j][h])
+                if not self.hard:
+                    add(ca.sumsqr(rel), self.d_hard**2, np.inf)
+                    continue
+                for k in (h - 1, h) if h < H else (h - 1,):  # interval k ends at h; interval h starts at h
+                    add(ca.dot(plane_n[3 * k:3 * k + 3, r], rel) - 2 * plane_b[k, r], 0.0, np.inf)
 
         w = ca.vertcat(*[ca.vertcat(ca.vec(X[i]), ca.vec(U[i])) for i in range(n)])
-        params = ca.vertcat(ca.vec(x0), ca.vec(u_prev), alt, ca.vec(p_ref), ca.vec(obs))
+        params = ca.vertcat(ca.vec(x0), ca.vec(u_prev), alt, ca.vec(p_ref), ca.vec(obs), ca.vec(plane_n),
+                            ca.vec(plane_b))
         opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                 "ipopt.max_iter": self.settings.max_iter, "ipopt.tol": self.settings.tol,
                 "ipopt.mu_strategy": "adaptive"}
@@ -139,7 +166,20 @@ class CentralizedMPC:
         one_ub = np.concatenate([np.tile(xub, H + 1), np.tile(uub, H)])
         self.nlp = {"solver": solver, "lbg": np.concatenate(lbg), "ubg": np.concatenate(ubg),
                     "lbw": np.tile(one_lb, n), "ubw": np.tile(one_ub, n)}
-        self.pairs = pairs
+        self.pairs, self.order = pairs, np.array(order, int).reshape(-1, 2)
+
+    def _planes(self) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """The pairs' plane normals (3 H, P) and half-gaps b (H, P) of this step's committed plans (column-major
+        like the NLP's parameters), the drones whose committed plans came closer than d_safe, and the largest
+        miss (m)."""
+        committed = self.plans.committed[1]
+        i, j = self.order[:, 0], self.order[:, 1]
+        plane = planes(committed[i], committed[j], self.scale, ahead=np.ones(len(i), bool))
+        b = np.minimum(self.required, plane.half_gap)  # (P, H)
+        miss = np.maximum(self.required - 1e-3 * self.scenario.d_safe - plane.half_gap, 0.0).max(axis=1, initial=0)
+        short = miss > TOLERANCE_M
+        drones = len(np.unique(self.order[short])) if short.any() else 0
+        return (plane.normal.reshape(len(i), -1).T, b.T, drones, 2 * float(miss.max(initial=0.0)))
 
     def _pairs_needed(self, positions: np.ndarray, radius: float) -> frozenset:
         scaled = positions / np.array([1.0, 1.0, self.scenario.downwash])
@@ -151,6 +191,8 @@ class CentralizedMPC:
         m, H, n, dt = self.model, self.H, self.n, self.scenario.dt
         positions = m.positions(states, self.altitude)
         self.detours.update(k, positions, self.plans.positions)
+        if self.hard:
+            self.plans.shifted(states)  # this step's committed plans
         if self.nlp is None or not self._pairs_needed(positions, self.reach) <= self.pairs:
             self._build(self._pairs_needed(positions, self.settings.pair_slack * self.reach))
             self.last_w = None
@@ -158,9 +200,11 @@ class CentralizedMPC:
         refs = self.detours.apply(k, self.reference.positions(times))  # (H, N, 3)
         obs = np.array([o.at(times) for o in self.scenario.obstacles]).reshape(
             len(self.scenario.obstacles), 3 * H)
+        normal, b, infeasible, slack = self._planes() if self.hard else (np.zeros(0), np.zeros(0), 0, 0.0)
         params = np.concatenate([states.ravel(), u_prev.ravel(), self.altitude,
                                  refs.transpose(1, 0, 2).reshape(n, 3 * H).ravel(),
-                                 obs.ravel() if len(obs) else np.zeros(3 * H)])
+                                 obs.ravel() if len(obs) else np.zeros(3 * H), normal.ravel(order="F"),
+                                 b.ravel(order="F")])
         guess = self._guess(states, u_prev, refs)
         sol = self.nlp["solver"](x0=guess, p=params, lbx=self.nlp["lbw"], ubx=self.nlp["ubw"],
                                  lbg=self.nlp["lbg"], ubg=self.nlp["ubg"])
@@ -173,7 +217,8 @@ class CentralizedMPC:
         inputs, failures = self.plans.accept(states, solutions)
         elapsed = time.perf_counter() - start
         return inputs, StepInfo(elapsed, np.full(n, elapsed / n), failures, self.plans.positions.copy(),
-                                failed_solves=int(not success), detours=self.detours.count(k))
+                                failed_solves=int(not success), detours=self.detours.count(k),
+                                infeasible=infeasible, slack_m=slack)
 
     def _block(self) -> int:
         return self.model.nx * (self.H + 1) + self.model.nu * self.H
@@ -190,11 +235,14 @@ class CentralizedMPC:
         return out
 
     def _guess(self, states: np.ndarray, u_prev: np.ndarray, refs: np.ndarray) -> np.ndarray:
-        """The previous solution shifted by one step, else every drone's pursuit law."""
+        """The committed plans (hard: a feasible point), else the previous solution shifted by one step, else
+        every drone's pursuit law."""
         m, H, b = self.model, self.H, self._block()
         blocks = []
         for i in range(self.n):
-            if self.last_w is not None:
+            if self.hard:
+                X, U = self.plans.committed[2][i], self.plans.committed[0][i]
+            elif self.last_w is not None:
                 wi = self.last_w[i * b:(i + 1) * b]
                 X = wi[: m.nx * (H + 1)].reshape(H + 1, m.nx)
                 U = wi[m.nx * (H + 1):].reshape(H, m.nu)

@@ -52,7 +52,7 @@ def test_centralized_matches_an_independent_solve(tmp_path):
     independently with casadi.Opti."""
     text = TINY_DI.replace("count = 4", "count = 2")
     sc = scenario.load(write(tmp_path, text))
-    planner = make_planner("central")
+    planner = make_planner("central", collision="distance")  # the sample-distance rule the Opti twin writes
     planner.reset(sc, build(sc), np.random.default_rng(0))
     model = sc.make_model()
     x0 = model.initial_states(sc.starts, sc.starts)

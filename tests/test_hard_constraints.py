@@ -718,3 +718,26 @@ def test_within_reach_caps_the_pull_of_a_reference_that_ran_ahead():
     capped = within_reach(refs, here, reach=20.0)
     np.testing.assert_allclose(capped[:, 0], [[12.0, 16.0, 10.0]] * 3)  # on the way, 20 m out
     np.testing.assert_array_equal(capped[:, 1], refs[:, 1])  # within reach: untouched
+
+
+def test_central_under_the_plane_rule_is_safe_where_all_drones_meet(tmp_path):
+    """The centralized MPC flies the same rule (joint planes of the committed plans, plans end at rest):
+    four unicycles swapping antipodal points through one centre stay d_safe apart in continuous time, and
+    its committed plans never came closer than d_safe (no slack)."""
+    text = unicycle_swap(n=4, show_at=2.0).replace("duration = 8.0", "duration = 14.0")
+    sc = scenario.load(write(tmp_path, text))
+    result = simulate(sc, make_planner("central"), progress=False)
+    values, _ = rundir.write(result, tmp_path / "run")
+    report = check_run(tmp_path / "run")
+    assert report.ok and report.min_separation_m >= sc.d_safe, report.min_separation_m
+    assert values["infeasible_steps"] == 0 and values["solver_failures"] == 0
+    final = np.linalg.norm(result.positions[-1] - result.references[-1], axis=1)
+    assert np.all(final < 1.0), final  # and they get through (later than under the distance rule: 12 s vs 8 s)
+
+
+def test_central_distance_rule_is_the_ablation(tmp_path, capsys):
+    path = write(tmp_path, unicycle_swap() + '[planner.central]\ncollision = "soft"\n')
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--planner", "central", "--out", str(out), "--steps", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "planner.central.collision" in err and "hard, distance" in err, err

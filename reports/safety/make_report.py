@@ -5,7 +5,7 @@
 Runs each case once (resumable: a case whose runs/<case>/metrics.json exists is read, not re-run),
 two at a time in separate processes (each run serial: Ipopt must not share a process between threads),
 and writes results.csv and report.md here. Cases: every built-in scenario with nbs and decentral at its
-default size; antipodal_circle at N = 20 with both local solvers and right_hand_bias 0 / 0.1, with 5 cm
+default size, and with central where N <= 20; antipodal_circle at N = 20 with both local solvers and right_hand_bias 0 / 0.1, with 5 cm
 jitter on the starts (10 seeds), with 30 % packet loss, and at N = 50 / 100 (radius grown so the starts
 are >= 2 d_safe apart); crossing flows and a head-on line swap of 16 unicycles; 40 double integrators
 swapping random points in a fixed 4 x 4 x 2 m box; the penalty-only ablation beside the hard default.
@@ -29,6 +29,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 RUNS = HERE / "runs"
+CENTRAL_MAX = 20  # the centralized MPC takes minutes per step beyond (bench: N = 25, 200 steps > 15 min)
 KEYS = ("success", "collision_pairs", "min_separation_m", "mission_time_s", "deadlocked_drones",
         "solver_failures", "failed_local_solves", "infeasible_steps", "slack_max_m", "unsafe_plans_rejected",
         "compute_time_per_step_s", "compute_time_per_step_p95_s", "energy_kj", "path_length_m")
@@ -89,11 +90,14 @@ def box_swap(n: int = 40, seed: int = 0) -> dict:
 
 def cases() -> list[tuple[str, object, str, dict]]:
     """(case, scenario name or raw table, planner, planner overrides), in running order (quick first)."""
-    from nbsdmpc.scenario import builtin_names
+    from nbsdmpc.scenario import builtin_names, load
     out = []
     for name in builtin_names():
         for planner in ("nbs", "decentral"):
             out.append((f"builtin-{name}-{planner}", name, planner, {}))
+    for name in builtin_names():  # one NLP over all drones: the built-ins of at most CENTRAL_MAX drones
+        if load(name).n_agents <= CENTRAL_MAX:
+            out.append((f"builtin-{name}-central", name, "central", {}))
     for solver in ("gn-sqp", "ipopt"):
         for bias in (0.0, 0.1):
             out.append((f"antipodal20-{solver}-bias{bias:g}", "antipodal_circle", "nbs",
