@@ -23,7 +23,7 @@ from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
-from .separation import TOLERANCE_M, Planes, chord_deviation, clearance, planes, scaling
+from .separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 COLLISION_RULES = ("hard", "penalty")  # hard planes + comfort penalty (default), or the seed's penalty only
@@ -189,7 +189,7 @@ class Fleet:
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
             max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
             codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
-            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard, plane_neighbors=self.Mp,
+            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard, plane_slots=self.Mp + self.O * self.hard,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)
@@ -198,6 +198,8 @@ class Fleet:
         self.scale = scaling(scenario.downwash)
         self.delta = chord_deviation(self.model.accel_bound, scenario.dt, scenario.downwash)
         self.required = scenario.d_safe / 2 + self.delta  # b: the half-gap each drone keeps (separation.py)
+        self.delta_m = chord_deviation(self.model.accel_bound, scenario.dt, 1.0)  # the same, unscaled (obstacles)
+        self.obstacle_rows = (np.zeros((self.n, 0, self.H, 3)), np.zeros((self.n, 0, self.H, 2)))
         self.buffer = 1e-3 * scenario.d_safe  # the solver's rows ask this much more: room for its round-off
         self.reach = self.model.v_max * max(self.scale) * scenario.dt  # scaled distance flown per step, at most
         self.step_planes: StepPlanes | None = None  # this step's planes of every drone to its neighbours
@@ -222,7 +224,11 @@ class Fleet:
         if self.links is not None:
             self.links.exchange(predictions, neighbors)
         if self.hard:
-            self._plan_planes(predictions, [np.sort(ids[: self.Mp]) for ids in ranked])
+            miss = self._plan_planes(predictions, [np.sort(ids[: self.Mp]) for ids in ranked])
+            normal, lower, obstacle_miss = self._obstacle_planes(k)
+            self.obstacle_rows = normal, lower
+            short = np.maximum(miss, obstacle_miss)
+            self.slack = (int(np.sum(short > TOLERANCE_M)), float(short.max(initial=0.0)))
         return predictions, neighbors
 
     # ---- hard collision constraints (separation.py)
@@ -237,8 +243,9 @@ class Fleet:
         required = self.required + self.reach * self.links.age[owners, others]
         return planes(own, seen, self.scale, ahead=others > owners), required
 
-    def _plan_planes(self, predictions: np.ndarray, neighbors: list[np.ndarray]) -> None:
-        """This step's planes of every drone to its neighbours (one batch), and the slack of the committed plans."""
+    def _plan_planes(self, predictions: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
+        """This step's planes of every drone to its neighbours (one batch); (N,) by how much each drone's
+        committed plan misses d_safe to them (m, 0 if not)."""
         self.tree = cKDTree(predictions[:, 0] * self.scale)
         counts = [len(ids) for ids in neighbors]
         owners, _ = pair_slots(counts)
@@ -248,7 +255,27 @@ class Fleet:
         miss = np.zeros(self.n)  # against d_safe / 2 + delta itself, not the widening for stale plans
         if len(owners):
             np.maximum.at(miss, owners, np.max(self.required - plane.half_gap, axis=1))
-        self.slack = (int(np.sum(miss > TOLERANCE_M)), 2 * float(miss.max()) if self.n else 0.0)
+        return 2 * miss
+
+    def _obstacle_planes(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This step's plane rows of every drone to every obstacle, in the drone's scaled coordinates:
+        (N, O, H, 3) normals, (N, O, H, 2) lower bounds (R + delta, asking `buffer` more), from the committed
+        plans and the obstacles' scripted centres at k..k+H; and (N,) by how much each drone's committed plan
+        misses R + delta to an obstacle (m; a moving obstacle can reach a drone at rest: counted as slack)."""
+        N, O, H = self.n, self.O, self.H
+        if O == 0:
+            return np.zeros((N, 0, H, 3)), np.zeros((N, 0, H, 2)), np.zeros(N)
+        times = (k + np.arange(H + 1)) * self.scenario.dt
+        tracks = np.array([o.at(times) for o in self.scenario.obstacles])  # (O, H+1, 3)
+        metric = np.array([[1.0, 1.0, 0.0] if o.shape == "cylinder" else [1.0, 1.0, 1.0]
+                           for o in self.scenario.obstacles])[:, None]  # (O, 1, 3)
+        keep = np.array([o.radius for o in self.scenario.obstacles]) + self.delta_m  # R + delta
+        own = np.repeat(self.plans.committed[1], O, axis=0)  # pairs (i, o), o fastest
+        plane = obstacle_planes(own, np.tile(tracks, (N, 1, 1)), np.tile(metric, (N, 1, 1)))
+        lower = plane.lower(np.tile(keep, N) + self.buffer)
+        normal = plane.normal * np.tile(metric, (N, 1, 1)) / self.scale  # n . metric p = (n metric / scale) . q
+        miss = np.maximum(np.tile(keep, N)[:, None] - plane.half_gap, 0.0).max(axis=1).reshape(N, O).max(axis=1)
+        return normal.reshape(N, O, H, 3), lower.reshape(N, O, H, 2), miss
 
     def safe(self, agents: np.ndarray, positions: np.ndarray) -> np.ndarray:
         """(len(agents),) bool: whether plan positions[r] (H+1, 3) of drone agents[r] keeps its side of the
@@ -268,7 +295,12 @@ class Fleet:
         worst = np.full(len(agents), np.inf)
         if len(rows):
             plane, required = self._pair_planes(agents[rows], others, committed)
-            np.minimum.at(worst, rows, clearance(plane, positions[rows], plane.lower(required), self.scale))
+            room = clearance(plane.normal, positions[rows], plane.lower(required), self.scale)
+            np.minimum.at(worst, rows, room)
+        if self.O:  # the obstacle rows as the problems hold them, less the buffer
+            normal, lower = (a[agents].reshape(len(agents) * self.O, self.H, -1) for a in self.obstacle_rows)
+            room = clearance(normal, np.repeat(positions, self.O, axis=0), lower - self.buffer, self.scale)
+            worst = np.minimum(worst, room.reshape(len(agents), self.O).min(axis=1))
         return worst >= -TOLERANCE_M
 
     def _estimate_drift(self, states: np.ndarray) -> None:
@@ -381,7 +413,9 @@ class Fleet:
             stale = self.links.age[owners, others] > self.scenario.faults.stale_after
             table["scale"][o, s] = np.where(stale, self.stale_scale, 1.0)[pick]
         if self.hard:
-            table["normal"], table["lower"] = self.step_planes.rows(agents, self.Mp, self.buffer)
+            normal, lower = self.step_planes.rows(agents, self.Mp, self.buffer)
+            table["normal"] = np.concatenate([normal, self.obstacle_rows[0]], axis=1)
+            table["lower"] = np.concatenate([lower, self.obstacle_rows[1]], axis=1)
         if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
             offset = (true_refs[:, owners].transpose(1, 0, 2) - true_refs[:, others].transpose(1, 0, 2)
                       - (nbr - seen[:, 1:]))

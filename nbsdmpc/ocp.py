@@ -62,7 +62,7 @@ class OCPShape:
     solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
     codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
     hard: bool = False  # hard collision rows (separating planes, separation.py) and a terminal rest condition
-    plane_neighbors: int = 0  # hard: the neighbours with separating-plane rows (>= max_neighbors)
+    plane_slots: int = 0  # hard: separating-plane rows for this many neighbours, then obstacles
 
 
 @dataclass(frozen=True)
@@ -163,7 +163,7 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
     H, M, O, nx, nu = s.horizon, s.max_neighbors, s.max_obstacles, m.nx, m.nu
     X = ca.SX.sym("X", nx, H + 1)
     U = ca.SX.sym("U", nu, H)
-    par = _Params(nx, nu, H, M, O, s.plane_neighbors if s.hard else 0)
+    par = _Params(nx, nu, H, M, O, s.plane_slots if s.hard else 0)
     p = par.symbols
 
     theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])

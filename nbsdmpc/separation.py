@@ -63,7 +63,23 @@ def planes(own: np.ndarray, others: np.ndarray, scale: np.ndarray, ahead: np.nda
     point or vertical): True where i has the lower index (n = +x), so the drones pick opposite sides."""
     q_i = np.broadcast_to(own * scale, others.shape)
     q_j = others * scale
-    r = q_i - q_j  # (P, H+1, 3)
+    normal, dist = _nearest(q_i - q_j, ahead)
+    m = (q_i + q_j) / 2.0
+    return Planes(normal, _at_ends(normal, m), dist / 2.0)
+
+
+def obstacle_planes(own: np.ndarray, tracks: np.ndarray, metric: np.ndarray) -> Planes:
+    """The planes between committed positions `own` (P, H+1, 3) and obstacle centres `tracks` (P, H+1, 3)
+    in the obstacles' metric (P, 1, 3): (1, 1, 1) for a sphere, (1, 1, 0) for a vertical cylinder
+    (horizontal distance). The obstacle keeps no part of the gap: `half_gap` is the whole |r*|, and the
+    drone keeps n . metric (p - c) >= min(R + delta, |r*|) at both ends of every interval."""
+    normal, dist = _nearest(metric * (own - tracks), np.ones(len(own), bool))
+    return Planes(normal, _at_ends(normal, metric * tracks), dist)
+
+
+def _nearest(r: np.ndarray, ahead: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(P, H, 3) unit normals toward the point r* of each chord [r(h-1), r(h)] of r (P, H+1, 3) closest to
+    the origin, and (P, H) |r*| (the degenerate cases of `planes`)."""
     r0, r1 = r[:, :-1], r[:, 1:]
     step = r1 - r0
     step2 = np.einsum("phk,phk->ph", step, step)
@@ -80,16 +96,20 @@ def planes(own: np.ndarray, others: np.ndarray, scale: np.ndarray, ahead: np.nda
         fallback[..., 0] = 1.0 if ahead is None else np.where(ahead, 1.0, -1.0)[:, None]
         across = np.where(size > 1e-9, across / np.maximum(size, 1e-300), fallback)
         normal[degenerate] = across[degenerate]
-    m = (q_i + q_j) / 2.0
-    mid = np.stack([np.einsum("phk,phk->ph", normal, m[:, :-1]), np.einsum("phk,phk->ph", normal, m[:, 1:])],
-                   axis=2)
-    return Planes(normal, mid, dist / 2.0)
+    return normal, dist
 
 
-def clearance(planes_: Planes, positions: np.ndarray, lower: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(P,) the smallest n . q - lower of plans `positions` (H+1, 3) or (P, H+1, 3) over the rows the local
-    problem holds: the end of every interval and the start of every interval but the first (a constant)."""
-    q = np.broadcast_to(positions * scale, planes_.normal.shape[:1] + positions.shape[-2:])
-    end = np.einsum("phk,phk->ph", planes_.normal, q[:, 1:]) - lower[..., 1]
-    start = np.einsum("phk,phk->ph", planes_.normal[:, 1:], q[:, 1:-1]) - lower[:, 1:, 0]
+def _at_ends(normal: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(P, H, 2) n(h) . points at the start and the end sample of every interval h."""
+    return np.stack([np.einsum("phk,phk->ph", normal, points[:, :-1]),
+                     np.einsum("phk,phk->ph", normal, points[:, 1:])], axis=2)
+
+
+def clearance(normal: np.ndarray, positions: np.ndarray, lower: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(P,) the smallest n . q - lower of plans `positions` (H+1, 3) or (P, H+1, 3) over the plane rows
+    (normals (P, H, 3)) the local problem holds: the end of every interval and the start of every interval
+    but the first (a constant)."""
+    q = np.broadcast_to(positions * scale, normal.shape[:1] + positions.shape[-2:])
+    end = np.einsum("phk,phk->ph", normal, q[:, 1:]) - lower[..., 1]
+    start = np.einsum("phk,phk->ph", normal[:, 1:], q[:, 1:-1]) - lower[:, 1:, 0]
     return np.minimum(end.min(axis=1), start.min(axis=1) if start.size else np.inf)

@@ -17,7 +17,7 @@ from nbsdmpc.models import make_model
 from nbsdmpc.ocp import LocalSolution, OCPShape, formulate
 from nbsdmpc.planning import make_planner
 from nbsdmpc.safety import check_run
-from nbsdmpc.separation import TOLERANCE_M, Planes, chord_deviation, clearance, planes, scaling
+from nbsdmpc.separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
 from nbsdmpc.simulate import simulate
 
 from .conftest import write
@@ -237,15 +237,15 @@ def test_plans_on_their_sides_of_the_planes_stay_d_safe_apart_in_continuous_time
     np.testing.assert_array_equal(lower_i, p_ij.mid + required)  # b = required: the committed gap suffices
 
     # recursive feasibility, geometrically: the committed plans keep their own planes
-    assert clearance(p_ij, committed_i, lower_i, scale)[0] >= -1e-9
-    assert clearance(p_ji, committed_j, lower_j, scale)[0] >= -1e-9
+    assert clearance(p_ij.normal, committed_i, lower_i, scale)[0] >= -1e-9
+    assert clearance(p_ji.normal, committed_j, lower_j, scale)[0] >= -1e-9
 
     size = rng.choice([0.3, 1.0, 3.0]) * d_safe
     for _ in range(5):
         cand_i = candidate(rng, committed_i, p_ij, lower_i, scale, size, planar)
         cand_j = candidate(rng, committed_j, p_ji, lower_j, scale, size, planar)
-        assert clearance(p_ij, cand_i, lower_i, scale)[0] >= -1e-9
-        assert clearance(p_ji, cand_j, lower_j, scale)[0] >= -1e-9
+        assert clearance(p_ij.normal, cand_i, lower_i, scale)[0] >= -1e-9
+        assert clearance(p_ji.normal, cand_j, lower_j, scale)[0] >= -1e-9
         chord = chord_distances(cand_i, cand_j, scale)
         assert chord.min() >= d_safe + 2 * delta - 1e-9, (chord.min(), d_safe + 2 * delta)
         # the true motion is each chord plus a deviation of (scaled) norm <= delta: >= d_safe even with both
@@ -316,8 +316,8 @@ def test_plans_that_meet_satisfy_their_own_planes():
     own planes (with b = min(required, |r*| / 2) = 0 where they meet)."""
     scale = scaling(2.0)
     a, b, p_ab, p_ba = head_on(scale)
-    assert clearance(p_ab, a, p_ab.lower(2.0), scale)[0] >= -1e-12
-    assert clearance(p_ba, b, p_ba.lower(2.0), scale)[0] >= -1e-12
+    assert clearance(p_ab.normal, a, p_ab.lower(2.0), scale)[0] >= -1e-12
+    assert clearance(p_ba.normal, b, p_ba.lower(2.0), scale)[0] >= -1e-12
 
 
 # ---------------------------------------------------------------- 2. recorded runs: the committed plan is feasible
@@ -397,8 +397,7 @@ class Checked:
             np.testing.assert_allclose(prob.plane_normal[: len(ids)], again.normal, atol=1e-12)
             np.testing.assert_allclose(prob.plane_lower[: len(ids)], again.lower(required + fleet.buffer), atol=1e-9)
             # plane rows with the lower bounds the OCP got
-            rows = Planes(prob.plane_normal, np.zeros(prob.plane_lower.shape), np.zeros(prob.plane_lower.shape[:2]))
-            assert clearance(rows, c_positions[i], prob.plane_lower, fleet.scale).min() >= -1e-9, (k, i)
+            assert clearance(prob.plane_normal, c_positions[i], prob.plane_lower, fleet.scale).min() >= -1e-9, (k, i)
             # terminal rows: the committed plan ends at rest
             if model.name == "unicycle":
                 assert c_inputs[i, -1, 0] == 0.0
@@ -521,7 +520,7 @@ def test_penalty_shape_has_no_plane_or_terminal_rows(name, M, terminal):
     H = 8
     shape = OCPShape(H, M, 0, 1.0, (0.1,) * model.nu, 5.0, 2.0, 0.2, 60.0, (-50.0,) * 3, (50.0,) * 3, hard=False)
     Mp = M + 2  # the plane rows have their own neighbour slots
-    soft, hard = formulate(model, shape), formulate(model, dataclasses.replace(shape, hard=True, plane_neighbors=Mp))
+    soft, hard = formulate(model, shape), formulate(model, dataclasses.replace(shape, hard=True, plane_slots=Mp))
     assert len(hard.lbg) - len(soft.lbg) == Mp * (2 * H - 1) + terminal
     # plane_n and plane_lo are the last slices of p: only the hard rows depend on them
     assert soft.params.sizes["plane_n"] + soft.params.sizes["plane_lo"] == 0
@@ -741,3 +740,31 @@ def test_central_distance_rule_is_the_ablation(tmp_path, capsys):
     assert main(["run", str(path), "--planner", "central", "--out", str(out), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert "planner.central.collision" in err and "hard, distance" in err, err
+
+
+@pytest.mark.parametrize("shape", ["sphere", "cylinder"])
+def test_plans_on_their_side_of_an_obstacle_plane_keep_clear_of_it_between_samples(shape):
+    """Obstacle planes: a plan whose every interval keeps both ends on its side of the plane to a (moving)
+    obstacle stays min(R + delta, |r*|) from its centre all along the chords (the relative chord is linear),
+    in the obstacle's metric (horizontal for a vertical cylinder); the committed plan satisfies its planes."""
+    rng = np.random.default_rng(7)
+    H, R, keep = 6, 1.0, 1.2
+    metric = np.array([[[1.0, 1.0, 0.0 if shape == "cylinder" else 1.0]]])
+    checked = 0
+    for _ in range(300):
+        own = np.cumsum(rng.normal(0.0, 0.6, (1, H + 1, 3)), axis=1) + rng.uniform(-3, 3, 3)
+        track = rng.uniform(-1, 1, 3) + np.outer(np.arange(H + 1), rng.normal(0.0, 0.3, 3))[None]
+        plane = obstacle_planes(own, track, metric)
+        lower = plane.lower(keep)
+        assert clearance(plane.normal * metric, own, lower, np.ones(3))[0] >= -1e-9  # the committed plan
+        plan = own + rng.normal(0.0, 0.8, own.shape)
+        plan[:, 0] = own[:, 0]
+        ends = np.einsum("phk,phk->ph", plane.normal, (metric * plan)[:, 1:]) - lower[..., 1]
+        starts = np.einsum("phk,phk->ph", plane.normal, (metric * plan)[:, :-1]) - lower[..., 0]
+        b = np.minimum(keep, plane.half_gap)[0]
+        for h in np.flatnonzero((ends[0] >= 0) & (starts[0] >= 0)):
+            s_ = DENSE[:, None]
+            rel = (1 - s_) * (plan[0, h] - track[0, h]) + s_ * (plan[0, h + 1] - track[0, h + 1])
+            assert np.linalg.norm(metric[0] * rel, axis=1).min() >= b[h] - 1e-9
+            checked += 1
+    assert checked > 200
