@@ -141,10 +141,13 @@ class NBSDMPC:
             for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
                 agents = agents[[self._affected(i, current[i], proposals, neighbors) for i in agents]]
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents)
-                for prob, sol in zip(problems, fleet.solve(problems)):
-                    solve_s[prob.agent] += sol.solve_time_s
+                solved = fleet.solve(problems)
+                for sol in solved:
+                    solve_s[sol.agent] += sol.solve_time_s
                     failed += not sol.success
-                    current[prob.agent] = self._relaxed(prob, current[prob.agent], sol)
+                relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
+                for prob, sol in zip(problems, relaxed):
+                    current[prob.agent] = sol
                 if self.bargain.mode != "jacobi":
                     proposals = self._proposals(proposals, [current[i] for i in agents])
             proposals = self._proposals(proposals, current)
@@ -197,23 +200,38 @@ class NBSDMPC:
         J, P = self.costs(prob, sol.states, sol.inputs)
         return replace(sol, J=J, P=P, Jhat=J + prob.sigma_inv * P)
 
-    def _relaxed(self, prob: LocalProblem, previous: LocalSolution, new: LocalSolution) -> LocalSolution:
-        """The proposal moves a fraction `relaxation` of the way from the previous plan to the new
-        solution (inputs blended, then flown through the model): damps the period-2 oscillation of
-        plain Jacobi iterations. relaxation = 1 takes the new solution as it is."""
-        if not new.success or not previous.success or self.bargain.relaxation >= 1.0:
-            return new if new.success else previous
-        model = self.fleet.model
-        inputs = model.project_inputs(previous.inputs + self.bargain.relaxation * (new.inputs - previous.inputs))
-        states = [prob.x0]
-        for u in inputs:
-            after = model.step(states[-1], u)
-            states.append((after if prob.drift is None else drifted(model, after, prob.drift[None]))[0])
-        states = np.vstack(states)
-        positions = model.positions(states, np.full(len(states), prob.altitude))
-        if self.fleet.hard and not self.fleet.safe([prob.agent], positions[None])[0]:
-            return new  # the blend of two safe unicycle plans can cross a plane; the solution itself cannot
-        return self._evaluated(prob, replace(new, states=states, inputs=inputs, positions=positions))
+    def _relaxed(self, problems: list[LocalProblem], previous: list[LocalSolution],
+                 new: list[LocalSolution]) -> list[LocalSolution]:
+        """Each proposal moves a fraction `relaxation` of the way from the previous plan to the new solution
+        (inputs blended, then flown through the model, all drones at once): damps the period-2 oscillation
+        of plain Jacobi iterations. relaxation = 1 takes the new solutions as they are; a failed solve keeps
+        the previous plan."""
+        out = [n if n.success else p for p, n in zip(previous, new)]
+        blend = [r for r, (p, n) in enumerate(zip(previous, new)) if n.success and p.success]
+        if self.bargain.relaxation >= 1.0 or not blend:
+            return out
+        model, H = self.fleet.model, self.fleet.H
+        old_u = np.array([previous[r].inputs for r in blend])
+        inputs = model.project_inputs(old_u + self.bargain.relaxation * (np.array([new[r].inputs for r in blend]) - old_u))
+        x = np.array([problems[r].x0 for r in blend])
+        drift = [problems[r].drift for r in blend]
+        drift = None if all(d is None for d in drift) else np.array([np.zeros(3) if d is None else d for d in drift])
+        states = [x]
+        for h in range(H):
+            x = model.step(x, inputs[:, h])
+            states.append(x if drift is None else drifted(model, x, drift))
+            x = states[-1]
+        states = np.stack(states, axis=1)  # (B, H+1, nx)
+        altitude = np.array([problems[r].altitude for r in blend])
+        positions = model.positions(states.reshape(-1, model.nx), np.repeat(altitude, H + 1)).reshape(len(blend), H + 1, 3)
+        agents = np.array([problems[r].agent for r in blend])
+        # the blend of two safe unicycle plans can cross a plane (the solution itself cannot): keep the solution
+        safe = self.fleet.safe(agents, positions) if self.fleet.hard else np.ones(len(blend), bool)
+        for b, r in enumerate(blend):
+            if safe[b]:
+                out[r] = self._evaluated(problems[r], replace(new[r], states=states[b], inputs=inputs[b],
+                                                              positions=positions[b]))
+        return out
 
     def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,
                       neighbors: list[np.ndarray]) -> np.ndarray:

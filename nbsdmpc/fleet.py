@@ -2,7 +2,9 @@
 
 It owns each drone's plan (`Plans`, with the documented fallback when a solve fails), picks each
 drone's neighbours (communication range d_com, KD-tree, then the `max_neighbors` whose predicted paths
-come closest), builds the local problems and runs them on an executor.
+come closest get a penalty term, the `plane_neighbors` closest a separating plane), builds the hard
+collision rows to them and to the obstacles (separation.py) and the local problems, runs them on an
+executor, and guards what flies (`safe`).
 
 The deadlock rule (`plans.Detours`) replaces a stuck drone's reference by a detour point.
 """
@@ -189,7 +191,8 @@ class Fleet:
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
             max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
             codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
-            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard, plane_slots=self.Mp + self.O * self.hard,
+            v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard,
+            plane_slots=self.Mp + self.O if self.hard else 0,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)

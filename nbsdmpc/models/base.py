@@ -139,7 +139,7 @@ class Model(ABC):
         """(H, nu) inputs of a simple feedback law chasing p_ref (H, 3): an initial guess for the NLP."""
 
     def project_inputs(self, inputs: np.ndarray) -> np.ndarray:
-        """(H, nu) inputs moved into the limits that are not a box (identity by default)."""
+        """(..., nu) inputs moved into the limits that are not a box (identity by default)."""
         return inputs
 
     def rest_inputs(self, n: int) -> np.ndarray:

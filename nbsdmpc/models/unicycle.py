@@ -132,8 +132,8 @@ class Unicycle(Model):
     def project_inputs(self, inputs: np.ndarray) -> np.ndarray:
         """Clip the turn rate to the turn-radius limit |V omega| <= g sqrt(n_max^2 - 1)."""
         out = np.array(inputs, float)
-        w_max = np.minimum(self.limits["omega_max"], self.lateral_accel_max / np.maximum(np.abs(out[:, 0]), 1e-9))
-        out[:, 1] = np.clip(out[:, 1], -w_max, w_max)
+        w_max = np.minimum(self.limits["omega_max"], self.lateral_accel_max / np.maximum(np.abs(out[..., 0]), 1e-9))
+        out[..., 1] = np.clip(out[..., 1], -w_max, w_max)
         return out
 
     def initial_states(self, start: np.ndarray, towards: np.ndarray) -> np.ndarray:
