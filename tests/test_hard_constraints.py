@@ -77,18 +77,20 @@ workers = 1
 """
 
 
-def di_swap(extra: str = "") -> str:
-    """6 double integrators on a hexagon (radius 1 m, alternating 0.2 m in height, downwash 2) swap
-    antipodal corners in a 4 m box."""
-    angles = np.arange(6) * np.pi / 3
-    starts = [[np.cos(a), np.sin(a), 1.5 + 0.1 * (-1) ** i] for i, a in enumerate(angles)]
-    ends = [starts[(i + 3) % 6] for i in range(6)]
+def di_swap(extra: str = "", starts=None, ends=None, show_at: float = 3.0, duration: float = 12.0,
+            box: tuple = ((-2.0, -2.0, 0.0), (2.0, 2.0, 3.0))) -> str:
+    """Double integrators (d_safe 0.35 m, downwash 2) flying from `starts` to `ends` in a box; by default 6
+    on a hexagon (radius 1 m, alternating 0.2 m in height) swapping antipodal corners in a 4 m box."""
+    if starts is None:
+        angles = np.arange(6) * np.pi / 3
+        starts = [[np.cos(a), np.sin(a), 1.5 + 0.1 * (-1) ** i] for i, a in enumerate(angles)]
+        ends = [starts[(i + 3) % 6] for i in range(6)]
     return f"""\
-name = "swap6"
+name = "swap{len(starts)}"
 model = "double_integrator"
 dt = 0.2
 horizon = 15
-duration = 12.0
+duration = {duration}
 seed = 5
 goal_tolerance = 0.05
 
@@ -101,15 +103,15 @@ d_safe = 0.35
 downwash = 2.0
 
 [workspace]
-min = [-2.0, -2.0, 0.0]
-max = [2.0, 2.0, 3.0]
+min = {list(box[0])}
+max = {list(box[1])}
 
 [agents]
-count = 6
+count = {len(starts)}
 start = {{ pattern = "points", positions = {_points(starts)} }}
 
 [[show]]
-at = 3.0
+at = {show_at}
 formation = {{ pattern = "points", positions = {_points(ends)} }}
 
 [assignment]
@@ -666,38 +668,9 @@ def test_planes_reach_more_drones_than_the_penalty_and_the_guard_rarely_refuses(
     drone outside its M = 4 penalty neighbours: the plane rows go to the plane_neighbors closest, so the
     solutions are flown, not refused by the guard (with planes only to the M, most were)."""
     grid = np.stack(np.meshgrid(*[np.linspace(-1.2, 1.2, 3)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
-    starts = grid + [0.0, 0.0, 2.0]
-    goals = starts[::-1]
-    text = f"""\
-name = "cube27"
-model = "double_integrator"
-dt = 0.2
-horizon = 15
-duration = 6.0
-seed = 1
-goal_tolerance = 0.05
-[limits]
-v_max = 2.0
-a_max = 1.0
-[safety]
-d_safe = 0.35
-downwash = 2.0
-[workspace]
-min = [-3.0, -3.0, 0.0]
-max = [3.0, 3.0, 5.0]
-[agents]
-count = 27
-start = {{ pattern = "points", positions = {_points(starts)} }}
-[[show]]
-at = 0.0
-formation = {{ pattern = "points", positions = {_points(goals)} }}
-profile = "step"
-[assignment]
-method = "fixed"
-[planner.decentral]
-margin = 0.5
-max_neighbors = 4
-"""
+    starts = (grid + [0.0, 0.0, 2.0]).tolist()
+    text = di_swap("margin = 0.5\nmax_neighbors = 4", starts, starts[::-1], show_at=0.0, duration=6.0,
+                   box=((-3.0, -3.0, 0.0), (3.0, 3.0, 5.0)))
     sc = scenario.load(write(tmp_path, text))
     runs = {}
     for planes_to in (4, 24):
