@@ -105,11 +105,12 @@ def cases() -> list[tuple[str, object, str, dict]]:
             out.append((f"antipodal20-{solver}-bias{bias:g}", "antipodal_circle", "nbs",
                         {"solver": solver, "right_hand_bias": bias}))
     for planner in ("nbs", "decentral"):
-        out.append((f"antipodal20-penalty-{planner}", "antipodal_circle", planner, {"collision": "penalty"}))
         out.append((f"antipodal20-loss30-{planner}", antipodal(20, comm_loss=0.3), planner, {}))
         out.append((f"lines16-headon-{planner}", lines_swap(16), planner, {}))
         out.append((f"lines16-crossing-{planner}", lines_swap(16, crossing=True), planner, {}))
         out.append((f"box40-{planner}", box_swap(40), planner, {}))
+    for planner in ("nbs", "decentral"):
+        out.append((f"antipodal20-penalty-{planner}", "antipodal_circle", planner, {"collision": "penalty"}))
     for seed in range(1, 11):
         out.append((f"antipodal20-jitter5cm-seed{seed}-nbs", antipodal(20, 0.05, seed), "nbs", {}))
     for n in (50, 100):
