@@ -50,7 +50,8 @@ MAX_BACKTRACKS = 12
 STEP_TOL = 1e-4  # converged when the full step moves no input by more than this (m/s, rad/s, m/s^2)
 FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state rows of a success
 QP_SOLVERS = ("daqp", "qpoases")
-WORKING_SETS = (0, 1, 2, 4)  # x H plane rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
+WORKING_SETS = (0, 1, 2, 4)  # x H rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
+ACTIVE_TOL = 1e-9  # a rate, path or state row this close to a bound starts in the QP's working set
 PLANE_WINDOW = 0.1  # x d_safe: plane rows with less room than this to their bound enter the QP's working set
 
 
@@ -185,46 +186,55 @@ class GaussNewtonSQP(WarmStartedOCP):
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
         self.n_fixed = len(self.lbc)
-        sizes = [f * shape.horizon for f in WORKING_SETS] if shape.hard else [0]
-        self.qps = {k: DenseQP(qp_solver, self.nU, self.n_fixed + k, opts) for k in sizes}
-        self.budget = max(sizes)
+        self.budget = max(WORKING_SETS) * shape.horizon if shape.hard else 0  # plane rows at most
+        sizes = {min(f * shape.horizon, self.n_fixed + self.budget) for f in WORKING_SETS} | {self.n_fixed + self.budget}
+        self.qps = {k: DenseQP(qp_solver, self.nU, k, opts) for k in sorted(sizes)}
         self.window = PLANE_WINDOW * shape.d_safe
         self.planes = PlaneRows(shape.horizon, form.params.Mp)  # the plane rows of the problem being solved
 
     def _step(self, data: dict[str, np.ndarray], U: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray]:
-        """The QP step from U (step, solver stats, multipliers of the rows). Of the plane rows the QP holds a
-        working set, generated lazily: first those with less room than `window` to their bound, then, solve
-        by solve, the rows the step breaks (linearized) until it breaks none or `budget` rows are in (the
-        nearest); DAQP's cost grows with its rows, and most plane rows are far from binding."""
-        if not self.budget:
-            return self._solve_qp(data, U, np.zeros(0, int), None)
-        room = self.planes.room(data["q"])
-        rows = np.flatnonzero(room < self.window)
-        Q = data["Q"].reshape(self.nU, -1).T
+        """The QP step from U (step, solver stats, multipliers of the rows). The QP holds a working set of the
+        inequality rows, generated lazily: the equality rows, the rate, path and state rows at (or past)
+        their bounds and the plane rows with less room than `window`; then, solve by solve, every row the
+        step breaks (linearized) until it breaks none (at most `budget` plane rows, the nearest). DAQP's cost
+        grows with its rows, even unbounded ones, and most rows are far from binding: the QP over the working
+        set has the full QP's solution once the set holds its active rows."""
+        c, lo, hi = data["c"], self.lbc, self.ubc
+        C = data["C"].reshape(self.nU, self.n_fixed).T
+        fixed = np.flatnonzero((lo == hi) | (c - lo <= ACTIVE_TOL) | (hi - c <= ACTIVE_TOL))
+        room = self.planes.room(data["q"]) if self.budget else np.zeros(0)
+        planes = np.flatnonzero(room < self.window)
+        Q = data["Q"].reshape(self.nU, -1).T if self.budget else None
         while True:
-            if len(rows) > self.budget:
-                rows = rows[np.argpartition(room[rows], self.budget - 1)[: self.budget]]
-            d, stats, lam = self._solve_qp(data, U, rows, room)
-            if not stats.get("success", False) or len(rows) == self.budget:
+            if len(planes) > self.budget:
+                planes = planes[np.argpartition(room[planes], self.budget - 1)[: self.budget]]
+            d, stats, lam = self._solve_qp(data, U, C, fixed, planes, room)
+            if not stats.get("success", False):
                 return d, stats, lam
-            broken = room + self.planes.G @ (Q @ d) < -FEASIBILITY_TOL
-            broken[rows] = False
-            if not broken.any():
+            moved = c + C @ d
+            broken = (moved < lo - FEASIBILITY_TOL) | (moved > hi + FEASIBILITY_TOL)
+            broken[fixed] = False
+            more = np.zeros(0, int)
+            if self.budget and len(planes) < self.budget:
+                crossed = room + self.planes.G @ (Q @ d) < -FEASIBILITY_TOL
+                crossed[planes] = False
+                more = np.flatnonzero(crossed)
+            if not broken.any() and not len(more):
                 return d, stats, lam
-            rows = np.concatenate([rows, np.flatnonzero(broken)])
+            fixed, planes = np.concatenate([fixed, np.flatnonzero(broken)]), np.concatenate([planes, more])
 
-    def _solve_qp(self, data: dict[str, np.ndarray], U: np.ndarray, rows: np.ndarray,
-                  room: np.ndarray | None) -> tuple[np.ndarray, dict, np.ndarray]:
-        """The smallest QP that holds every rate, path and state row of c and the plane rows `rows`, solved."""
-        nf, c = self.n_fixed, data["c"]
-        qp = self.qps[min(k for k in self.qps if k >= len(rows))]
-        qp.A[:nf] = data["C"].reshape(self.nU, nf).T
-        qp.lba[:nf], qp.uba[:nf] = self.lbc - c, self.ubc - c
-        k = nf + len(rows)
-        if len(rows):
-            qp.A[nf:k] = self.planes.jacobian(rows, data["Q"])
-            qp.lba[nf:k] = -room[rows]
-        qp.A[k:], qp.lba[k:] = 0.0, -np.inf
+    def _solve_qp(self, data: dict[str, np.ndarray], U: np.ndarray, C: np.ndarray, fixed: np.ndarray,
+                  planes: np.ndarray, room: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray]:
+        """The smallest QP that holds the rows `fixed` of c and the plane rows `planes`, solved."""
+        nf, c = len(fixed), data["c"]
+        qp = self.qps[min(k for k in self.qps if k >= nf + len(planes))]
+        qp.A[:nf] = C[fixed]
+        qp.lba[:nf], qp.uba[:nf] = self.lbc[fixed] - c[fixed], self.ubc[fixed] - c[fixed]
+        k = nf + len(planes)
+        if len(planes):
+            qp.A[nf:k] = self.planes.jacobian(planes, data["Q"])
+            qp.lba[nf:k], qp.uba[nf:k] = -room[planes], np.inf
+        qp.A[k:], qp.lba[k:], qp.uba[k:] = 0.0, -np.inf, np.inf
         out = qp.solver(h=data["H"], g=data["g"], a=qp.A.ravel(order="F"), lbx=self.lbu - U, ubx=self.ubu - U,
                         lba=qp.lba, uba=qp.uba)
         return out["x"].copy(), qp.solver.stats(), out["lam_a"]
