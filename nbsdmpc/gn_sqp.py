@@ -13,10 +13,11 @@ and each iteration solves the dense QP
     s.t.   u_lb - U <= d <= u_ub - U,   lb_c - c(U) <= C(U) d <= ub_c - c(U)
 
 with c the input-rate rows (linear), the model's path constraints and the finite state bounds
-(linearized), and with hard collision constraints a working set of the separating-plane rows (linear in
-the scaled positions q, evaluated in numpy from q(U) and its Jacobian: `PlaneRows`), by DAQP (or qpOASES) through `casadi.conic`, built once. One CasADi Function returns
-H, g, c and C in one call; it and the QP are called through CasADi's zero-copy buffers, so Python only
-runs the loop. A backtracking line search on the l1 merit J + P / sigma + mu ||violation||_1 globalizes
+(linearized), and with hard collision constraints the separating-plane rows (linear in the scaled
+positions q, evaluated in numpy from q(U) and its Jacobian: `PlaneRows`); of these inequality rows the
+QP holds a lazily generated working set (`_step`). It is solved by DAQP (or qpOASES) through
+`casadi.conic`, built once per size. One CasADi Function returns H, g, c, C, q and its Jacobian in one
+call; it and the QPs are called through CasADi's zero-copy buffers, so Python only runs the loop. A backtracking line search on the l1 merit J + P / sigma + mu ||violation||_1 globalizes
 the step. The solve has converged when the full step is small (max |d| <= STEP_TOL) at a feasible point
 (violation <= FEASIBILITY_TOL); otherwise it stops after `max_iter` iterations or a failed line search
 with success False (the fleet then flies its documented fallback).
