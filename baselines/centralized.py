@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
+from nbsdmpc.faults import braking
 from nbsdmpc.fleet import read_table
 from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
 from nbsdmpc.parallel import EXECUTOR_KEYS
@@ -206,8 +207,8 @@ class CentralizedMPC:
                                  obs.ravel() if len(obs) else np.zeros(3 * H), normal.ravel(order="F"),
                                  b.ravel(order="F")])
         guess = self._guess(states, u_prev, refs)
-        sol = self.nlp["solver"](x0=guess, p=params, lbx=self.nlp["lbw"], ubx=self.nlp["ubw"],
-                                 lbg=self.nlp["lbg"], ubg=self.nlp["ubg"])
+        lbw, ubw = self._pinned(k, states, u_prev)
+        sol = self.nlp["solver"](x0=guess, p=params, lbx=lbw, ubx=ubw, lbg=self.nlp["lbg"], ubg=self.nlp["ubg"])
         stats = self.nlp["solver"].stats()
         w = np.asarray(sol["x"]).ravel()
         success = (bool(stats.get("success")) or stats.get("return_status") in SUCCESS_STATUSES) and bool(
@@ -219,6 +220,21 @@ class CentralizedMPC:
         return inputs, StepInfo(elapsed, np.full(n, elapsed / n), failures, self.plans.positions.copy(),
                                 failed_solves=int(not success), detours=self.detours.count(k),
                                 infeasible=infeasible, slack_m=slack)
+
+    def _pinned(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The NLP's variable bounds with the inputs of dropped drones (faults.py) fixed to the braking the
+        plant flies for them: the NLP plans around what they do, not around plans they never fly."""
+        lbw, ubw = self.nlp["lbw"], self.nlp["ubw"]
+        dropped = np.flatnonzero(self.scenario.faults.dropped(k * self.scenario.dt, self.n))
+        if not len(dropped):
+            return lbw, ubw
+        lbw, ubw = lbw.copy(), ubw.copy()
+        m, H, b = self.model, self.H, self._block()
+        _, inputs = braking(m, states[dropped], u_prev[dropped], H)  # (H, D, nu)
+        for row, i in enumerate(dropped):
+            start = i * b + m.nx * (H + 1)
+            lbw[start:start + m.nu * H] = ubw[start:start + m.nu * H] = inputs[:, row].ravel()
+        return lbw, ubw
 
     def _block(self) -> int:
         return self.model.nx * (self.H + 1) + self.model.nu * self.H

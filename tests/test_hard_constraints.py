@@ -741,3 +741,18 @@ def test_plans_on_their_side_of_an_obstacle_plane_keep_clear_of_it_between_sampl
             assert np.linalg.norm(metric[0] * rel, axis=1).min() >= b[h] - 1e-9
             checked += 1
     assert checked > 200
+
+
+def test_central_plans_dropped_drones_as_the_braking_they_fly(tmp_path):
+    from nbsdmpc.faults import braking
+
+    text = unicycle_swap(n=4, show_at=2.0) + "[faults]\ndropout = [{ agent = 1, at = 0.3 }]\n"
+    sc = scenario.load(write(tmp_path, text))
+    planner = make_planner("central")
+    result = simulate(sc, planner, progress=False, n_steps=6)
+    model = sc.make_model()
+    for k in (3, 5):  # after the dropout: the plan of drone 1 is its braking from the measured state
+        x, u = result.states[k], result.inputs[k - 1]
+        states, _ = braking(model, x[1], u[1], sc.horizon)
+        expected = model.positions(states[:, 0], np.full(sc.horizon + 1, sc.starts[1, 2]))
+        np.testing.assert_allclose(result.infos[k].predictions[1], expected, atol=1e-6)
