@@ -97,8 +97,9 @@ def cases() -> list[tuple[str, object, str, dict]]:
     for name in builtin_names():
         for planner in ("nbs", "decentral"):
             out.append((f"builtin-{name}-{planner}", name, planner, {}))
-    for name in builtin_names():  # one NLP over all drones: the built-ins of at most CENTRAL_MAX drones
-        if load(name).n_agents <= CENTRAL_MAX:
+    for name in builtin_names():  # one NLP over all drones, without formation or temporal terms: where it applies
+        sc = load(name)
+        if sc.n_agents <= CENTRAL_MAX and sc.q_formation == 0 and sc.beta == 0:
             out.append((f"builtin-{name}-central", name, "central", {}))
     for solver in ("gn-sqp", "ipopt"):
         for bias in (0.0, 0.1):
