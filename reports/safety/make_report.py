@@ -112,11 +112,11 @@ def cases() -> list[tuple[str, object, str, dict]]:
         out.append((f"box40-{planner}", box_swap(40), planner, {}))
     for planner in ("nbs", "decentral"):
         out.append((f"antipodal20-penalty-{planner}", "antipodal_circle", planner, {"collision": "penalty"}))
-    for seed in range(1, 11):
-        out.append((f"antipodal20-jitter5cm-seed{seed}-nbs", antipodal(20, 0.05, seed), "nbs", {}))
     for n in (50, 100):
         for planner in ("nbs", "decentral"):
             out.append((f"antipodal{n}-{planner}", antipodal(n), planner, {}))
+    for seed in range(1, 11):
+        out.append((f"antipodal20-jitter5cm-seed{seed}-nbs", antipodal(20, 0.05, seed), "nbs", {}))
     return out
 
 
