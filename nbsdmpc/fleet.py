@@ -374,8 +374,10 @@ class Fleet:
         """The local problems of `agents` (default all) against the given neighbour predictions."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
         true_refs = self.reference.positions(times)  # (H, N, 3)
-        refs = within_reach(self.detours.apply(k, true_refs), self.model.positions(states, self.altitude),
-                            self.model.v_max * self.H * self.scenario.dt)
+        refs = self.detours.apply(k, true_refs)
+        if self.hard:  # the seed's penalty-only planner (the ablation) keeps its uncapped reference
+            refs = within_reach(refs, self.model.positions(states, self.altitude),
+                                self.model.v_max * self.H * self.scenario.dt)
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
