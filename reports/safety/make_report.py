@@ -176,7 +176,9 @@ def table(rows: list[dict]) -> list[str]:
     hard = [r for r in rows if "penalty" not in r["case"]]
     lines += ["", f"Hard-constraint cases: {len(hard)}, with a collision: "
               f"{sum(int(r['collision_pairs'] or 0) > 0 for r in hard)}; not arrived: "
-              f"{sum(int(r['deadlocked_drones'] or 0) > 0 for r in hard)}."]
+              f"{sum(int(r['deadlocked_drones'] or 0) > 0 for r in hard)}; not a success (any violation the checker "
+              f"finds, e.g. leaving the workspace, whose box is still a soft penalty): "
+              f"{sum(str(r['success']) != 'True' for r in hard)}."]
     return lines
 
 
