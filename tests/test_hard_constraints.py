@@ -31,6 +31,21 @@ def _points(rows) -> str:
     return json.dumps([[round(float(v), 9) for v in row] for row in rows])
 
 
+def _fixed_assignment_and_planners(extra: str) -> str:
+    """The scenario tail of the swaps: fixed assignment, serial decentral and nbs with `extra` settings."""
+    return f"""\
+[assignment]
+method = "fixed"
+
+[planner.decentral]
+workers = 1
+{extra}
+[planner.nbs]
+workers = 1
+{extra}
+"""
+
+
 def unicycle_swap(n: int = 4, radius: float = 20.0, show_at: float = 3.0, extra: str = "") -> str:
     """n unicycles on a circle of radius 20 m swap antipodal points: all meet at the centre."""
     angles = np.arange(n) * 2 * np.pi / n
@@ -65,16 +80,7 @@ start = {{ pattern = "points", positions = {_points(starts)} }}
 at = {show_at}
 formation = {{ pattern = "points", positions = {_points(ends)} }}
 
-[assignment]
-method = "fixed"
-
-[planner.decentral]
-workers = 1
-{extra}
-[planner.nbs]
-workers = 1
-{extra}
-"""
+""" + _fixed_assignment_and_planners(extra)
 
 
 def di_swap(extra: str = "", starts=None, ends=None, show_at: float = 3.0, duration: float = 12.0,
@@ -114,16 +120,7 @@ start = {{ pattern = "points", positions = {_points(starts)} }}
 at = {show_at}
 formation = {{ pattern = "points", positions = {_points(ends)} }}
 
-[assignment]
-method = "fixed"
-
-[planner.decentral]
-workers = 1
-{extra}
-[planner.nbs]
-workers = 1
-{extra}
-"""
+""" + _fixed_assignment_and_planners(extra)
 
 
 # ---------------------------------------------------------------- 1. the planes' argument, property test
