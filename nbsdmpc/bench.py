@@ -5,8 +5,9 @@ and the duration of the formation change grow with N / 100 (the spin shrinks by 
 as far apart (the star and the spiral are curves) and drones fly as fast as at N = 100; the neighbours per drone, and so the local
 problems, stay alike as N grows. Each planner flies the first `steps` control steps of it in
 closed loop, one planner at a time with its own worker processes; every run is kept as a checked run
-directory under runs/. The QP planners of seeds 002/004 are timed on full `random_transition`
-transitions when they are installed.
+directory under runs/. The dense case is a full antipodal swap (`antipodal_swap`): N drones on a circle
+fly to the opposite point, all meeting in the middle. The QP planners of seeds 002/004 are timed on full
+`random_transition` transitions when they are installed.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from .scenario import Scenario, from_dict, load, resolve  # noqa: E402
 from .simulate import Result, simulate  # noqa: E402
 
 BENCH_SCENARIO = "star_to_spiral"
+SWAP_SCENARIO = "antipodal_circle"
 QP_SCENARIO = "random_transition"
 TAU_S = 0.1  # the control period the real-time goal refers to (seed 003)
 LENGTH_KEYS = ("radius", "spacing")
@@ -48,6 +50,8 @@ class BenchSettings:
     agents: tuple[int, ...] = (25, 50, 100, 200, 400)  # NBS-DMPC and decentralized MPC
     central_agents: tuple[int, ...] = (10,)  # centralized MPC (one NLP over all drones; N = 25 takes > 15 min)
     qp_agents: tuple[int, ...] = (50, 100, 200)  # QP DMPC planners, full transitions
+    swap_agents: tuple[int, ...] = (100,)  # NBS-DMPC and decentralized MPC, antipodal swaps
+    swap_steps: int | None = None  # closed-loop steps of a swap (None: the whole swap)
     steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
     ablation_agents: int = 100  # N of the ABLATIONS runs (only when it is one of `agents`)
     workers: int | None = None  # worker processes per planner (None: each planner's default)
@@ -73,6 +77,24 @@ def scaled_show(n: int) -> Scenario:
     raw["duration"] += new_at - second["at"]
     second["at"] = new_at
     return from_dict(raw, source=f"{path} (scaled to N = {n})", n_agents=n)
+
+
+def antipodal_table(n: int) -> dict:
+    """The antipodal_circle table with n drones: the circle grown so the starts are >= 2 d_safe apart, the
+    workspace 60 m beyond it, the slots due after crossing the diameter at 8 m/s plus 5 s (>= 20 s), 20 s to settle."""
+    raw = tomllib.loads(resolve(SWAP_SCENARIO).read_text())
+    radius = max(50.0, n * 2 * raw["safety"]["d_safe"] / (2 * np.pi) * 1.05)
+    raw["agents"] = {"count": n, "start": {"pattern": "circle", "radius": radius, "altitude": 100.0}}
+    raw["show"][0]["formation"]["radius"] = radius
+    raw["workspace"] = {"min": [-radius - 60, -radius - 60, 0.0], "max": [radius + 60, radius + 60, 200.0]}
+    raw["show"][0]["at"] = max(20.0, 2 * radius / 8.0 + 5)
+    raw["duration"] = raw["show"][0]["at"] + 20.0
+    return raw
+
+
+def antipodal_swap(n: int) -> Scenario:
+    """`antipodal_table(n)` loaded."""
+    return from_dict(antipodal_table(n), source=f"{resolve(SWAP_SCENARIO)} (antipodal swap of N = {n})")
 
 
 def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, options: dict) -> dict:
@@ -130,6 +152,8 @@ def cases(settings: BenchSettings) -> list[tuple]:
         planners = (["nbs", "decentral"] if n in settings.agents else ["nbs"])
         planners += ["central"] if n in settings.central_agents else []
         out += [("show", "", planner, lambda n=n: scaled_show(n), settings.steps, {}) for planner in planners]
+    for n in settings.swap_agents:
+        out += [("swap", "", planner, lambda n=n: antipodal_swap(n), settings.swap_steps, {}) for planner in ("nbs", "decentral")]
     if settings.ablation_agents in settings.agents:
         out += [("ablation", variant, "nbs", lambda: scaled_show(settings.ablation_agents), settings.steps, options)
                 for variant, options in settings.ablations if _available(options)]
@@ -176,7 +200,7 @@ def _write(out: Path, settings: BenchSettings, rows: list[dict], started: str, c
 
 
 def _settings_dict(s: BenchSettings) -> dict:
-    return {**asdict(s), "bench_scenario": BENCH_SCENARIO, "qp_scenario": QP_SCENARIO}
+    return {**asdict(s), "bench_scenario": BENCH_SCENARIO, "swap_scenario": SWAP_SCENARIO, "qp_scenario": QP_SCENARIO}
 
 
 def _select(rows: list[dict], case: str, planner: str, agents=None) -> list[dict]:
@@ -267,6 +291,18 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
             lines.append(f"| {r['variant']} | {r['step_median_s']:.3f} | {r['step_median_s'] / base['step_median_s']:.2f}× | "
                          f"{r['agent_solve_median_ms']:.2f} | {r['iterations_mean']:.2f} | {r['energy_kj']:.1f} | "
                          f"{r['tracking_error_m']:.3f} | {r['collision_pairs']} |")
+        lines.append("")
+    swaps = [r for r in rows if r["case"] == "swap"]
+    if swaps:
+        lines += ["## Full antipodal swaps: every drone crosses the circle, all meet in the middle", "",
+                  f"`{SWAP_SCENARIO}` with N drones on a circle grown so the starts are ≥ 2 d_safe apart, whole swap.", "",
+                  "| planner | N | steps | median (s) | p95 (s) | steps ≤ τ | iterations mean / max | local solve median "
+                  "/ p95 (ms) | collisions | min sep (m) | solver failures |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in sorted(swaps, key=lambda r: (r["planner"], r["n_agents"])):
+            lines.append(f"| {r['planner']} | {r['n_agents']} | {r['steps']} | {r['step_median_s']:.3f} | "
+                         f"{r['step_p95_s']:.3f} | {100 * r['realtime_share']:.0f} % | {r['iterations_mean']:.2f} / "
+                         f"{r['iterations_max']} | {r['agent_solve_median_ms']:.2f} / {r['agent_solve_p95_ms']:.2f} | "
+                         f"{r['collision_pairs']} | {_f(r['min_separation_m'], '{:.2f}')} | {r['solver_failures']} |")
         lines.append("")
     transitions = [r for r in rows if r["case"] == "transition"]
     if transitions:

@@ -183,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--agents", default="25,50,100,200,400", help="fleet sizes for NBS-DMPC and decentralized MPC")
     bench.add_argument("--central-agents", default="10", help="fleet sizes for centralized MPC (default 10)")
     bench.add_argument("--qp-agents", default="50,100,200", help="fleet sizes for the QP DMPC planners")
+    bench.add_argument("--swap-agents", default="100", help="fleet sizes of the full antipodal swaps (default 100)")
     bench.add_argument("--steps", type=_integer(1), default=200, help="closed-loop steps per run (default 200)")
     bench.add_argument("--workers", type=_integer(0), help="worker processes per planner")
     sweep = sub.add_parser("sweep", help="success rate, computation time and length over fleet sizes and trials")
@@ -330,7 +331,8 @@ def cmd_bench(args) -> int:
 
     settings = BenchSettings(
         agents=parse_agents(args.agents, "--agents"), central_agents=parse_agents(args.central_agents, "--central-agents"),
-        qp_agents=parse_agents(args.qp_agents, "--qp-agents"), steps=args.steps, workers=args.workers)
+        qp_agents=parse_agents(args.qp_agents, "--qp-agents"), swap_agents=parse_agents(args.swap_agents, "--swap-agents"),
+        steps=args.steps, workers=args.workers)
     _require_dir(args.out)
     try:
         with _stoppable(signal.SIGTERM):

@@ -2,6 +2,7 @@
 
 import json
 
+import numpy as np
 import pytest
 
 from nbsdmpc.bench import ABLATIONS, BenchSettings, bench, parse_agents, scaled_show, scaling_exponent
@@ -18,8 +19,8 @@ def test_scaled_show_keeps_slot_spacing_and_speed():
 
 def test_bench_writes_report_with_measured_rows(tmp_path):
     ablations = tuple(a for a in ABLATIONS if not a[1].get("codegen"))  # a compile takes ~25 s
-    settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), steps=3, workers=1,
-                             ablation_agents=10, ablations=ablations)
+    settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), swap_agents=(6,), swap_steps=3,
+                             steps=3, workers=1, ablation_agents=10, ablations=ablations)
     result = bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
@@ -31,10 +32,21 @@ def test_bench_writes_report_with_measured_rows(tmp_path):
         assert (tmp_path / "runs" / row["run_dir"].split("/")[-1] / "trajectory.csv").is_file()
     assert [r["variant"] for r in result["rows"] if r["case"] == "ablation"] == [v for v, _ in ablations]
     assert {r["planner"] for r in result["rows"] if r["case"] == "transition"} == {"qp-dmpc", "qp-dmpc-hard", "bvc"}
+    assert {(r["planner"], r["n_agents"]) for r in result["rows"] if r["case"] == "swap"} == {("nbs", 6), ("decentral", 6)}
     assert result["nbs_scaling_exponent"] is not None
     text = (tmp_path / "bench.md").read_text()
     assert "scaling exponent" in text and "Centralized MPC against NBS-DMPC" in text and "What each choice buys" in text
+    assert "Full antipodal swaps" in text
     assert (tmp_path / "time_vs_n.png").stat().st_size > 1000
+
+
+def test_antipodal_swap_starts_two_safety_distances_apart():
+    from nbsdmpc.bench import antipodal_swap
+    for n in (20, 100):
+        sc = antipodal_swap(n)
+        gaps = np.linalg.norm(sc.starts - np.roll(sc.starts, 1, axis=0), axis=1)
+        assert sc.n_agents == n and gaps.min() >= 2 * sc.d_safe - 1e-9
+        assert np.allclose(sc.show[0].slots, sc.starts * [-1, -1, 1], atol=1e-9)  # the antipodes
 
 
 def test_scaling_exponent_of_a_power_law():
@@ -62,7 +74,7 @@ def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
         return dataclasses.replace(result, complete=len(calls) < 2)
 
     monkeypatch.setattr(bench_mod, "simulate", interrupted_second)
-    settings = BenchSettings(agents=(10, 20), central_agents=(), qp_agents=(10,), steps=2, workers=1)
+    settings = BenchSettings(agents=(10, 20), central_agents=(), qp_agents=(10,), swap_agents=(), steps=2, workers=1)
     with pytest.raises(KeyboardInterrupt):
         bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())

@@ -2,7 +2,8 @@
 
     python reports/safety/make_report.py [--only PREFIX] [--processes 2] [--report-only]
 
-Runs each case once (resumable: a case whose runs/<case>/metrics.json exists is read, not re-run),
+Runs each case once (resumable: a case with a row in the committed results.csv, or whose
+runs/<case>/metrics.json exists, is read, not re-run; --rerun PREFIX runs those cases again),
 two at a time in separate processes (each run serial: Ipopt must not share a process between threads),
 and writes results.csv and report.md here. Cases: every built-in scenario with nbs and decentral at its
 default size, and with central where N <= 20; antipodal_circle at N = 20 with both local solvers and right_hand_bias 0 / 0.1, with 5 cm
@@ -43,14 +44,10 @@ def builtin(name: str) -> dict:
 
 
 def antipodal(n: int, jitter: float = 0.0, seed: int = 0, comm_loss: float = 0.0) -> dict:
-    """antipodal_circle with N drones on a circle >= 2 d_safe apart (radius grown), optional start jitter."""
-    raw = builtin("antipodal_circle")
-    radius = max(50.0, n * 2 * raw["safety"]["d_safe"] / (2 * np.pi) * 1.05)
-    raw["agents"] = {"count": n, "start": {"pattern": "circle", "radius": radius, "altitude": 100.0}}
-    raw["show"][0]["formation"]["radius"] = radius
-    raw["workspace"] = {"min": [-radius - 60, -radius - 60, 0.0], "max": [radius + 60, radius + 60, 200.0]}
-    raw["show"][0]["at"] = max(20.0, 2 * radius / 8.0 + 5)
-    raw["duration"] = raw["show"][0]["at"] + 20.0
+    """The bench's antipodal swap of N drones (radius grown), optional start jitter and packet loss."""
+    from nbsdmpc.bench import antipodal_table
+    raw = antipodal_table(n)
+    radius = raw["agents"]["start"]["radius"]
     if jitter > 0:
         rng = np.random.default_rng(seed)
         angles = 2 * np.pi * np.arange(n) / n
@@ -141,7 +138,7 @@ def run_case(case: str, source, planner: str, overrides: dict) -> dict:
 
 def write_report(rows: list[dict]) -> None:
     """results.csv, report.md, and the same table in the README's safety block (between its markers)."""
-    with open(HERE / "results.csv", "w", newline="") as fh:
+    with open(HERE / "results.csv", "w", newline="") as fh:  # the cache of finished cases, too
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
@@ -206,18 +203,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", default="", help="run only the cases whose name starts with this")
     parser.add_argument("--processes", type=int, default=2)
+    parser.add_argument("--rerun", default=None, help="run again the finished cases whose name starts with this")
     parser.add_argument("--report-only", action="store_true", help="write the report from the finished runs")
     args = parser.parse_args(argv)
-    todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only)]
-    rows = {}
+    rows = {case: row for case, row in finished().items()
+            if args.rerun is None or not case.startswith(args.rerun)}
+    todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only) and c[0] not in rows]
     with ProcessPoolExecutor(max(args.processes, 1)) as pool:
         futures = {pool.submit(run_case, *c): c[0] for c in todo}
         for future, case in futures.items():
             rows[case] = future.result()
             print(f"{case}: {rows[case]}", flush=True)
-    done = [run_case(*c) for c in cases() if (RUNS / c[0] / "metrics.json").exists()]
-    write_report(done)
+    write_report([rows[c[0]] for c in cases() if c[0] in rows])
     return 0
+
+
+def finished() -> dict[str, dict]:
+    """Rows of the committed results.csv (as strings), updated by the run directories present."""
+    path = HERE / "results.csv"
+    rows = {r["case"]: r for r in csv.DictReader(path.open())} if path.exists() else {}
+    for case, source, planner, overrides in cases():
+        if (RUNS / case / "metrics.json").exists():
+            rows[case] = run_case(case, source, planner, overrides)
+    return rows
 
 
 if __name__ == "__main__":
