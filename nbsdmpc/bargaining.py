@@ -4,11 +4,26 @@ Per control step k:
   1. Disagreement point. Every drone solves its local NLP alone against its neighbours' shifted
      previous plans (decentralized MPC); d_i = Jhat_i = J_i + P_i / sigma of that non-cooperative joint
      profile, evaluated with every drone's decentralized plan.
-  2. Bargaining, p = 1..P_max. Every drone minimizes Jhat_i^p = J_i + P_i / sigma_i^p against its
-     neighbours' proposals of iteration p - 1 (Jacobi; Gauss-Seidel: in index order, each against the
-     latest proposals). Each proposal moves `relaxation` of the way from the previous one to the new
-     solution (inputs blended, flown through the model): plain Jacobi (relaxation = 1) oscillates with
-     period 2 when drones dodge each other. Then the penalty factors are updated (`sigma_update`):
+  2. Bargaining, p = 1..P_max, by one of two rules (`bargaining`):
+     nash (default): toward the Nash bargaining solution of the neighbourhood game,
+                    max sum_j log(d_j - Jhat_j) over the joint plan, Jhat_j = J_j + P_j / sigma with the
+                    game's fixed sigma. Drone i's plan enters its own Jhat_i and, through the pair
+                    penalties phi_ij = phi_ji, its neighbours' Jhat_j; so the optimality condition in
+                    drone i's plan, multiplied by its gain g_i = d_i - Jhat_i, is that of minimizing
+                        J_i + (1/sigma) [P_i + sum_{j in N_i} (g_i / g_j) phi_ij]
+                    (the weighted-sum form of the NBS, Nash 1950 / Harsanyi): every pair penalty
+                    weighted 1 + g_i / g_j. Each iteration every drone minimizes that with the gains of
+                    the last joint profile (floored at gain_floor max(|d|, 1), ratios capped at
+                    `weight_cap`; at p = 1 all gains are 0, so the weights are 2: the fleet's sum).
+                    A drone that gained more than its neighbour yields more to it. The pair weights are
+                    the penalty factors this rule updates; sigma itself stays the game's.
+     seed: seed 003's rule. Every drone minimizes Jhat_i^p = J_i + P_i / sigma_i^p, and the penalty
+                    factors are updated (`sigma_update`, below).
+     Both rules: every drone solves against its neighbours' proposals of iteration p - 1 (Jacobi;
+     Gauss-Seidel: in index order, each against the latest proposals). Each proposal moves `relaxation`
+     of the way from the previous one to the new solution (inputs blended, flown through the model):
+     plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other. The seed
+     rule's penalty-factor updates (`sigma_update`):
        literal:     log sigma_i^{p+1} = log sigma + sum_{j in N_i} log max(d_j - Jhat_j^p, gain_floor),
                     the seed's sigma * prod_j (d_j - Jhat_j^p) in log space. It has units of cost^|N_i|:
                     large gains leave sigma at its cap, and one neighbour without gain multiplies it by
@@ -19,13 +34,20 @@ Per control step k:
        fixed:       sigma_i = sigma (an ablation).
      Safeguards for all: sigma_i never increases from one iteration to the next and never falls below
      `sigma_min`.
-     Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * max(1, |Jhat_i^{p-1}|) (relative, so one
-     tolerance fits costs of any scale) or at P_max.
-  3. Each drone flies the first input of its final proposal of this step (the fleet's fallback when
+     Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * scale_i (relative, so one tolerance fits
+     costs of any scale) or at P_max: the seed rule's scale is max(1, |Jhat_i^{p-1}|), the nash rule's the
+     gain |d_i - Jhat_i^{p-1}| (floored), as gains are small beside the costs.
+     The right-hand rule's shift of the neighbours breaks the symmetry of the disagreement solve; under the
+     nash rule the bargaining and the costs it compares see the neighbours unshifted (the game of nash.py).
+  3. Individual rationality (nash rule): a drone whose final Jhat_i, at the final joint profile,
+     exceeds d_i flies its disagreement plan instead (feasible and safe: it was solved under the same
+     separating planes), counted in StepInfo.ir_fallbacks and logged at its disagreement point.
+  4. Each drone flies the first input of its final proposal of this step (the fleet's fallback when
      none of its solves succeeded), and the plans shift.
 
 Logged per step and iteration (iteration 0 = the disagreement point): J, Jhat, P, sigma, d, gain = d - Jhat,
-G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor).
+G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor). Under the nash rule
+every row holds the true costs of the joint profile (unweighted penalty, all drones' latest proposals).
 """
 
 from __future__ import annotations
@@ -37,15 +59,17 @@ import numpy as np
 
 from .disturbance import drifted
 from .errors import InputError
-from .fleet import Fleet, LocalSettings
+from .fleet import Fleet, LocalSettings, pair_slots
 from .ocp import LocalCosts, LocalProblem, LocalSolution
 from .planning import StepInfo
 from .reference import Reference
 from .scenario import Scenario
 
 COLUMNS = ("step", "iteration", "agent", "J", "Jhat", "P", "sigma", "d", "gain", "G", "nash_log_product")
+RULES = ("nash", "seed")
 MODES = ("jacobi", "gauss-seidel")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
+IR_TOL = 1e-9  # relative: Jhat_i > d_i (1 + IR_TOL) is a loss (bargaining.summarize counts with the same)
 
 
 @dataclass(frozen=True)
@@ -62,6 +86,7 @@ class StepProfiles:
 class BargainingSettings:
     """The [planner.nbs] keys beyond the local MPC's (module docstring)."""
 
+    bargaining: str = "nash"  # the rule: "nash" (toward the NBS) or "seed" (seed 003's sigma update)
     max_iterations: int = 10  # P_max
     tolerance: float = 1e-3  # epsilon, relative
     mode: str = "jacobi"  # or "gauss-seidel"
@@ -69,9 +94,10 @@ class BargainingSettings:
     sigma_update: str = "normalized"  # or "literal", "fixed"
     gain_floor: float = 1e-3
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
+    weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
 
     def check(self, where: str) -> None:
-        for key, choices in (("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
+        for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
             if getattr(self, key) not in choices:
                 raise InputError(f'{where}.{key}: unknown value "{getattr(self, key)}"; expected one of '
                                  f'{", ".join(choices)}')
@@ -79,6 +105,8 @@ class BargainingSettings:
             raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
         if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
             raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
+        if not self.weight_cap > 0:
+            raise InputError(f"{where}.weight_cap: expected a number > 0, got {self.weight_cap:g}")
 
 
 class NBSDMPC:
@@ -116,6 +144,7 @@ class NBSDMPC:
 
     def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
         fleet, n = self.fleet, self.fleet.n
+        nash = self.bargain.bargaining == "nash"
         start = time.perf_counter()
         solve_s = np.zeros(n)
         failed = 0
@@ -127,8 +156,7 @@ class NBSDMPC:
         solve_s += [s.solve_time_s for s in current]
         failed += sum(not s.success for s in current)
         proposals = self._proposals(predictions, current)
-        joint = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False)
-        current = [self._evaluated(prob, sol) for prob, sol in zip(joint, current)]
+        current = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
         d = np.array([s.Jhat for s in current])  # d_i
         disagreement = list(current)
         rows = [self._log(k, 0, current, sigma, d)]
@@ -137,36 +165,51 @@ class NBSDMPC:
         jhat_prev, iterations = d, 0
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
+            weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
             order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
             for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
                 agents = agents[[self._affected(i, current[i], proposals, neighbors) for i in agents]]
-                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents)
+                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
+                                          biased=not nash)
                 solved = fleet.solve(problems)
                 for sol in solved:
                     solve_s[sol.agent] += sol.solve_time_s
                     failed += not sol.success
+                if nash:  # the plans' own costs, not the weighted objective they minimized
+                    problems = [self._unweighted(prob) for prob in problems]
+                    solved = [self._evaluated(prob, sol) for prob, sol in zip(problems, solved)]
                 relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
                 for prob, sol in zip(problems, relaxed):
                     current[prob.agent] = sol
                 if self.bargain.mode != "jacobi":
                     proposals = self._proposals(proposals, [current[i] for i in agents])
             proposals = self._proposals(proposals, current)
+            if nash:
+                current = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
-            change = np.abs(jhat - jhat_prev)
-            converged = np.all(change <= self.bargain.tolerance * np.maximum(1.0, np.abs(jhat_prev)))
-            sigma = self._update_sigma(sigma, d, jhat, neighbors)
+            converged = self._converged(jhat, jhat_prev, d if nash else None)
+            if not nash:
+                sigma = self._update_sigma(sigma, d, jhat, neighbors)
             jhat_prev = jhat
             if converged:
                 break
 
-        # 3. apply the first inputs of the final proposals
+        # 3. individual rationality: who would lose against its disagreement point flies that plan
+        fallbacks = np.zeros(n, bool)
+        if nash and iterations:
+            current, fallbacks = self._rational(k, states, u_prev, proposals, neighbors, sigma, current,
+                                                disagreement, d)
+            if fallbacks.any():
+                rows[-1] = self._log(k, iterations, current, sigma, d)
+
+        # 4. apply the first inputs of the final proposals
         inputs, failures, rejected = fleet.accept(states, current)
         self.last_step = StepProfiles(neighbors, disagreement, list(current))
         return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
                                 iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
                                 log=np.vstack(rows), info_age=fleet.info_age(), infeasible=fleet.slack[0],
-                                slack_m=fleet.slack[1], rejected=rejected)
+                                slack_m=fleet.slack[1], rejected=rejected, ir_fallbacks=int(fallbacks.sum()))
 
     # ---- pieces
     @staticmethod
@@ -193,6 +236,61 @@ class NBSDMPC:
         reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
         return bool(gap <= reach * 1.05)
 
+    def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+               neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution]) -> list[LocalSolution]:
+        """Every plan with its costs J, P, Jhat in the joint profile `proposals` (all drones' latest)."""
+        joint = self.fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False,
+                                    biased=self.bargain.bargaining != "nash")
+        return [self._evaluated(prob, sol) for prob, sol in zip(joint, plans)]
+
+    def _rational(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                  neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+                  disagreement: list[LocalSolution], d: np.ndarray) -> tuple[list[LocalSolution], np.ndarray]:
+        """The final plans made individually rational at the joint profile: every drone whose Jhat_i exceeds
+        d_i flies its disagreement plan; a drone that still loses after falling back (its neighbours' plans
+        changed) takes its neighbours back too, until nobody loses (at worst everyone flies the
+        disagreement profile, where Jhat = d exactly). The plans and who fell back."""
+        plans, back = list(plans), np.zeros(len(plans), bool)
+        slack = IR_TOL * np.maximum(1.0, np.abs(d))
+        while True:
+            lose = np.array([s.Jhat for s in plans]) > d + slack
+            new = lose & ~back
+            for i in np.flatnonzero(lose & back):
+                new[neighbors[i]] = True
+            new &= ~back
+            if not new.any():
+                return plans, back
+            back |= new
+            for i in np.flatnonzero(new):
+                plans[i] = disagreement[i]
+            proposals = self._proposals(proposals, [plans[i] for i in np.flatnonzero(new)])
+            plans = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans)
+
+    def _converged(self, jhat: np.ndarray, previous: np.ndarray, d: np.ndarray | None) -> bool:
+        """max_i |Jhat_i^p - Jhat_i^(p-1)| <= tolerance x scale_i: the seed rule's scale is max(1, |Jhat_i^(p-1)|);
+        the nash rule's the gain |d_i - Jhat_i^(p-1)| (floored as the weights'), as it bargains over gains,
+        which are small beside the costs."""
+        if d is None:
+            scale = np.maximum(1.0, np.abs(previous))
+        else:
+            scale = np.maximum(np.abs(d - previous), self.bargain.gain_floor * np.maximum(1.0, np.abs(d)))
+        return bool(np.all(np.abs(jhat - previous) <= self.bargain.tolerance * scale))
+
+    def _pair_weights(self, d: np.ndarray, jhat: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
+        """(N, M) the nash rule's weights 1 + g_i / g_j on drone i's penalty towards its neighbour in slot s
+        (module docstring): gains floored at gain_floor max(|d|, 1), ratios capped at weight_cap."""
+        gain = np.maximum(d - jhat, self.bargain.gain_floor * np.maximum(np.abs(d), 1.0))
+        owners, slots = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        weight = np.ones((self.fleet.n, self.fleet.M))
+        weight[owners, slots] = 1.0 + np.minimum(gain[owners] / gain[others], self.bargain.weight_cap)
+        return weight
+
+    @staticmethod
+    def _unweighted(prob: LocalProblem) -> LocalProblem:
+        """`prob` with every active pair penalty at weight 1: the problem whose J and P are the drone's costs."""
+        return replace(prob, neighbor_mask=(prob.neighbor_mask > 0).astype(float))
+
     def _evaluated(self, prob: LocalProblem, sol: LocalSolution) -> LocalSolution:
         """`sol` with J, P and Jhat of its plan in `prob` (another joint profile or penalty factor)."""
         if not sol.success:
@@ -205,9 +303,12 @@ class NBSDMPC:
         """Each proposal moves a fraction `relaxation` of the way from the previous plan to the new solution
         (inputs blended, then flown through the model, all drones at once): damps the period-2 oscillation
         of plain Jacobi iterations. relaxation = 1 takes the new solutions as they are; a failed solve keeps
-        the previous plan."""
+        the previous plan. Under the nash rule only drones that interact (a penalty in the previous or the new
+        plan) are blended: the step 1/2 is what makes a Jacobi sweep descend on an objective coupled in pairs,
+        and a drone coupled to no one takes its optimum."""
         out = [n if n.success else p for p, n in zip(previous, new)]
-        blend = [r for r, (p, n) in enumerate(zip(previous, new)) if n.success and p.success]
+        coupled = (lambda p, n: p.P > 1e-12 or n.P > 1e-12) if self.bargain.bargaining == "nash" else (lambda p, n: True)
+        blend = [r for r, (p, n) in enumerate(zip(previous, new)) if n.success and p.success and coupled(p, n)]
         if self.bargain.relaxation >= 1.0 or not blend:
             return out
         model, H = self.fleet.model, self.fleet.H
@@ -258,7 +359,7 @@ class NBSDMPC:
                                 np.full(n, jhat.sum()), np.full(n, nash)])
 
 
-def summarize(log: np.ndarray, rel_tol: float = 1e-9) -> dict:
+def summarize(log: np.ndarray, rel_tol: float = IR_TOL) -> dict:
     """Convergence figures of a bargaining log (rows of COLUMNS) for metrics and reports.
 
     - iterations per step (mean, max);

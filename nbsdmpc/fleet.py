@@ -370,8 +370,11 @@ class Fleet:
     # ---- problems and solutions
     def problems(self, k: int, states: np.ndarray, u_prev: np.ndarray, predictions: np.ndarray,
                  neighbors: list[np.ndarray], sigma_inv: np.ndarray, new_step: bool,
-                 agents: np.ndarray | None = None) -> list[LocalProblem]:
-        """The local problems of `agents` (default all) against the given neighbour predictions."""
+                 agents: np.ndarray | None = None, pair_weight: np.ndarray | None = None,
+                 biased: bool = True) -> list[LocalProblem]:
+        """The local problems of `agents` (default all) against the given neighbour predictions; `pair_weight`
+        (N, M) scales each neighbour's collision penalty (default 1; the Nash bargaining's weights);
+        `biased` = False leaves the neighbours where they are predicted (no right-hand shift)."""
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
         true_refs = self.reference.positions(times)  # (H, N, 3)
         refs = self.detours.apply(k, true_refs)
@@ -383,12 +386,13 @@ class Fleet:
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
         waypoints = self.reference.waypoints(times) if self.scenario.beta > 0 else None
         agents = np.arange(self.n) if agents is None else np.asarray(agents, int)
-        table = self._neighbor_table(predictions, neighbors, agents, true_refs)
+        table = self._neighbor_table(predictions, neighbors, agents, true_refs, biased)
+        mask = table["mask"] if pair_weight is None else table["mask"] * pair_weight
         out = []
         for i in agents:
             out.append(LocalProblem(
                 agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
-                p_ref=refs[:, i], neighbors=table["nbr"][i], neighbor_mask=table["mask"][i],
+                p_ref=refs[:, i], neighbors=table["nbr"][i], neighbor_mask=mask[i],
                 connect_mask=table["mask"][i] if self.settings.keep_connected else np.zeros(self.M),
                 obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
                 obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=table["offset"][i],
@@ -400,7 +404,7 @@ class Fleet:
         return out
 
     def _neighbor_table(self, predictions: np.ndarray, neighbors: list[np.ndarray], agents: np.ndarray,
-                        true_refs: np.ndarray) -> dict[str, np.ndarray]:
+                        true_refs: np.ndarray, biased: bool = True) -> dict[str, np.ndarray]:
         """The neighbour rows of every local problem at once, (N, M, ...) arrays by drone and neighbour slot:
         predictions as the radio delivered them and shifted by the right-hand rule, masks, stale-plan
         factors, planes (hard) and formation offsets; rows of drones not in `agents` stay empty."""
@@ -409,7 +413,7 @@ class Fleet:
         others = np.concatenate([*neighbors, np.zeros(0, int)])
         pick = np.isin(owners, agents)
         seen = predictions[others] if self.links is None else self.links.seen_pairs(owners, others, predictions)
-        nbr = self._biased(predictions[owners, 1:], seen[:, 1:])
+        nbr = self._biased(predictions[owners, 1:], seen[:, 1:]) if biased else seen[:, 1:]
         table = {"nbr": np.zeros((N, M, H, 3)), "mask": np.zeros((N, M)), "scale": np.ones((N, M)),
                  "normal": None, "lower": None, "offset": None}
         o, s = owners[pick], slots[pick]

@@ -123,7 +123,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
     logs = [i.log for i in infos if i.log is not None]
     if logs:
         from .bargaining import summarize
-        metrics.update(summarize(np.vstack(logs)))
+        metrics.update(summarize(np.vstack(logs)), ir_fallbacks=int(sum(i.ir_fallbacks for i in infos)))
     return metrics
 
 

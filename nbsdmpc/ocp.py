@@ -75,7 +75,7 @@ class LocalProblem:
     altitude: float
     p_ref: np.ndarray  # (H, 3)
     neighbors: np.ndarray  # (M, H, 3) predicted positions, unused rows anywhere
-    neighbor_mask: np.ndarray  # (M,) 1 = active collision term
+    neighbor_mask: np.ndarray  # (M,) weight of each collision term: 0 = unused, 1 = the seed's (nash: 1 + g_i/g_j)
     connect_mask: np.ndarray  # (M,) 1 = keep within d_com of this neighbour
     obstacles: np.ndarray  # (O, H, 3) obstacle centres over the horizon
     obstacle_radius: np.ndarray  # (O,)

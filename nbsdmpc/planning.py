@@ -50,6 +50,7 @@ class StepInfo:
     infeasible: int = 0  # hard constraints: drones whose committed plans came closer than d_safe (planes relaxed)
     slack_m: float = 0.0  # hard constraints: the largest separation given up by those relaxed planes (m)
     rejected: int = 0  # hard constraints: solved plans not safe against every drone in reach (fallback flown)
+    ir_fallbacks: int = 0  # NBS (nash rule): drones that would have lost by the bargain and flew their disagreement plan
 
 
 class Planner(Protocol):

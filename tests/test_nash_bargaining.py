@@ -1,0 +1,114 @@
+"""The nash bargaining rule: its pair weights, its outcome against the centralized NBS, individual
+rationality by construction, and the seed rule kept as it was."""
+
+import numpy as np
+import pytest
+
+from nbsdmpc import nash, scenario
+from nbsdmpc.bargaining import IR_TOL, NBSDMPC
+from nbsdmpc.convergence import RecordingNBS
+from nbsdmpc.simulate import simulate
+
+from .conftest import write
+from .test_bargaining import CROSSING
+from .test_convergence import THREE
+
+
+def _gaps(planner: RecordingNBS, sc) -> list[float]:
+    """Nash log-product gap (centralized NBS - distributed) at every recorded conflict step with something to
+    bargain for (some player's gain at the centralized NBS above 1e-3 of its disagreement cost)."""
+    model, sigma_inv = sc.make_model(), 1 / planner.settings.sigma
+    out = []
+    for rec in planner.records:
+        costs = nash.JointCosts(model, planner.shape, rec.problems, rec.profiles.neighbors)
+        dis, fin = rec.profiles.disagreement, rec.profiles.final
+        Jd, Pd = costs(np.array([s.states for s in dis]), np.array([s.inputs for s in dis]))
+        d = Jd + sigma_inv * Pd
+        fs, fi = np.array([s.states for s in fin]), np.array([s.inputs for s in fin])
+        Jf, Pf = costs(fs, fi)
+        B = nash.players(Pd)
+        central = nash.solve(costs, d, sigma_inv, B, fs, fi)
+        assert central.success, central.status
+        if np.max(d[B] - central.Jhat[B]) > 1e-3 * np.max(np.abs(d[B])):
+            out.append(central.log_product - nash.log_product(d, Jf + sigma_inv * Pf, B))
+    return out
+
+
+def test_pair_weights_follow_the_gain_ratio():
+    planner = NBSDMPC()
+    planner.configure(scenario.load("antipodal_circle"))
+
+    class Fleet:  # only what _pair_weights reads
+        n, M = 3, 2
+    planner.fleet = Fleet()
+    d = np.array([10.0, 10.0, 10.0])
+    jhat = np.array([8.0, 9.0, 10.0])  # gains 2, 1, 0 (floored at 1e-3 * 10)
+    weight = planner._pair_weights(d, jhat, [np.array([1, 2]), np.array([0]), np.array([0])])
+    np.testing.assert_allclose(weight[0], [1 + 2 / 1, 1 + 100.0])  # 2 / 0.01 = 200, capped at weight_cap
+    np.testing.assert_allclose(weight[1], [1 + 1 / 2, 1.0])  # the unused slot keeps weight 1 (masked anyway)
+    np.testing.assert_allclose(weight[2], [1 + 0.01 / 2, 1.0])
+
+
+def test_nash_rule_reaches_the_central_nbs_on_three_drones_and_the_seed_rule_does_not(tmp_path):
+    sc = scenario.load(write(tmp_path, THREE))
+    gaps = {}
+    for rule in ("nash", "seed"):
+        planner = RecordingNBS(True, workers=1, bargaining=rule)
+        result = simulate(sc, planner, n_steps=60, progress=False)
+        assert len(planner.records) >= 10, "the three drones never came into conflict"
+        gaps[rule] = _gaps(planner, sc)
+        if rule == "nash":
+            assert sum(i.ir_fallbacks for i in result.infos) == 0
+    # measured: nash median 0.008 over 28 steps (the distributed product within 0.8 % of the NBS's), p90 0.74;
+    # seed median 8.1 over 26
+    assert np.median(gaps["nash"]) <= 0.05, gaps["nash"]
+    assert np.median(gaps["seed"]) > 4 * np.median(gaps["nash"]), gaps
+
+
+def test_fallback_makes_every_outcome_individually_rational(tmp_path):
+    """Plain Jacobi (relaxation 1) overshoots where four drones cross: players that would lose fly their
+    disagreement plans (and pull their neighbours back while they still lose), so none loses."""
+    sc = scenario.load(write(tmp_path, CROSSING + "\n[planner.nbs]\nworkers = 1\n"))
+
+    class Watched(NBSDMPC):
+        def step(self, k, states, u_prev):
+            inputs, info = super().step(k, states, u_prev)
+            last = self.last_step
+            back = [i for i, (f, d) in enumerate(zip(last.final, last.disagreement)) if np.array_equal(f.inputs, d.inputs)]
+            fallbacks.append((info.ir_fallbacks, len(back)))
+            final = info.log[info.log[:, 1] == info.iterations]
+            losses.append(np.max((final[:, 4] - final[:, 7]) / np.maximum(1.0, np.abs(final[:, 7]))))
+            return inputs, info
+
+    fallbacks, losses = [], []
+    result = simulate(sc, Watched(workers=1, max_iterations=2, relaxation=1.0), n_steps=50, progress=False)
+    assert sum(f for f, _ in fallbacks) > 0, "nobody lost: the test no longer exercises the fallback"
+    assert all(back >= f for f, back in fallbacks)
+    assert max(losses) <= IR_TOL
+    from nbsdmpc.bargaining import summarize
+    assert summarize(np.vstack([i.log for i in result.infos]))["individual_rationality_share"] == 1.0
+
+
+@pytest.mark.parametrize("key,value,fragment", [
+    ("bargaining", '"nbs"', 'planner.nbs.bargaining: unknown value "nbs"'),
+    ("weight_cap", "0.0", "planner.nbs.weight_cap: expected a number > 0"),
+])
+def test_bad_rule_settings(tmp_path, key, value, fragment):
+    from nbsdmpc.errors import InputError
+    sc = scenario.load(write(tmp_path, THREE.replace("workers = 1\n", f"workers = 1\n{key} = {value}\n")))
+    with pytest.raises(InputError, match=fragment):
+        NBSDMPC().configure(sc)
+
+
+def test_seed_rule_is_unchanged(tmp_path):
+    """bargaining = "seed" flies what NBS-DMPC flew before the nash rule existed (values recorded with the
+    code of commit 2b220bb, whose only rule it was)."""
+    sc = scenario.load(write(tmp_path, THREE))
+    result = simulate(sc, NBSDMPC(workers=1, bargaining="seed"), n_steps=60, progress=False)
+    np.testing.assert_allclose(result.states[-1][:, :3], [[1.382606624, -6.053723328, -0.642835157],
+                                                          [-5.934047838, 1.829566929, -2.737217468],
+                                                          [4.551232526, 4.224327153, 1.451558976]], atol=1e-7)
+    log = np.vstack([i.log for i in result.infos])
+    assert len(log) == 453
+    assert log[:, 4].sum() == pytest.approx(221414.14356664277, rel=1e-9)  # sum of Jhat over every row
+    assert log[:, 6].sum() == pytest.approx(3.7243364972985242, rel=1e-9)  # sum of sigma
