@@ -81,14 +81,15 @@ def scaled_show(n: int) -> Scenario:
 
 def antipodal_table(n: int) -> dict:
     """The antipodal_circle table with n drones: the circle grown so the starts are >= 2 d_safe apart, the
-    workspace 60 m beyond it, the slots due after crossing the diameter at 8 m/s plus 5 s (>= 20 s), 20 s to settle."""
+    workspace 60 m beyond it, the slots due after crossing the diameter at 8 m/s plus 5 s (>= 20 s), then
+    max(20, N / 2) s to settle (measured at N = 100: 20 s left 84 of the drones still leaving the jam)."""
     raw = tomllib.loads(resolve(SWAP_SCENARIO).read_text())
     radius = max(50.0, n * 2 * raw["safety"]["d_safe"] / (2 * np.pi) * 1.05)
     raw["agents"] = {"count": n, "start": {"pattern": "circle", "radius": radius, "altitude": 100.0}}
     raw["show"][0]["formation"]["radius"] = radius
     raw["workspace"] = {"min": [-radius - 60, -radius - 60, 0.0], "max": [radius + 60, radius + 60, 200.0]}
     raw["show"][0]["at"] = max(20.0, 2 * radius / 8.0 + 5)
-    raw["duration"] = raw["show"][0]["at"] + 20.0
+    raw["duration"] = raw["show"][0]["at"] + max(20.0, 0.5 * n)  # the jam in the middle takes longer to clear
     return raw
 
 

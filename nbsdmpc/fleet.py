@@ -388,6 +388,7 @@ class Fleet:
         agents = np.arange(self.n) if agents is None else np.asarray(agents, int)
         table = self._neighbor_table(predictions, neighbors, agents, true_refs, biased)
         mask = table["mask"] if pair_weight is None else table["mask"] * pair_weight
+        box = self.boxes() if self.hard else None
         out = []
         for i in agents:
             out.append(LocalProblem(
@@ -400,8 +401,20 @@ class Fleet:
                 neighbor_scale=table["scale"][i], drift=self.drift[i] if self.settings.wind_estimate else None,
                 plane_normal=table["normal"][i], plane_lower=table["lower"][i],
                 committed=(self.plans.committed[2][i], self.plans.committed[0][i]) if self.hard else None,
+                box=(box[0][i], box[1][i]) if self.hard else None,
             ))
         return out
+
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) lower and upper corners every planned sample keeps to: the workspace tightened by the largest
+        deviation of the motion from the chord between two samples (so the box holds between samples too)
+        and the solver's buffer, widened per drone and axis to its committed plan where that plan is outside
+        (after wind or a drone starting at the edge), so the committed plan stays a feasible point."""
+        inset = self.delta_m + self.buffer
+        committed = self.plans.committed[1][:, 1:]  # (N, H, 3)
+        lower = np.minimum(np.asarray(self.scenario.workspace_min, float) + inset, committed.min(axis=1))
+        upper = np.maximum(np.asarray(self.scenario.workspace_max, float) - inset, committed.max(axis=1))
+        return lower, upper
 
     def _neighbor_table(self, predictions: np.ndarray, neighbors: list[np.ndarray], agents: np.ndarray,
                         true_refs: np.ndarray, biased: bool = True) -> dict[str, np.ndarray]:

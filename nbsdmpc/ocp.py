@@ -22,6 +22,11 @@ per-agent warm starts and the stall rule of `WarmStartedOCP`.
 The h = 0 tracking term of the seed is a constant (the current position) and is left out. Collision
 and obstacle terms use an inflated radius d_safe (1 + margin) so the exterior penalty pushes drones
 apart before the true limit is reached.
+
+With hard collision rows (`OCPShape.hard`) the plan also keeps every sample h = 1..H inside a box the
+problem carries (`LocalProblem.box`: the workspace tightened by the motion's deviation between samples,
+widened where the committed plan is outside it, `Fleet.boxes`), so the workspace holds in continuous time
+and the committed plan stays feasible; the workspace penalty stays, and is zero inside.
 """
 
 from __future__ import annotations
@@ -61,7 +66,7 @@ class OCPShape:
     v_ref: float = 1.0  # m/s, converts distance-to-waypoint into time-to-waypoint for the beta term
     solver: str = "ipopt"  # local solver: "ipopt" (LocalOCP) or "gn-sqp" (gn_sqp.GaussNewtonSQP)
     codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
-    hard: bool = False  # hard collision rows (separating planes, separation.py) and a terminal rest condition
+    hard: bool = False  # hard collision rows (separating planes, separation.py), workspace box rows, rest at the end
     plane_slots: int = 0  # hard: separating-plane rows for this many neighbours, then obstacles
 
 
@@ -91,6 +96,7 @@ class LocalProblem:
     plane_lower: np.ndarray | None = None  # (Mp, H, 2) hard rows: n . q >= lower at each interval's start and end
     committed: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: the committed plan's states (H+1, nx) and
     # inputs (H, nu), a feasible first guess
+    box: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: lower and upper corners (3,) every sample keeps to
 
 
 @dataclass(frozen=True)
@@ -209,6 +215,12 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
                 plane_rows.append(sum(map(len, lbg)) + np.arange(len(rows)))
                 lbg.append(np.zeros(len(rows)))
                 ubg.append(np.full(len(rows), np.inf))
+        if s.hard:  # the workspace box, tightened for the motion between samples (Fleet.boxes)
+            for a in range(3):
+                if ca.depends_on(pos[a], X[:, h + 1]):  # the unicycle's z is its fixed altitude
+                    g.append(ca.vertcat(pos[a] - p["box_lo"][a], p["box_hi"][a] - pos[a]))
+                    lbg.append(np.zeros(2))
+                    ubg.append(np.full(2, np.inf))
         J.add(p["p_ref"][:, h] - pos, weight=s.q)
         for j in range(M):
             rel = theta_inv * (pos - p["nbr"][j][:, h])
@@ -416,6 +428,9 @@ def _shift_duals(lam: np.ndarray, nx: int, nu: int, H: int) -> np.ndarray:
     return np.concatenate([np.vstack([X[1:], X[-1:]]).ravel(), np.vstack([U[1:], U[-1:]]).ravel()])
 
 
+UNBOUNDED = 1e9  # m: the box rows of a problem without a box never bind
+
+
 class _Params:
     """Layout of the parameter vector p: named symbolic slices and the matching numeric packing."""
 
@@ -424,7 +439,7 @@ class _Params:
         self.sizes = {
             "x0": nx, "u_prev": nu, "altitude": 1, "p_ref": 3 * H, "nbr": 3 * H * M, "nbr_mask": M,
             "conn_mask": M, "nbr_off": 3 * H * M, "waypoint": 3 * H, "obs": 3 * H * O, "obs_r": O, "obs_cyl": O, "obs_mask": O, "sigma_inv": 1,
-            "nbr_scale": M, "drift": 3, "plane_n": 3 * H * Mp, "plane_lo": 2 * H * Mp,
+            "nbr_scale": M, "drift": 3, "plane_n": 3 * H * Mp, "plane_lo": 2 * H * Mp, "box_lo": 3, "box_hi": 3,
         }
         self.vector = ca.SX.sym("p", sum(self.sizes.values()))
         self.symbols: dict = {}
@@ -458,4 +473,6 @@ class _Params:
             else np.asarray(prob.plane_normal, float).reshape(self.Mp, self.H, 3).ravel(),
             np.full(2 * self.H * self.Mp, -1.0) if prob.plane_lower is None or not self.Mp
             else np.asarray(prob.plane_lower, float).reshape(self.Mp, self.H, 2).ravel(),
+            np.full(3, -UNBOUNDED) if prob.box is None else prob.box[0],
+            np.full(3, UNBOUNDED) if prob.box is None else prob.box[1],
         ])

@@ -20,7 +20,7 @@ from nbsdmpc.safety import check_run
 from nbsdmpc.separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
 from nbsdmpc.simulate import simulate
 
-from .conftest import write
+from .conftest import TINY_DI, write
 
 DENSE = np.linspace(0.0, 1.0, 50)  # points per interval at which the chords are checked
 
@@ -513,19 +513,21 @@ def test_comm_loss_run_through_the_cli_is_safe(tmp_path):
 
 # ---------------------------------------------------------------- 4. the penalty ablation
 
-@pytest.mark.parametrize("name,M,terminal", [("unicycle", 3, 1), ("double_integrator", 2, 3)])
-def test_penalty_shape_has_no_plane_or_terminal_rows(name, M, terminal):
+@pytest.mark.parametrize("name,M,terminal,axes", [("unicycle", 3, 1, 2), ("double_integrator", 2, 3, 3)])
+def test_penalty_shape_has_no_plane_terminal_or_box_rows(name, M, terminal, axes):
     model = make_model(name, 0.1, {})
     H = 8
     shape = OCPShape(H, M, 0, 1.0, (0.1,) * model.nu, 5.0, 2.0, 0.2, 60.0, (-50.0,) * 3, (50.0,) * 3, hard=False)
     Mp = M + 2  # the plane rows have their own neighbour slots
     soft, hard = formulate(model, shape), formulate(model, dataclasses.replace(shape, hard=True, plane_slots=Mp))
-    assert len(hard.lbg) - len(soft.lbg) == Mp * (2 * H - 1) + terminal
-    # plane_n and plane_lo are the last slices of p: only the hard rows depend on them
+    assert len(hard.lbg) - len(soft.lbg) == Mp * (2 * H - 1) + terminal + 2 * axes * H  # box: both sides, h = 1..H
+    # plane_n, plane_lo, box_lo, box_hi are the last slices of p: only the hard rows depend on them
     assert soft.params.sizes["plane_n"] + soft.params.sizes["plane_lo"] == 0
-    assert ca.depends_on(hard.g, hard.params.vector[-5 * H * Mp:])
-    assert ca.jacobian(hard.g, hard.params.vector[-5 * H * Mp:]).nnz() == Mp * (2 * H - 1) * 4
-    assert list(hard.params.sizes)[-2:] == ["plane_n", "plane_lo"]
+    planes = hard.params.vector[-5 * H * Mp - 6:-6]
+    assert ca.depends_on(hard.g, planes) and not ca.depends_on(soft.g, soft.params.vector[-6:])
+    assert ca.jacobian(hard.g, planes).nnz() == Mp * (2 * H - 1) * 4
+    assert ca.jacobian(hard.g, hard.params.vector[-6:]).nnz() == 2 * axes * H
+    assert list(hard.params.sizes)[-4:] == ["plane_n", "plane_lo", "box_lo", "box_hi"]
 
 
 class Spy:
@@ -753,3 +755,24 @@ def test_central_plans_dropped_drones_as_the_braking_they_fly(tmp_path):
         states, _ = braking(model, x[1], u[1], sc.horizon)
         expected = model.positions(states[:, 0], np.full(sc.horizon + 1, sc.starts[1, 2]))
         np.testing.assert_allclose(result.infos[k].predictions[1], expected, atol=1e-6)
+
+
+def test_the_workspace_holds_between_samples_and_a_drone_at_its_edge_keeps_a_feasible_plan(tmp_path):
+    """Goals on the workspace's face: the soft box lets the drone overshoot it (5.4 mm, measured); the hard
+    box rows keep every sample delta inside, so the flight between samples stays in. A drone starting
+    closer to the face than delta keeps its committed plan feasible (its box is widened to it)."""
+    text = TINY_DI.replace("count = 4", "count = 2").replace(
+        'start = { pattern = "random", separation = 0.75 }',
+        'start = { pattern = "points", positions = [[-1.5, 0.0, 1.0], [1.999, 1.5, 1.0]] }').replace(
+        'formation = { pattern = "random", separation = 0.75 }',
+        'formation = { pattern = "points", positions = [[2.0, 0.0, 1.0], [-1.5, 1.5, 1.0]] }')
+    sc = scenario.load(write(tmp_path, text))
+    outside = {}
+    for collision in ("hard", "penalty"):
+        result = simulate(sc, make_planner("decentral", workers=1, collision=collision), progress=False)
+        metrics, report = rundir.write(result, tmp_path / collision)
+        outside[collision] = [v for v in report.violations if v.kind == "workspace"]
+        if collision == "hard":
+            assert metrics["solver_failures"] == 0 and metrics["failed_local_solves"] == 0
+            assert result.states[-1, :, 0].max() > 1.99  # the slot on the face is reached to within delta
+    assert outside["penalty"] and not outside["hard"]
