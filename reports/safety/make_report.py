@@ -161,7 +161,8 @@ def write_report(rows: list[dict]) -> None:
             "farther than goal_tolerance from their slot at the end; `infeasible` = drone-steps whose committed "
             "plans came closer than d_safe (planes relaxed, counted); `rejected` = solved plans the guard refused; "
             "`code` = the commit that ran the case ('–': run before that column existed, by code whose nbs "
-            "bargained by the seed rule).", ""]
+            "bargained by the seed rule, whose workspace was a soft penalty and whose antipodal N = 50 / 100 "
+            "cases settled for 20 s).", ""]
     body = table(rows)
     (HERE / "report.md").write_text("\n".join(head + body) + "\n")
     readme = HERE.parents[1] / "README.md"
@@ -187,8 +188,9 @@ def table(rows: list[dict]) -> list[str]:
     hard = [r for r in rows if "penalty" not in r["case"]]
     lines += ["", f"Hard-constraint cases: {len(hard)}, with a collision: "
               f"{sum(int(r['collision_pairs'] or 0) > 0 for r in hard)}; not arrived: "
-              f"{sum(int(r['deadlocked_drones'] or 0) > 0 for r in hard)}; not a success (any violation the checker "
-              f"finds, e.g. leaving the workspace, whose box is still a soft penalty): "
+              f"{sum(int(r['deadlocked_drones'] or 0) > 0 for r in hard)}; not a success (late drones, or any "
+              f"violation the checker finds, e.g. leaving the workspace, whose box was a soft penalty before the "
+              f"hard workspace rows): "
               f"{sum(str(r['success']) != 'True' for r in hard)}."]
     return lines
 
