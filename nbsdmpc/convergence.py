@@ -1,17 +1,20 @@
 """`nbsdmpc convergence`: how and how fast NBS-DMPC's bargaining converges (issue 7, seed 003).
 
 One closed-loop NBS-DMPC run per configuration, the configurations run in parallel worker processes:
-  - scaling: the scenario's own settings at every N of `agents`;
+  - scaling: the scenario's own settings at every N of `agents`, once per bargaining rule of `rules`
+    (the nash rule and seed 003's);
   - sensitivity: at N = `sensitivity_agents`, one setting at a time changed (sigma, tolerance epsilon,
     P_max, Jacobi / Gauss-Seidel). Without `sensitivity_agents` the scaling runs go first and the
     sensitivity runs use the smallest N whose scaling run had a conflict step (there is nothing to
-    bargain, so nothing to vary, elsewhere); the smallest N if none had one.
+    bargain, so nothing to vary, elsewhere); the smallest N if none had one. The ablation
+    "seed rule with sigma_update = fixed" (relaxed Jacobi without any bargaining rule) runs there too.
 From each run's bargaining log it measures the iterations per step, G(U^p) = sum_i Jhat_i^p against p
 (monotone or not, and by how much it rises), the Nash log-product of the bargaining players against p,
 individual rationality and sigma_i^p; safety comes from the continuous-time checker (`rundir.write`).
 For N <= `optimality_max_agents` it solves, at sampled steps with a conflict, the centralized NBS
 (`nbsdmpc.nash`) and the centralized MPC (`baselines.centralized`) from the same state, and compares
-their Nash products and sum_i J_i with the distributed result.
+their Nash products and sum_i J_i with the distributed result: the gap in Nash log-product, whether the
+centralized NBS Pareto-dominates the distributed outcome, and per configuration the median and p90 gap.
 
 A "conflict" step is one in which some drone has a positive penalty P_i at the disagreement point;
 only there is there anything to bargain about (elsewhere every drone flies its own optimum and the
@@ -42,6 +45,7 @@ from .simulate import simulate
 C = {name: i for i, name in enumerate(COLUMNS)}
 SEED_ITERATIONS = (5, 10)  # seed 003: "convergence occurred within 5-10 iterations per time step" (N = 100)
 REL_TOL = 1e-9  # rounding tolerance of "non-increasing" (as bargaining.summarize)
+BARGAIN_REL = 1e-3  # a conflict step is compared when some player gains > this x max |d| at the central NBS
 
 
 @dataclass(frozen=True)
@@ -54,11 +58,19 @@ class Config:
     tolerance: float
     max_iterations: int
     mode: str
+    bargaining: str = "nash"  # the rule (bargaining.RULES)
+    sigma_update: str = "normalized"  # the seed rule's sigma update
 
     @property
     def label(self) -> str:
-        return (f"N{self.n_agents}_sigma{self.sigma:g}_eps{self.tolerance:g}_P{self.max_iterations}_"
-                f"{self.mode}")
+        update = f"_{self.sigma_update}" if self.bargaining == "seed" and self.sigma_update != "normalized" else ""
+        return (f"{self.bargaining}{update}_N{self.n_agents}_sigma{self.sigma:g}_eps{self.tolerance:g}_"
+                f"P{self.max_iterations}_{self.mode}")
+
+    @property
+    def rule(self) -> str:
+        """The bargaining as the report names it."""
+        return self.bargaining + (f" ({self.sigma_update} σ)" if self.bargaining == "seed" else "")
 
 
 @dataclass(frozen=True)
@@ -75,6 +87,7 @@ class Study:
     sensitivity_agents: int | None  # None: the smallest N of `agents` whose scaling run had a conflict step
     samples: int = 5  # sampled steps for the figures and the optimality comparison
     optimality_max_agents: int = 10
+    rules: tuple[str, ...] = ("nash", "seed")  # bargaining rules of the scaling runs
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
     command: str = ""
@@ -85,11 +98,12 @@ class Study:
         planner = NBSDMPC()
         planner.configure(sc)
         return Config("scaling", n, planner.settings.sigma, planner.bargain.tolerance,
-                      planner.bargain.max_iterations, planner.bargain.mode)
+                      planner.bargain.max_iterations, planner.bargain.mode, planner.bargain.bargaining,
+                      planner.bargain.sigma_update)
 
     def scaling_configs(self) -> list[Config]:
-        """The scenario's own settings at every N of `agents`."""
-        return [self.baseline(n) for n in self.agents]
+        """The scenario's own settings at every N of `agents`, once per rule of `rules`."""
+        return [replace(self.baseline(n), bargaining=rule) for rule in self.rules for n in self.agents]
 
     def sensitivity_configs(self, n: int) -> list[Config]:
         """The one-at-a-time sensitivity runs at N = n (the baseline only if no scaling run has it)."""
@@ -101,6 +115,7 @@ class Study:
             for value in values:
                 if value != getattr(base, key):
                     out.append(replace(base, group=group, **{key: value}))
+        out.append(replace(base, group="sigma_update", bargaining="seed", sigma_update="fixed"))
         return out
 
 
@@ -159,17 +174,19 @@ def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     sc = scenario_mod.load(study.scenario, n_agents=config.n_agents, seed=study.seed)
     record = config.group == "scaling" and config.n_agents <= study.optimality_max_agents
     planner = RecordingNBS(record, sigma=config.sigma, tolerance=config.tolerance,
-                           max_iterations=config.max_iterations, mode=config.mode, workers=1)
+                           max_iterations=config.max_iterations, mode=config.mode, bargaining=config.bargaining,
+                           sigma_update=config.sigma_update, workers=1)
     result = simulate(sc, planner, n_steps=study.steps, progress=False)
     values, _ = rundir.write(result, out / "runs" / config.label)
     log = np.vstack([i.log for i in result.infos])
     times = np.array([i.compute_time_s for i in result.infos])
-    steps = step_rows(log, times, config)
+    steps = step_rows(log, times, config, planner.bargain.gain_floor)
     sampled = sample_steps(steps, study.samples)
     optimality = compare_optimality(sc, planner, study.samples, config.label) if planner.records else []
+    summary = summarize(steps, values, config, len(result.infos), optimality,
+                        sigma_floor_share(log, planner.bargain.sigma_min))
     return RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
-                     optimality, summarize(steps, values, config, len(result.infos)),
-                     time.perf_counter() - start)
+                     optimality, summary, time.perf_counter() - start)
 
 
 def _step_series(log: np.ndarray, k: int) -> np.ndarray:
@@ -180,8 +197,10 @@ def _step_series(log: np.ndarray, k: int) -> np.ndarray:
     return rows.reshape(-1, n, len(COLUMNS))
 
 
-def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
-    """Per control step: iterations, conflict, G trajectory figures, Nash product and rationality."""
+def step_rows(log: np.ndarray, times: np.ndarray, config: Config, gain_floor: float = 1e-3) -> list[dict]:
+    """Per control step: iterations, conflict, G trajectory figures, Nash product and rationality, and how much
+    the last iteration still moved the players' costs (max |Jhat^P - Jhat^(P-1)| over the gain, floored as
+    the nash rule's weights: a fixed-point residual in cost)."""
     out = []
     for k in np.unique(log[:, C["step"]]).astype(int):
         grid = _step_series(log, k)  # (p, agent, column)
@@ -196,6 +215,8 @@ def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
         d, jhat, P0 = grid[0, :, C["d"]], grid[-1, :, C["Jhat"]], grid[0, :, C["P"]]
         B = P0 > 1e-9
         rational = jhat <= d + REL_TOL * np.maximum(1.0, np.abs(d))
+        last = (np.abs(grid[-1, :, C["Jhat"]] - grid[-2, :, C["Jhat"]])
+                / np.maximum(np.abs(d - grid[-2, :, C["Jhat"]]), gain_floor * np.maximum(1.0, np.abs(d))))
         out.append({
             "config": config.label, "step": k, "iterations": int(grid.shape[0] - 1),
             "conflict": bool(B.any()), "players": int(B.sum()),
@@ -208,6 +229,7 @@ def step_rows(log: np.ndarray, times: np.ndarray, config: Config) -> list[dict]:
             "rational_share": float(rational.mean()),
             "players_rational_share": float(rational[B].mean()) if B.any() else float("nan"),
             "nash_players_final": _nash(d, jhat, B),
+            "last_change_rel": float(last[B].max()) if B.any() and grid.shape[0] > 1 else 0.0,
             "compute_time_s": float(times[k]) if k < len(times) else float("nan"),
         })
     return out
@@ -218,6 +240,12 @@ def _nash(d: np.ndarray, jhat: np.ndarray, B: np.ndarray) -> float:
     if not B.any():
         return float("nan")
     return float(np.log(np.maximum(d[B] - jhat[B], 1e-3)).sum())
+
+
+def sigma_floor_share(log: np.ndarray, sigma_min: float) -> float:
+    """Share of the drone-iterations p >= 1 whose sigma_i sits at its floor sigma_min (the seed rule's collapse)."""
+    rows = log[log[:, C["iteration"]] >= 1]
+    return float(np.mean(rows[:, C["sigma"]] <= sigma_min * (1 + 1e-9))) if len(rows) else float("nan")
 
 
 def sample_steps(steps: list[dict], samples: int) -> list[int]:
@@ -280,8 +308,12 @@ def compare_optimality(sc, planner: RecordingNBS, samples: int, label: str) -> l
         mpc_s = time.perf_counter() - t0
         ms = np.array([_rollout(model, x, u) for x, u in zip(rec.states, mpc.plans.inputs)])
         Jm, Pm = costs(ms, mpc.plans.inputs)
+        gap = central.log_product - nash.log_product(d, jhat_f, B)
         out.append({
             "config": label, "step": rec.k, "players": len(B), "central_nbs_success": central.success,
+            "gap": gap if np.isfinite(central.log_product) else float("nan"),
+            "bargain": bool(len(B) and np.max(d[B] - central.Jhat[B]) > BARGAIN_REL * np.max(np.abs(d[B]))),
+            "dominated": dominated(central.Jhat[B], jhat_f[B]),
             "central_nbs_status": central.status, "central_nbs_time_s": central.solve_time_s,
             "log_nash_distributed": nash.log_product(d, jhat_f, B),
             "log_nash_central_nbs": central.log_product,
@@ -297,6 +329,13 @@ def compare_optimality(sc, planner: RecordingNBS, samples: int, label: str) -> l
     return out
 
 
+def dominated(central: np.ndarray, distributed: np.ndarray) -> bool:
+    """Whether the centralized NBS Pareto-dominates the distributed outcome: no player worse off, one better
+    (both to 1e-6 relative)."""
+    tol = 1e-6 * np.maximum(1.0, np.abs(distributed))
+    return bool(len(central) and np.all(central <= distributed + tol) and np.any(central < distributed - tol))
+
+
 def _rollout(model, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     states = [np.asarray(x0, float)]
     for u in inputs:
@@ -304,7 +343,8 @@ def _rollout(model, x0: np.ndarray, inputs: np.ndarray) -> np.ndarray:
     return np.vstack(states)
 
 
-def summarize(steps: list[dict], values: dict, config: Config, n_steps: int) -> dict:
+def summarize(steps: list[dict], values: dict, config: Config, n_steps: int, optimality: list[dict] = (),
+              sigma_floor: float = float("nan")) -> dict:
     """The figures of one configuration for the report's tables."""
     it = np.array([r["iterations"] for r in steps])
     conflict = np.array([r["conflict"] for r in steps])
@@ -334,11 +374,26 @@ def summarize(steps: list[dict], values: dict, config: Config, n_steps: int) -> 
         "max_increase_rel": float(rel.max()) if len(rel) else 0.0,
         "median_increase_rel_violations": float(np.median(rel[~mono])) if (~mono).any() else float("nan"),
         "rational_share": share(ir), "players_rational_share": float(np.nanmean(pir)) if conflict.any() else float("nan"),
+        "sigma_floor_share": sigma_floor, "ir_fallbacks": values.get("ir_fallbacks", 0),
+        "last_change_rel_median_conflict": float(np.median([r["last_change_rel"] for r in steps if r["conflict"]]))
+        if conflict.any() else float("nan"),
+        **optimality_figures(optimality),
         "compute_time_per_step_s": values["compute_time_per_step_s"],
         "min_separation_m": values["min_separation_m"], "collision_rate_pct": values["collision_rate_pct"],
         "safety_violations": values["safety_violations"], "tracking_error_m": values["tracking_error_m"],
         "control_effort_mean": values["control_effort_mean"], "solver_failures": values["solver_failures"],
     }
+
+
+def optimality_figures(optimality: list[dict]) -> dict:
+    """Median and p90 Nash log-product gap to the centralized NBS over the compared steps with something to
+    bargain for (inf where a player did not gain), and the share the centralized NBS Pareto-dominates."""
+    rows = [o for o in optimality if o["bargain"] and o["central_nbs_success"]]
+    gaps = np.array([o["gap"] for o in rows], float)
+    return {"nbs_steps_compared": len(rows),
+            "nbs_gap_median": float(np.median(gaps)) if len(rows) else float("nan"),
+            "nbs_gap_p90": float(np.percentile(gaps, 90, method="higher")) if len(rows) else float("nan"),
+            "nbs_dominated_share": float(np.mean([o["dominated"] for o in rows])) if rows else float("nan")}
 
 
 # ---------------------------------------------------------------- the study (parent process)
@@ -444,7 +499,8 @@ def write_tables(runs: list[RunOutput], out: Path) -> None:
 def make_figures(runs: list[RunOutput], study: Study, out: Path) -> dict[str, str]:
     """The PNG figures; returns name -> file."""
     from . import convergence_plots as plots
-    scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
+    scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents
+               and r.config.bargaining == study.rules[0]]
     sens = sensitivity_runs(runs, study)
     made = {
         "iterations_histogram": plots.iterations_histogram({r.config.n_agents: r.steps for r in scaling},
@@ -464,14 +520,15 @@ def make_figures(runs: list[RunOutput], study: Study, out: Path) -> dict[str, st
 def sensitivity_runs(runs: list[RunOutput], study: Study) -> list[RunOutput]:
     """The baseline at N = sensitivity_agents, then the one-at-a-time changes."""
     n = study.sensitivity_agents
-    return ([r for r in runs if r.config.group == "scaling" and r.config.n_agents == n]
-            + [r for r in runs if r.config.group != "scaling"])
+    return ([r for r in runs if r.config.group == "scaling" and r.config.n_agents == n
+             and r.config.bargaining == study.rules[0]] + [r for r in runs if r.config.group != "scaling"])
 
 
 def setting(config: Config, study: Study) -> str:
     """What a sensitivity run changed, e.g. "σ = 0.003"."""
     names = {"sigma": ("σ", config.sigma), "tolerance": ("ε", config.tolerance),
-             "max_iterations": ("P_max", config.max_iterations), "mode": ("mode", config.mode)}
+             "max_iterations": ("P_max", config.max_iterations), "mode": ("mode", config.mode),
+             "sigma_update": ("rule", config.rule)}
     if config.group == "scaling":
         return "baseline"
     name, value = names[config.group]
@@ -513,6 +570,7 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
         "bargaining stops after p = 1 (nothing changed).", "",
     ]
     lines += _section_reading(scaling, sensitivity_runs(runs, study), study)
+    lines += _section_bargain(scaling, study)
     lines += _section_interaction(scaling)
     lines += _section_iterations(scaling, figures)
     lines += _section_monotone(scaling, figures)
@@ -527,16 +585,37 @@ def _table(header: list[str], rows: list[list[str]]) -> list[str]:
             + ["| " + " | ".join(r) + " |" for r in rows] + [""])
 
 
+def _section_bargain(scaling: list[RunOutput], study: Study) -> list[str]:
+    """The bargaining measured as bargaining: distance to the centralized NBS, dominance, rationality, σ."""
+    rows = [[r.config.rule, str(r.config.n_agents), str(s["conflict_steps"]), str(s["nbs_steps_compared"]),
+             _f(s["nbs_gap_median"], "{:.3f}"), _f(s["nbs_gap_p90"], "{:.3f}"),
+             _f(100 * s["nbs_dominated_share"], "{:.0f} %"), _f(100 * s["players_rational_share"], "{:.1f} %"),
+             str(s["ir_fallbacks"]), _f(100 * s["sigma_floor_share"], "{:.1f} %"),
+             _f(s["iterations_median_conflict"], "{:g}"), _f(s["last_change_rel_median_conflict"], "{:.2g}")]
+            for r in scaling for s in [r.summary]]
+    return ["## The bargaining against the centralized NBS", "",
+            f"Per run: Nash log-product gap = log NP(centralized NBS) − log NP(distributed) at up to {study.samples} "
+            f"sampled conflict steps (N ≤ {study.optimality_max_agents}) where some player can gain more than "
+            f"{BARGAIN_REL:g} of its disagreement cost (0: the outcome is the NBS; 0.1: its product is 90 % of the "
+            "NBS's; ∞: a player did not gain); dominated = the centralized NBS leaves no player worse off and "
+            "one better; IR = players with Ĵ_i ≤ d_i at the end (conflict steps); fallbacks = drone-steps that "
+            "flew their disagreement plan to stay individually rational (nash rule); σ at floor = "
+            "drone-iterations p ≥ 1 at σ_min; last change = median over conflict steps of the players' largest "
+            "|Ĵ^P − Ĵ^(P−1)| relative to their gain, how far from a fixed point the bargaining stopped.", ""] + _table(
+        ["rule", "N", "conflict steps", "compared", "gap median", "gap p90", "dominated", "IR (players)",
+         "fallbacks", "σ at floor", "iterations median (conflict)", "last change"], rows)
+
+
 def _section_interaction(scaling: list[RunOutput]) -> list[str]:
-    rows = [[str(r.config.n_agents), str(s["steps"]), str(s["conflict_steps"]),
+    rows = [[r.config.rule, str(r.config.n_agents), str(s["steps"]), str(s["conflict_steps"]),
              _f(100 * s["conflict_steps"] / max(s["steps"], 1), "{:.1f} %"), str(s["player_steps"])]
             for r in scaling for s in [r.summary]]
     return ["## How often the drones interact", ""] + _table(
-        ["N", "steps", "conflict steps", "share", "player-steps (Σ |B|)"], rows)
+        ["rule", "N", "steps", "conflict steps", "share", "player-steps (Σ |B|)"], rows)
 
 
 def _section_iterations(scaling: list[RunOutput], figures: dict) -> list[str]:
-    rows = [[str(r.config.n_agents), _f(s["iterations_mean"], "{:.2f}"), _f(s["iterations_median"], "{:g}"),
+    rows = [[r.config.rule, str(r.config.n_agents), _f(s["iterations_mean"], "{:.2f}"), _f(s["iterations_median"], "{:g}"),
              str(s["iterations_max"]), _f(s["iterations_mean_conflict"], "{:.2f}"),
              _f(s["iterations_median_conflict"], "{:g}"), _f(100 * s["at_cap_share_conflict"], "{:.1f} %"),
              _f(s["compute_time_per_step_s"], "{:.3f}")]
@@ -544,7 +623,7 @@ def _section_iterations(scaling: list[RunOutput], figures: dict) -> list[str]:
     lines = ["## Iterations to converge per control step", "",
              "Seed 003: 5–10 iterations per step for 100 drones. Converged means max_i |Ĵ_i^p − Ĵ_i^(p−1)| ≤ ε "
              "max(1, |Ĵ_i^(p−1)|); a step that reaches P_max stops there unconverged (or converged at P_max).", ""]
-    lines += _table(["N", "mean", "median", "max", "mean (conflict)", "median (conflict)",
+    lines += _table(["rule", "N", "mean", "median", "max", "mean (conflict)", "median (conflict)",
                      "at P_max (conflict)", "s / step"], rows)
     lines += [f"![iterations]({figures['iterations_histogram']})", "",
               f"![iterations vs N]({figures['iterations_vs_n']})", ""]
@@ -552,7 +631,7 @@ def _section_iterations(scaling: list[RunOutput], figures: dict) -> list[str]:
 
 
 def _section_monotone(scaling: list[RunOutput], figures: dict) -> list[str]:
-    rows = [[str(r.config.n_agents), _f(100 * s["monotone_share"], "{:.1f} %"),
+    rows = [[r.config.rule, str(r.config.n_agents), _f(100 * s["monotone_share"], "{:.1f} %"),
              _f(100 * s["monotone_share_conflict"], "{:.1f} %"), str(s["violating_steps"]),
              _f(s["max_increase"], "{:.4g}"), _f(100 * s["max_increase_rel"], "{:.3g} %"),
              _f(100 * s["median_increase_rel_violations"], "{:.3g} %"), str(s["G_rises"]),
@@ -562,7 +641,7 @@ def _section_monotone(scaling: list[RunOutput], figures: dict) -> list[str]:
              "Seed 003 claims G(U^(p+1)) ≤ G(U^p) − η Σ_i ‖u_i^(p+1) − u_i^p‖² (Lyapunov argument). Measured "
              "over iterations 0..last of every step, with a rounding tolerance of 1e-9 relative; an increase "
              "is any rise of G from one iteration to the next, its relative size is against max(1, G^(p−1)).", ""]
-    lines += _table(["N", "monotone (all steps)", "monotone (conflict steps)", "steps with an increase",
+    lines += _table(["rule", "N", "monotone (all steps)", "monotone (conflict steps)", "steps with an increase",
                      "largest increase", "largest increase (relative)", "median relative increase (violating)",
                      "rises (iterations)", "rises not explained by σ alone", "Σ rise from σ", "Σ rise from plans"],
                     rows)
@@ -574,12 +653,12 @@ def _section_monotone(scaling: list[RunOutput], figures: dict) -> list[str]:
 
 
 def _section_nash(scaling: list[RunOutput], figures: dict) -> list[str]:
-    rows = [[str(r.config.n_agents), _f(100 * s["rational_share"], "{:.2f} %"),
+    rows = [[r.config.rule, str(r.config.n_agents), _f(100 * s["rational_share"], "{:.2f} %"),
              _f(100 * s["players_rational_share"], "{:.2f} %")] for r in scaling for s in [r.summary]]
     lines = ["## Nash log-product, individual rationality, σ_i", "",
              "Individual rationality: the final Ĵ_i ≤ d_i (up to 1e-9 relative), over all drone-steps and over "
              "the players of conflict steps (mean of per-step shares).", ""]
-    lines += _table(["N", "Ĵ_i ≤ d_i (all drone-steps)", "Ĵ_i ≤ d_i (players, conflict steps)"], rows)
+    lines += _table(["rule", "N", "Ĵ_i ≤ d_i (all drone-steps)", "Ĵ_i ≤ d_i (players, conflict steps)"], rows)
     lines += [f"![Nash product]({figures['nash_vs_iteration']})", "",
               "Nash log-product of the players Σ_{i∈B} log max(d_i − Ĵ_i^p, 1e-3) (the planner's gain floor) "
               "at the sampled steps; at p = 0 every gain is zero.", "",
@@ -598,7 +677,7 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
              "right-hand shift), so d and Ĵ differ slightly from the planner's log. Nash gap = "
              "log NP(central NBS) − log NP(distributed) (0: the distributed result is the NBS); Pareto gap = "
              "(Σ J_i distributed − Σ J_i centralized MPC) / Σ J_i centralized MPC.", ""]
-    rows = [(r.config.n_agents, o) for r in scaling for o in r.optimality]
+    rows = [(f"{r.config.rule}, N = {r.config.n_agents}", o) for r in scaling for o in r.optimality]
     if not rows:
         return lines + [_no_optimality(scaling, study), ""]
     table = []
@@ -612,7 +691,7 @@ def _section_optimality(scaling: list[RunOutput], study: Study) -> list[str]:
                       _f(o["sum_J_central_nbs"], "{:.1f}"), _f(o["sum_J_central_mpc"], "{:.1f}"),
                       _f(100 * pareto, "{:+.2f} %"), o["central_nbs_status"],
                       _f(o["central_nbs_time_s"], "{:.2f}")])
-    lines += _table(["N", "step", "|B|", "players gaining (distr.)", "log NP distr.", "log NP central NBS",
+    lines += _table(["run", "step", "|B|", "players gaining (distr.)", "log NP distr.", "log NP central NBS",
                      "Nash gap", "log NP central MPC", "Σ J disagr.", "Σ J distr.", "Σ J central NBS",
                      "Σ J central MPC", "Pareto gap", "central NBS status", "central NBS s"], table)
     finite = [o["log_nash_central_nbs"] - o["log_nash_distributed"] for _, o in rows
@@ -672,7 +751,7 @@ def _section_reading(scaling: list[RunOutput], sens: list[RunOutput], study: Stu
     text = ["## Reading", ""]
     for r in scaling:
         s = r.summary
-        line = (f"- N = {s['n_agents']}: {s['conflict_steps']} of {s['steps']} steps had a conflict. ")
+        line = (f"- {r.config.rule}, N = {s['n_agents']}: {s['conflict_steps']} of {s['steps']} steps had a conflict. ")
         if s["conflict_steps"]:
             line += (f"There the bargaining took {s['iterations_mean_conflict']:.2f} iterations on average "
                      f"(max {s['iterations_max']}, {100 * s['at_cap_share_conflict']:.0f} % stopped at "

@@ -38,15 +38,21 @@ def test_study_end_to_end_on_tiny_scenario(tmp_path):
     assert code == 0
     text = (out / "convergence.md").read_text()
     for heading in ("Iterations to converge", "monotonically non-increasing", "individual rationality",
-                    "centralized NBS", "Sensitivity"):
+                    "centralized NBS", "Sensitivity", "The bargaining against the centralized NBS"):
         assert heading in text
     for figure in ("iterations_histogram", "iterations_vs_n", "g_vs_iteration", "nash_vs_iteration", "sigma",
                    "sensitivity"):
         assert (out / f"{figure}.png").stat().st_size > 1000
     summary = read(out / "summary.csv")
-    assert [r["group"] for r in summary] == ["scaling", "sigma", "mode"]  # baseline, sigma 0.03, gauss-seidel
+    # both rules at the scaling N, then sigma 0.03, gauss-seidel and the seed rule with a fixed sigma
+    assert [(r["group"], r["bargaining"]) for r in summary] == [
+        ("scaling", "nash"), ("scaling", "seed"), ("sigma", "nash"), ("mode", "nash"), ("sigma_update", "seed")]
+    assert summary[4]["sigma_update"] == "fixed"
+    for row in summary[:2]:  # the scaling runs are compared with the centralized NBS
+        assert int(row["nbs_steps_compared"]) >= 1 and row["nbs_gap_median"] != "nan"
+    assert float(summary[0]["sigma_floor_share"]) == 0.0  # the nash rule keeps the game's sigma
     steps = read(out / "steps.csv")
-    assert len(steps) == 3 * 40
+    assert len(steps) == 5 * 40
     base = [r for r in steps if r["config"] == summary[0]["label"]]
     conflict = [r for r in base if r["conflict"] == "True"]
     assert conflict and max(int(r["iterations"]) for r in conflict) >= 2  # the swap made them bargain
@@ -113,12 +119,13 @@ def test_study_without_sensitivity_agents_runs_it_after_the_scaling_runs(tmp_pat
     path = write(tmp_path, LANES)
     study = convergence.Study(scenario=str(path), agents=(2,), sigmas=(0.01, 0.03), tolerances=(1e-3,),
                               max_iterations=(10,), modes=("jacobi",), steps=20, sensitivity_agents=None,
-                              samples=2, workers=2)
+                              samples=2, workers=2, rules=("nash",))
     out = tmp_path / "study"
     convergence.run(study, out, progress=False)
     summary = read(out / "summary.csv")
     assert [(r["group"], r["n_agents"], r["sigma"]) for r in summary] == [("scaling", "2", "0.01"),
-                                                                         ("sigma", "2", "0.03")]
+                                                                         ("sigma", "2", "0.03"),
+                                                                         ("sigma_update", "2", "0.01")]
     assert all(r["conflict_steps"] == "0" for r in summary)
     text = (out / "convergence.md").read_text()
     assert "Sensitivity runs at N = 2: no scaling run had a conflict step, so the smallest N" in text
