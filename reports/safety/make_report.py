@@ -3,7 +3,8 @@
     python reports/safety/make_report.py [--only PREFIX] [--processes 2] [--report-only]
 
 Runs each case once (resumable: a case with a row in the committed results.csv, or whose
-runs/<case>/metrics.json exists, is read, not re-run; --rerun REGEX runs the cases it matches again),
+runs/<case>/metrics.json exists, is read, not re-run; --rerun REGEX runs the cases it matches again, and
+until each finishes the report keeps its old row),
 two at a time in separate processes (each run serial: Ipopt must not share a process between threads),
 and writes results.csv and report.md here. Cases: every built-in scenario with nbs and decentral at its
 default size, and with central where N <= 20; antipodal_circle at N = 20 with both local solvers and right_hand_bias 0 / 0.1, with 5 cm
@@ -20,10 +21,11 @@ import csv
 import json
 import os
 import re
+import shutil
 import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
@@ -222,14 +224,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rerun", default=None, help="run again the finished cases whose name matches this regex")
     parser.add_argument("--report-only", action="store_true", help="write the report from the finished runs")
     args = parser.parse_args(argv)
-    rows = {case: row for case, row in finished().items()
-            if args.rerun is None or not re.search(args.rerun, case)}
-    todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only) and c[0] not in rows]
+    rows = finished()
+    rerun = {case for case in rows if args.rerun is not None and re.search(args.rerun, case)}
+    todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only)
+                                        and (c[0] not in rows or c[0] in rerun)]
+    for case, *_ in todo:  # a case run again starts from scratch
+        shutil.rmtree(RUNS / case, ignore_errors=True)
     with ProcessPoolExecutor(max(args.processes, 1)) as pool:
         futures = {pool.submit(run_case, *c): c[0] for c in todo}
-        for future, case in futures.items():
+        for future in as_completed(futures):  # the report is rewritten as each case finishes: an interrupted
+            case = futures[future]            # study keeps what it ran, the old rows of the rest
             rows[case] = future.result()
             print(f"{case}: {rows[case]}", flush=True)
+            write_report([rows[c[0]] for c in cases() if c[0] in rows])
     write_report([rows[c[0]] for c in cases() if c[0] in rows])
     return 0
 
