@@ -1,6 +1,6 @@
 """Safety of the hard collision constraints (issue 16): every case judged by the continuous-time checker.
 
-    python reports/safety/make_report.py [--only PREFIX] [--processes 2] [--report-only]
+    python reports/safety/make_report.py [--only PREFIX] [--processes 2] [--rerun REGEX] [--stale] [--report-only]
 
 Runs each case once (resumable: a case with a row in the committed results.csv, or whose
 runs/<case>/metrics.json exists, is read, not re-run; --rerun REGEX runs the cases it matches again, and
@@ -222,10 +222,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", default="", help="run only the cases whose name starts with this")
     parser.add_argument("--processes", type=int, default=2)
     parser.add_argument("--rerun", default=None, help="run again the finished cases whose name matches this regex")
+    parser.add_argument("--stale", action="store_true", help="run again the cases run before the commit column")
     parser.add_argument("--report-only", action="store_true", help="write the report from the finished runs")
     args = parser.parse_args(argv)
     rows = finished()
-    rerun = {case for case in rows if args.rerun is not None and re.search(args.rerun, case)}
+    rerun = {case for case, row in rows.items() if (args.rerun is not None and re.search(args.rerun, case))
+             or (args.stale and not row.get("commit"))}
     todo = [] if args.report_only else [c for c in cases() if c[0].startswith(args.only)
                                         and (c[0] not in rows or c[0] in rerun)]
     for case, *_ in todo:  # a case run again starts from scratch
