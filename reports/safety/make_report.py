@@ -140,14 +140,19 @@ def run_case(case: str, source, planner: str, overrides: dict) -> dict:
 
 
 def commit() -> str:
-    """The short git commit of the code that runs (with -dirty for uncommitted changes), '' outside git."""
+    """The short git commit of the code that runs (-dirty when the package or this script has uncommitted
+    changes; the study's own outputs do not count), '' outside git."""
     import subprocess
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", *args], cwd=HERE, capture_output=True, text=True, check=True).stdout.strip()
     try:
-        rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=HERE, capture_output=True, text=True,
-                             check=True).stdout.strip()
+        rev = git("rev-parse", "--short", "HEAD")
+        dirty = git("status", "--porcelain", "--", str(HERE.parents[1] / "nbsdmpc"), str(HERE.parents[1] / "baselines"),
+                    str(Path(__file__).resolve()))
     except (OSError, subprocess.CalledProcessError):
         return ""
-    return rev
+    return rev + ("-dirty" if dirty else "")
 
 
 def write_report(rows: list[dict]) -> None:
