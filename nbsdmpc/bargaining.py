@@ -156,7 +156,8 @@ class NBSDMPC:
         solve_s += [s.solve_time_s for s in current]
         failed += sum(not s.success for s in current)
         proposals = self._proposals(predictions, current)
-        current = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
+        evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
+        last, current = (proposals, evaluated), list(evaluated)
         d = np.array([s.Jhat for s in current])  # d_i
         disagreement = list(current)
         rows = [self._log(k, 0, current, sigma, d)]
@@ -168,7 +169,7 @@ class NBSDMPC:
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
             order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
             for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
-                agents = agents[[self._affected(i, current[i], proposals, neighbors) for i in agents]]
+                agents = self._affected(agents, current, proposals, neighbors)
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
                                           biased=not nash)
                 solved = fleet.solve(problems)
@@ -185,7 +186,8 @@ class NBSDMPC:
                     proposals = self._proposals(proposals, [current[i] for i in agents])
             proposals = self._proposals(proposals, current)
             if nash:
-                current = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
+                evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
+                last, current = (proposals, evaluated), list(evaluated)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
             converged = self._converged(jhat, jhat_prev, d if nash else None)
@@ -221,27 +223,59 @@ class NBSDMPC:
                 out[s.agent] = s.positions
         return out
 
-    def _affected(self, i: int, plan: LocalSolution, proposals: np.ndarray, neighbors: list[np.ndarray]) -> bool:
-        """Whether drone i must solve again. Not when its plan has zero penalty and stays farther than the
-        penalty's reach from every neighbour's proposal: then its NLP is unchanged near the plan (P and its
-        gradient vanish there, so sigma does not matter either) and the plan is still its optimum."""
+    def _gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
+        """(N,) each plan's closest scaled distance to its neighbours' proposals over t = 1..H (inf: none)."""
+        owners, _ = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        own = np.array([s.positions[1:] for s in plans])[owners]
+        scale = np.array([1.0, 1.0, 1.0 / self.fleet.scenario.downwash])
+        gaps = np.full(len(plans), np.inf)
+        np.minimum.at(gaps, owners, np.linalg.norm((proposals[others, 1:] - own) * scale, axis=2).min(axis=1, initial=np.inf))
+        return gaps
+
+    def _neighbors_matter(self) -> bool:
+        """Whether a plan's costs can depend on its neighbours beyond the collision penalty's reach."""
         fleet = self.fleet
-        if not plan.success or plan.P > 1e-12 or fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
-            return True
-        nb = neighbors[i]
-        if len(nb) == 0:
-            return False
-        scale = np.array([1.0, 1.0, 1.0 / fleet.scenario.downwash])
-        gap = np.linalg.norm((proposals[nb, 1:] - plan.positions[None, 1:]) * scale, axis=2).min()
+        return fleet.settings.keep_connected or fleet.scenario.q_formation > 0 or fleet.links is not None
+
+    def _affected(self, agents: np.ndarray, plans: list[LocalSolution], proposals: np.ndarray,
+                  neighbors: list[np.ndarray]) -> np.ndarray:
+        """The drones of `agents` that must solve again. Not one whose plan has zero penalty and stays farther
+        than the penalty's reach from every neighbour's proposal: then its NLP is unchanged near the plan (P and
+        its gradient vanish there, so sigma does not matter either) and the plan is still its optimum."""
+        fleet = self.fleet
+        if fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
+            return agents
         reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
-        return bool(gap <= reach * 1.05)
+        gaps = self._gaps(plans, proposals, neighbors)
+        again = [not plans[i].success or plans[i].P > 1e-12 or gaps[i] <= reach * 1.05 for i in agents]
+        return agents[np.array(again, bool)] if len(agents) else agents
 
     def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
-               neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution]) -> list[LocalSolution]:
-        """Every plan with its costs J, P, Jhat in the joint profile `proposals` (all drones' latest)."""
-        joint = self.fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False,
+               neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+               last: tuple[np.ndarray, list[LocalSolution]] | None = None) -> list[LocalSolution]:
+        """Every plan with its costs J, P, Jhat in the joint profile `proposals` (all drones' latest). With
+        `last` = (proposals, plans) of an earlier call in this step (same sigma), only the drones whose plan
+        or whose own or a neighbour's proposal changed since are evaluated again: the others' costs are
+        those of the same plan in the same problem. Nor is a plan with P = 0 farther than the penalty's
+        reach from every neighbour's proposal: its J does not involve the neighbours and its P stays 0."""
+        dirty = np.ones(len(plans), bool)
+        if last is not None:
+            moved = np.any(proposals != last[0], axis=(1, 2))
+            dirty = np.array([plan is not before or moved[i] or moved[nb].any()
+                              for i, (plan, before, nb) in enumerate(zip(plans, last[1], neighbors))])
+        if not self._neighbors_matter():  # J ignores the neighbours; P = 0 stays 0 beyond the penalty's reach
+            reach = self.fleet.scenario.d_safe * (1 + self.fleet.settings.margin)
+            dirty &= ~(np.array([s.success and s.P == 0.0 for s in plans]) & (self._gaps(plans, proposals, neighbors) > reach))
+        agents = np.flatnonzero(dirty)
+        if not len(agents):
+            return list(plans)
+        joint = self.fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents,
                                     biased=self.bargain.bargaining != "nash")
-        return [self._evaluated(prob, sol) for prob, sol in zip(joint, plans)]
+        out = list(plans)
+        for prob in joint:
+            out[prob.agent] = self._evaluated(prob, plans[prob.agent])
+        return out
 
     def _rational(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                   neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
@@ -250,7 +284,7 @@ class NBSDMPC:
         d_i flies its disagreement plan; a drone that still loses after falling back (its neighbours' plans
         changed) takes its neighbours back too, until nobody loses (at worst everyone flies the
         disagreement profile, where Jhat = d exactly). The plans and who fell back."""
-        plans, back = list(plans), np.zeros(len(plans), bool)
+        evaluated, plans, back = list(plans), list(plans), np.zeros(len(plans), bool)
         slack = IR_TOL * np.maximum(1.0, np.abs(d))
         while True:
             lose = np.array([s.Jhat for s in plans]) > d + slack
@@ -263,8 +297,10 @@ class NBSDMPC:
             back |= new
             for i in np.flatnonzero(new):
                 plans[i] = disagreement[i]
+            last = (proposals, evaluated)
             proposals = self._proposals(proposals, [plans[i] for i in np.flatnonzero(new)])
-            plans = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans)
+            evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
+            plans = list(evaluated)
 
     def _converged(self, jhat: np.ndarray, previous: np.ndarray, d: np.ndarray | None) -> bool:
         """max_i |Jhat_i^p - Jhat_i^(p-1)| <= tolerance x scale_i: the seed rule's scale is max(1, |Jhat_i^(p-1)|);

@@ -40,7 +40,7 @@ ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or sa
     ("one process (workers = 1)", {"workers": 1}),
     ("Ipopt (solver = ipopt; the default before GN-SQP)", {"solver": "ipopt"}),
     ("Ipopt, tol 1e-4 (default 1e-6)", {"solver": "ipopt", "tol": 1e-4}),
-    ("GN-SQP compiled (codegen = true)", {"codegen": True}),
+    ("GN-SQP in CasADi's virtual machine (codegen = off)", {"codegen": "off"}),
     ("penalty only (collision = penalty; the default before the hard constraints)", {"collision": "penalty"}),
 )
 
@@ -165,8 +165,8 @@ def cases(settings: BenchSettings) -> list[tuple]:
 
 
 def _available(options: dict) -> bool:
-    """False for a codegen ablation on a machine without a C compiler."""
-    return not options.get("codegen") or compiler() is not None
+    """False for a compiled ablation on a machine without a C compiler."""
+    return options.get("codegen") != "on" or compiler() is not None
 
 
 def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) -> dict:

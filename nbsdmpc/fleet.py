@@ -28,6 +28,8 @@ from .scenario import Scenario
 from .separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
+CODEGEN_RULES = ("auto", "on", "off")  # auto: on when a C compiler exists and the run is long (AUTO_CODEGEN_DRONE_STEPS)
+AUTO_CODEGEN_DRONE_STEPS = 20_000  # drones x steps from which a compile (~5 s once per shape) pays for itself
 COLLISION_RULES = ("hard", "penalty")  # hard planes + comfort penalty (default), or the seed's penalty only
 
 
@@ -45,7 +47,7 @@ class LocalSettings:
     max_iter: int = 200  # iterations per local solve (Ipopt or GN-SQP)
     tol: float = 1e-6  # Ipopt tolerance
     solver: str = "gn-sqp"  # local solver: "gn-sqp" (Gauss-Newton SQP with DAQP, nbsdmpc/gn_sqp.py) or "ipopt"
-    codegen: bool = False  # gn-sqp: compile its functions with the C compiler (once per shape, cached on disk)
+    codegen: str = "auto"  # gn-sqp: compile its functions with the C compiler: on | off | auto (CODEGEN_RULES)
     workers: int = 0  # worker processes (Ray actors); 0 = one per core, 1 = serial in this process
     executor: str = "local"  # local | ray (nbsdmpc.parallel)
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
@@ -57,6 +59,8 @@ class LocalSettings:
     def from_table(cls, table: dict, where: str, extra: dict | None = None) -> tuple["LocalSettings", dict]:
         """Validate a [planner.NAME] table; `extra` holds planner-specific keys and their defaults."""
         extra = dict(extra or {})
+        if isinstance(table.get("codegen"), bool):  # codegen = true / false, as before "auto" existed
+            table = {**table, "codegen": "on" if table["codegen"] else "off"}
         own_defaults = {f: getattr(cls, f) for f in cls.__dataclass_fields__}
         values = read_table(table, {**own_defaults, **extra}, where)
         settings = cls(**{k: v for k, v in values.items() if k in own_defaults})
@@ -69,9 +73,12 @@ class LocalSettings:
         if self.collision not in COLLISION_RULES:
             raise InputError(f'{where}.collision: unknown value "{self.collision}"; expected one of '
                              f'{", ".join(COLLISION_RULES)}')
-        if self.codegen and self.solver != "gn-sqp":
+        if self.codegen not in CODEGEN_RULES:
+            raise InputError(f'{where}.codegen: unknown value "{self.codegen}"; expected one of '
+                             f'{", ".join(CODEGEN_RULES)} (or true / false)')
+        if self.codegen == "on" and self.solver != "gn-sqp":
             raise InputError(f'{where}.codegen: applies to solver = "gn-sqp" only, got solver = "{self.solver}"')
-        if self.codegen and compiler() is None:
+        if self.codegen == "on" and compiler() is None:
             raise InputError(f"{where}.codegen: needs a C compiler (CC, default gcc), none found on the PATH")
         positive = {"sigma": self.sigma, "d_com": self.d_com, "tol": self.tol}
         for key, value in positive.items():
@@ -88,6 +95,16 @@ class LocalSettings:
             raise InputError(f"{where}.plane_neighbors: expected a number >= max_neighbors ({self.max_neighbors}), "
                              f"got {self.plane_neighbors}")
         check_executor(self.executor, self.address, where)
+
+
+def compiles(settings: LocalSettings, scenario: Scenario) -> bool:
+    """Whether the local solver runs as compiled C: codegen = "on", or "auto" for a GN-SQP run of at least
+    AUTO_CODEGEN_DRONE_STEPS drone-steps on a machine with a C compiler (short runs and tests stay in
+    CasADi's virtual machine, which needs no compile)."""
+    if settings.solver != "gn-sqp" or settings.codegen == "off":
+        return False
+    steps = scenario.n_agents * round(scenario.duration / scenario.dt)
+    return settings.codegen == "on" or (steps >= AUTO_CODEGEN_DRONE_STEPS and compiler() is not None)
 
 
 def read_table(table: dict, defaults: dict, where: str) -> dict:
@@ -190,9 +207,9 @@ class Fleet:
             d_safe=scenario.d_safe, downwash=scenario.downwash, margin=settings.margin, d_com=settings.d_com,
             workspace_min=tuple(scenario.workspace_min), workspace_max=tuple(scenario.workspace_max),
             max_iter=settings.max_iter, tol=settings.tol, solver=settings.solver,
-            codegen=settings.codegen, q_formation=scenario.q_formation, beta=scenario.beta,
+            codegen=compiles(settings, scenario), q_formation=scenario.q_formation, beta=scenario.beta,
             v_ref=REFERENCE_SPEED_FRACTION * self.model.v_max, hard=self.hard,
-            plane_slots=self.Mp + self.O if self.hard else 0,
+            plane_slots=self.Mp + self.O if self.hard else 0, keep_connected=settings.keep_connected,
         )
         spec = SolverSpec(self.model.name, scenario.dt, dict(self.model.limits), shape)
         self.executor = make_executor(spec, settings.workers, self.n, settings.executor, settings.address)

@@ -22,9 +22,11 @@ the step. The solve has converged when the full step is small (max |d| <= STEP_T
 (violation <= FEASIBILITY_TOL); otherwise it stops after `max_iter` iterations or a failed line search
 with success False (the fleet then flies its documented fallback).
 
-With `codegen` the two Functions are generated as C and compiled once by the system compiler (`CC`,
-default gcc; about 25 s), cached on disk by the hash of the code (NBSDMPC_CACHE, default
-~/.cache/nbsdmpc); the Hessian Function then runs about 10x faster than in CasADi's virtual machine.
+When compiled (`codegen`; "auto" compiles long runs, fleet.compiles) the two Functions are generated as
+C and compiled once by the system compiler (`CC`, default gcc) with COMPILE_FLAGS, cached on disk by the
+hash of the code and flags (NBSDMPC_CACHE, default ~/.cache/nbsdmpc). Measured for star_to_spiral's
+unicycle problem (H = 20, 8 neighbours): the QP-data Function takes 4.6 s to compile at -O0 and runs in
+0.063 ms against 0.14 ms in CasADi's virtual machine (-O1: 42 s to compile, 0.053 ms).
 """
 
 from __future__ import annotations
@@ -53,11 +55,13 @@ FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state r
 QP_SOLVERS = ("daqp", "qpoases")
 WORKING_SETS = (0, 1, 2, 4)  # x H rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
 ACTIVE_TOL = 1e-9  # a rate, path or state row this close to a bound starts in the QP's working set
+COMPILE_FLAGS = ("-O0", "-fPIC", "-shared")  # -O1 runs ~15 % faster but compiles ~9x longer (docstring)
 PLANE_WINDOW = 0.1  # x d_safe: plane rows with less room than this to their bound enter the QP's working set
 
 
 def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.SX]:
-    """The single-shooting pieces of a formulation as SX of (U, p): the GN Hessian H and gradient g,
+    """The single-shooting pieces of a formulation as SX of (U, p): T = dw/dU and G T (H = T' G T + eps I,
+    formed in numpy: the dense product costs the VM ~10x what BLAS does) and the GN gradient g,
     the constraint rows c with their Jacobian C and bounds, J, P, the violation and w(U)."""
     H, p = shape.horizon, form.params.symbols
     X = [p["x0"]]
@@ -72,7 +76,7 @@ def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.
     r = ca.vertcat(form.r_J, ca.sqrt(p["sigma_inv"]) * form.r_P)
     Jw = ca.jacobian(r, form.w)
     T = ca.jacobian(w_of_U, U)
-    hessian = ca.mtimes(T.T, ca.mtimes(on_U(2 * ca.mtimes(Jw.T, Jw)), T)) + REGULARIZATION * ca.SX.eye(U.shape[0])
+    gram = on_U(2 * ca.mtimes(Jw.T, Jw))  # block-diagonal: each residual touches one stage
     gradient = ca.mtimes(T.T, on_U(2 * ca.mtimes(Jw.T, r)))
 
     others = np.setdiff1d(np.arange(len(form.lbg)), np.concatenate([form.dynamics_rows, form.plane_rows]))
@@ -84,39 +88,51 @@ def condensed(form: Formulation, model: Model, shape: OCPShape) -> dict[str, ca.
     violation = ca.sum1(ca.fmax(0, c - ubc) + ca.fmax(0, lbc - c)) if c.shape[0] else ca.SX(0)
     theta_inv = ca.DM([1.0, 1.0, 1.0 / shape.downwash])
     q = on_U(ca.vertcat(*[theta_inv * model.sym_position(form.X[:, h], p["altitude"]) for h in range(1, H + 1)]))
-    return {"U": U, "H": ca.densify(hessian), "g": gradient, "c": c, "C": ca.densify(ca.jacobian(c, U)),
+    return {"U": U, "T": ca.densify(T), "GT": ca.densify(ca.mtimes(gram, T)), "g": gradient, "c": c, "C": ca.densify(ca.jacobian(c, U)),
             "lbc": lbc, "ubc": ubc, "J": on_U(form.J), "P": on_U(form.P), "violation": violation, "w": w_of_U,
             "q": q, "Q": ca.densify(ca.jacobian(q, U))}
 
 
 class PlaneRows:
-    """The separating-plane rows of one problem, G q >= lower, with q the scaled positions q(t), t = 1..H
-    (3 H,): they change with every problem while the rest of the QP does not, so they are evaluated in
-    numpy from q(U) and its Jacobian, and only a working set of them enters the QP."""
+    """The separating-plane rows of one problem, n . q(t) >= lower, with q the scaled positions q(t),
+    t = 1..H (3 H,): they change with every problem while the rest of the QP does not, so they are evaluated
+    in numpy from q(U) and its Jacobian, and only a working set of them enters the QP. Rows that no plan can
+    bring within `window` of their bound (the drone cannot reach them within the horizon: Model.reach) are
+    dropped when the problem is set; they would never enter the working set nor be violated."""
 
-    def __init__(self, horizon: int, neighbors: int):
+    def __init__(self, model: Model, horizon: int, neighbors: int, downwash: float, window: float):
         H, M = horizon, neighbors
+        self.model, self.H, self.window = model, H, window
+        self.theta_inv = np.array([1.0, 1.0, 1.0 / downwash])
         m, h = np.meshgrid(np.arange(M), np.arange(H), indexing="ij")
         # interval h ends at t = h + 1 (lower row 1) and, for h >= 1, starts at t = h (row 0; h = 0 starts at x0)
         pair = np.concatenate([(m * H + h).ravel(), (m * H + h)[:, 1:].ravel()])  # into the (M H) planes
-        t = np.concatenate([h.ravel() + 1, h[:, 1:].ravel()]) - 1  # into the H positions
+        self.all_t = np.concatenate([h.ravel() + 1, h[:, 1:].ravel()]) - 1  # into the H positions
         self.lower_index = pair * 2 + np.concatenate([np.ones(M * H, int), np.zeros(M * (H - 1), int)])
-        self.normal_index = (pair[:, None] * 3 + np.arange(3)).ravel()
-        rows = len(pair)
-        self.G_index = (np.arange(rows)[:, None] * 3 * H + 3 * t[:, None] + np.arange(3)).ravel()
-        self.G = np.zeros((rows, 3 * H))
-        self.lower = np.zeros(rows)
+        self.pair = pair
+        self.set(None)
 
-    def set(self, prob: LocalProblem) -> None:
-        """Take the planes of `prob` (none: no rows bind)."""
-        if prob.plane_normal is None:
-            self.G[:], self.lower[:] = 0.0, -1.0
+    def set(self, prob: LocalProblem | None) -> None:
+        """Take the planes of `prob` (none: no rows), keeping the rows that can bind as G q >= lower."""
+        if prob is None or prob.plane_normal is None:
+            self.G, self.lower = np.zeros((0, 3 * self.H)), np.zeros(0)
             return
-        self.G.flat[self.G_index] = np.ravel(prob.plane_normal)[self.normal_index]
-        self.lower[:] = np.ravel(prob.plane_lower)[self.lower_index]
+        normal = np.asarray(prob.plane_normal, float).reshape(-1, 3)  # (M H, 3) by plane
+        lower = np.ravel(prob.plane_lower)[self.lower_index]
+        centre, radius = self.model.reach(prob.x0, prob.altitude, self.H)
+        if prob.drift is not None:  # the drift carry moves every sample by drift dt per interval (not a fixed z)
+            drift = np.asarray(prob.drift, float) * ([1.0, 1.0, 0.0] if self.model.planar else 1.0)
+            centre = centre + np.outer(self.model.dt * np.arange(1, self.H + 1), drift)
+        radius = radius * self.theta_inv.max() * (1 + 1e-9) + 1e-9
+        size = np.sqrt(np.einsum("ij,ij->i", normal, normal))
+        least = (normal @ (centre * self.theta_inv).T - np.outer(size, radius))[self.pair, self.all_t] - lower
+        keep = np.flatnonzero(least < self.window)
+        self.G = np.zeros((len(keep), self.H, 3))
+        self.G[np.arange(len(keep)), self.all_t[keep]] = normal[self.pair[keep]]
+        self.G, self.lower = self.G.reshape(len(keep), -1), lower[keep]
 
     def room(self, q: np.ndarray) -> np.ndarray:
-        """(R,) n . q(t) - lower of the scaled positions q (3 H,)."""
+        """(R,) n . q(t) - lower of the kept rows for scaled positions q (3 H,)."""
         return self.G @ q - self.lower
 
     def violation(self, q: np.ndarray) -> float:
@@ -137,7 +153,7 @@ def compiled(function: ca.Function) -> ca.Function:
     generator = ca.CodeGenerator(f"{function.name()}.c")
     generator.add(function)
     code = generator.dump()
-    digest = hashlib.sha256(code.encode()).hexdigest()[:20]
+    digest = hashlib.sha256((" ".join(COMPILE_FLAGS) + code).encode()).hexdigest()[:20]
     cache = Path(os.environ.get("NBSDMPC_CACHE", Path.home() / ".cache" / "nbsdmpc"))
     cache.mkdir(parents=True, exist_ok=True)
     library = cache / f"{function.name()}_{digest}.so"
@@ -147,7 +163,7 @@ def compiled(function: ca.Function) -> ca.Function:
             with tempfile.TemporaryDirectory(dir=cache) as tmp:
                 source = Path(tmp) / f"{function.name()}.c"
                 source.write_text(code)
-                subprocess.run([compiler() or "gcc", "-O1", "-fPIC", "-shared", str(source), "-o",
+                subprocess.run([compiler() or "gcc", *COMPILE_FLAGS, str(source), "-o",
                                 str(Path(tmp) / library.name)], check=True, capture_output=True)
                 os.replace(Path(tmp) / library.name, library)
     return ca.external(function.name(), str(library))
@@ -178,7 +194,7 @@ class GaussNewtonSQP(WarmStartedOCP):
         self.lbc, self.ubc = pieces["lbc"], pieces["ubc"]
         self.lbu, self.ubu = form.lbw[-self.nU:], form.ubw[-self.nU:]
         build = compiled if shape.codegen else (lambda f: f)
-        names = ("H", "g", "c", "C", "q", "Q")
+        names = ("T", "GT", "g", "c", "C", "q", "Q")
         self.qp_data = Buffered(build(ca.Function("gn_qp_data", [U, p], [pieces[n] for n in names], ["U", "p"], names)))
         names = ("J", "P", "violation", "w", "q")
         self.evaluate = Buffered(build(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"],
@@ -191,7 +207,7 @@ class GaussNewtonSQP(WarmStartedOCP):
         sizes = {min(f * shape.horizon, self.n_fixed + self.budget) for f in WORKING_SETS} | {self.n_fixed + self.budget}
         self.qps = {k: DenseQP(qp_solver, self.nU, k, opts) for k in sorted(sizes)}
         self.window = PLANE_WINDOW * shape.d_safe
-        self.planes = PlaneRows(shape.horizon, form.params.Mp)  # the plane rows of the problem being solved
+        self.planes = PlaneRows(model, shape.horizon, form.params.Mp, shape.downwash, self.window)  # of this problem
 
     def _step(self, data: dict[str, np.ndarray], U: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray]:
         """The QP step from U (step, solver stats, multipliers of the rows). The QP holds a working set of the
@@ -236,7 +252,7 @@ class GaussNewtonSQP(WarmStartedOCP):
             qp.A[nf:k] = self.planes.jacobian(planes, data["Q"])
             qp.lba[nf:k], qp.uba[nf:k] = -room[planes], np.inf
         qp.A[k:], qp.lba[k:], qp.uba[k:] = 0.0, -np.inf, np.inf
-        out = qp.solver(h=data["H"], g=data["g"], a=qp.A.ravel(order="F"), lbx=self.lbu - U, ubx=self.ubu - U,
+        out = qp.solver(h=data["H"].ravel(order="F"), g=data["g"], a=qp.A.ravel(order="F"), lbx=self.lbu - U, ubx=self.ubu - U,
                         lba=qp.lba, uba=qp.uba)
         return out["x"].copy(), qp.solver.stats(), out["lam_a"]
 
@@ -258,6 +274,14 @@ class GaussNewtonSQP(WarmStartedOCP):
                                   (float(out["J"][0]), float(out["P"][0])))
         return solution, {"x": w, "lam_x": np.zeros(self.nw), "lam_g": np.zeros(len(self.lbg))}
 
+    def _hessian(self, data: dict[str, np.ndarray]) -> np.ndarray:
+        """(n_U, n_U) the Gauss-Newton Hessian T' (G T) + eps I from the Function's column-major pieces."""
+        n = self.nU
+        T, GT = data["T"].reshape(n, -1), data["GT"].reshape(n, -1)  # transposed: (n_U, n_w)
+        H = T @ GT.T
+        H.flat[:: n + 1] += REGULARIZATION
+        return H
+
     def _merit(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[float, float]:
         """The true objective J + P / sigma at U and the constraint violation."""
         out = self.evaluate(U=U, p=pvec)
@@ -277,12 +301,13 @@ class GaussNewtonSQP(WarmStartedOCP):
         best = (U, f) if self.shape.hard and viol <= FEASIBILITY_TOL else None
         status = "maximum iterations"
         for it in range(1, self.shape.max_iter + 1):
-            data = self.qp_data(U=U, p=pvec)
+            data = dict(self.qp_data(U=U, p=pvec))  # a view of the buffers, plus H
+            data["H"] = self._hessian(data)
             d, stats, lam = self._step(data, U)
             if not stats.get("success", False):
                 status = f"QP failed: {stats.get('return_status', '')}"
                 break
-            predicted = -float(data["g"] @ d + 0.5 * d @ data["H"].reshape(n, n) @ d)
+            predicted = -float(data["g"] @ d + 0.5 * d @ data["H"] @ d)
             small = float(np.max(np.abs(d))) <= STEP_TOL or (
                 predicted <= self.shape.tol * (1 + abs(f)) and viol <= FEASIBILITY_TOL)
             if lam.size:

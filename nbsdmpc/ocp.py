@@ -68,6 +68,7 @@ class OCPShape:
     codegen: bool = False  # gn-sqp: compile its CasADi Functions with the C compiler (cached on disk)
     hard: bool = False  # hard collision rows (separating planes, separation.py), workspace box rows, rest at the end
     plane_slots: int = 0  # hard: separating-plane rows for this many neighbours, then obstacles
+    keep_connected: bool = False  # the penalty on leaving d_com of a neighbour (off: not built, which saves time)
 
 
 @dataclass(frozen=True)
@@ -226,8 +227,9 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
             rel = theta_inv * (pos - p["nbr"][j][:, h])
             dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
             P.add_square(ca.fmax(0, d_plan * p["nbr_scale"][j] - dist), p["nbr_mask"][j])
-            gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
-            P.add_square(ca.fmax(0, gap), p["conn_mask"][j])
+            if s.keep_connected:
+                gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
+                P.add_square(ca.fmax(0, gap), p["conn_mask"][j])
             if s.q_formation > 0:
                 J.add(pos - p["nbr"][j][:, h] - p["nbr_off"][j][:, h], weight=s.q_formation * p["nbr_mask"][j])
         if s.beta > 0:

@@ -204,3 +204,39 @@ def test_codegen_without_a_compiler_is_an_input_error(tmp_path, capsys, monkeypa
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "planner.nbs.codegen: needs a C compiler" in err, err
+
+
+def test_codegen_auto_compiles_long_runs_only(monkeypatch):
+    """codegen = "auto" compiles from AUTO_CODEGEN_DRONE_STEPS drone-steps when a compiler exists; on / off /
+    true / false choose outright; Ipopt never compiles."""
+    from nbsdmpc.bench import antipodal_swap
+    from nbsdmpc.fleet import AUTO_CODEGEN_DRONE_STEPS, LocalSettings, compiles
+    from nbsdmpc.scenario import load
+
+    short, long = load("antipodal_circle", n_agents=4), antipodal_swap(100)
+    assert 4 * round(short.duration / short.dt) < AUTO_CODEGEN_DRONE_STEPS <= 100 * round(long.duration / long.dt)
+    monkeypatch.setattr("nbsdmpc.gn_sqp.shutil.which", lambda name: "/usr/bin/cc")
+    settings = LocalSettings.from_table({}, "planner.nbs")[0]
+    assert settings.codegen == "auto" and not compiles(settings, short) and compiles(settings, long)
+    for table, expected in (({"codegen": True}, True), ({"codegen": "on"}, True), ({"codegen": False}, False),
+                            ({"codegen": "off"}, False), ({"solver": "ipopt"}, False)):
+        assert compiles(LocalSettings.from_table(table, "planner.nbs")[0], short) is expected, table
+    monkeypatch.setattr("nbsdmpc.gn_sqp.shutil.which", lambda name: None)
+    assert not compiles(settings, long)  # no compiler: the virtual machine
+
+
+@pytest.mark.skipif(__import__("shutil").which("gcc") is None, reason="needs a C compiler")
+def test_compiled_solver_matches_the_virtual_machine(tmp_path, monkeypatch):
+    """The generated C (codegen) solves the same problems to the same plans as CasADi's virtual machine."""
+    monkeypatch.setenv("NBSDMPC_CACHE", str(tmp_path))
+    model = make_model("unicycle", 0.1, {})
+    shape = replace(unicycle_shape(solver="gn-sqp"), horizon=8, max_neighbors=1, max_obstacles=0)
+    vm, cc = GaussNewtonSQP(model, shape), GaussNewtonSQP(model, replace(shape, codegen=True))
+    assert list(tmp_path.glob("*.so"))  # compiled and cached
+    ref = line([-20.0, 0.0, 100.0], [-12.0, 0.0, 100.0], 8)
+    prob = problem(model, shape, [-20.0, 0.0, 0.0], ref, [line([-10.0, 0.5, 100.0], [-18.0, 0.5, 100.0], 8)],
+                   u_prev=[8.0, 0.0])
+    a, b = vm.solve(prob), cc.solve(prob)
+    assert a.success and b.success and a.iterations == b.iterations
+    np.testing.assert_allclose(b.states, a.states, atol=1e-9)
+    assert b.Jhat == pytest.approx(a.Jhat, rel=1e-9)

@@ -89,6 +89,11 @@ class Model(ABC):
         """Largest |acceleration| (m/s^2) within one control interval: bounds how far the motion between
         two samples strays from the straight line between them, accel_bound dt^2 / 8."""
 
+    @abstractmethod
+    def reach(self, x0: np.ndarray, altitude: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """(steps, 3) centres and (steps,) radii of balls that hold the position after t = 1..steps control
+        intervals from x0 for every input sequence in the box (no drift): which plane rows can bind."""
+
     def hover_error(self) -> str | None:
         """Why this model cannot come to rest with its limits (None when it can)."""
         return None

@@ -46,6 +46,14 @@ class DoubleIntegrator(Model):
         """|a| <= sqrt(3) a_max (the box per axis)."""
         return float(np.sqrt(3.0) * self.limits["a_max"])
 
+    def reach(self, x0: np.ndarray, altitude: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """p(t) = p0 + v0 t + dt^2 sum_h (t - h - 1/2) a_h, and the sum's weights add up to t^2 / 2: the
+        ball around the coasting path with radius |a|max (t dt)^2 / 2 (the velocity bound is not used: the
+        solver's iterates meet it only when linearized)."""
+        t = self.dt * np.arange(1, steps + 1)
+        x0 = np.asarray(x0, float)
+        return x0[:3] + t[:, None] * x0[3:6], self.accel_bound * t**2 / 2
+
     @property
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         a = self.limits["a_max"]

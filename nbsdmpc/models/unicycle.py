@@ -78,6 +78,12 @@ class Unicycle(Model):
             return f"v_min = {self.limits['v_min']:g} > 0 cannot come to rest"
         return None
 
+    def reach(self, x0: np.ndarray, altitude: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
+        """Each interval moves the drone along an arc no longer than |V| dt."""
+        speed = max(abs(self.limits["v_min"]), abs(self.limits["v_max"]))
+        centre = np.array([x0[0], x0[1], altitude], float)
+        return np.tile(centre, (steps, 1)), speed * self.dt * np.arange(1, steps + 1)
+
     @property
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         lim = self.limits
