@@ -84,31 +84,40 @@ def _worker(spec: SolverSpec, conn) -> None:
 
 
 class ProcessExecutor:
-    """Persistent worker processes, each owning the agents i with i % workers == rank."""
+    """`workers` ranks, each owning the agents i with i % workers == rank: rank 0 solves in this process
+    while ranks 1.. solve in persistent worker processes (so no core idles while this one waits, and a
+    rank's problems and solutions cross no pipe)."""
 
     def __init__(self, spec: SolverSpec, workers: int):
         # fork where the OS has it: workers then need no re-import of the user's __main__ (a script
-        # without an `if __name__ == "__main__"` guard works); spawn elsewhere. The parent never runs
-        # Ipopt for these solvers, so no solver state is shared through the fork.
+        # without an `if __name__ == "__main__"` guard works); spawn elsewhere. The workers start before
+        # this process builds its own solver, so no solver state is shared through the fork.
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         self.workers = workers
         self.conns, self.procs = [], []
-        for _ in range(workers):
+        for _ in range(workers - 1):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_worker, args=(spec, child), daemon=True)
             proc.start()
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
+        self.own = SerialExecutor(spec)
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
-        for conn, batch in zip(self.conns, shard(problems, self.workers)):
+        batches = shard(problems, self.workers)
+        for conn, batch in zip(self.conns, batches[1:]):
             conn.send(batch)
+        own, error = [], None
+        try:
+            own = self.own.solve(batches[0])
+        except Exception as exc:  # collect the workers' answers first, so none is left in a pipe
+            error = exc
         answers = [conn.recv() for conn in self.conns]
-        for answer in answers:
+        for answer in [error, *answers]:
             if isinstance(answer, Exception):
                 raise answer
-        return gather(problems, answers)
+        return gather(problems, [own, *answers])
 
     def close(self) -> None:
         for conn in self.conns:

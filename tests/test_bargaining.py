@@ -60,13 +60,13 @@ def test_nbs_four_drones_crossing_is_safe_and_logged(tmp_path, mode):
 def test_nbs_serial_equals_processes(tmp_path):
     path = write(tmp_path, TINY_DI.replace("[planner.decentral]", "[planner.nbs]\n[planner.decentral]"))
     outs = []
-    for workers in ("1", "2"):
+    for workers in ("1", "2", "3"):  # in this process; with one worker process; with two
         out = tmp_path / f"w{workers}"
         main(["run", str(path), "--planner", "nbs", "--out", str(out), "--workers", workers, "--steps", "15"])
         outs.append(out)
-    assert (outs[0] / "trajectory.csv").read_text() == (outs[1] / "trajectory.csv").read_text()
-    a, b = (read_log(o / "bargaining.csv") for o in outs)
-    np.testing.assert_array_equal(a, b)
+    for other in outs[1:]:
+        assert (outs[0] / "trajectory.csv").read_text() == (other / "trajectory.csv").read_text()
+        np.testing.assert_array_equal(read_log(outs[0] / "bargaining.csv"), read_log(other / "bargaining.csv"))
 
 
 @pytest.mark.parametrize("line,fragment", [
