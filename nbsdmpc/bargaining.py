@@ -95,6 +95,7 @@ class BargainingSettings:
     gain_floor: float = 1e-3
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
     weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
+    solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -103,6 +104,8 @@ class BargainingSettings:
                                  f'{", ".join(choices)}')
         if not 0 < self.relaxation <= 1:
             raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
+        if self.solve_iterations < 0:
+            raise InputError(f"{where}.solve_iterations: expected an integer >= 0, got {self.solve_iterations}")
         if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
             raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
         if not self.weight_cap > 0:
@@ -172,6 +175,8 @@ class NBSDMPC:
                 agents = self._affected(agents, current, proposals, neighbors)
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
                                           biased=not nash)
+                if self.bargain.solve_iterations:
+                    problems = [replace(prob, max_iter=self.bargain.solve_iterations) for prob in problems]
                 solved = fleet.solve(problems)
                 for sol in solved:
                     solve_s[sol.agent] += sol.solve_time_s

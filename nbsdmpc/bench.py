@@ -42,6 +42,7 @@ ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or sa
     ("Ipopt, tol 1e-4 (default 1e-6)", {"solver": "ipopt", "tol": 1e-4}),
     ("GN-SQP in CasADi's virtual machine (codegen = off)", {"codegen": "off"}),
     ("penalty only (collision = penalty; the default before the hard constraints)", {"collision": "penalty"}),
+    ("seed 003's bargaining rule (bargaining = seed)", {"bargaining": "seed"}),
 )
 
 

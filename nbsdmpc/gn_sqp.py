@@ -263,7 +263,7 @@ class GaussNewtonSQP(WarmStartedOCP):
             self.planes.set(prob)
         U = np.clip(np.asarray(guess["x"][-self.nU:], float), self.lbu, self.ubu)
         try:
-            U, converged, status, iterations = self._iterate(U, pvec, prob.sigma_inv)
+            U, converged, status, iterations = self._iterate(U, pvec, prob.sigma_inv, prob.max_iter)
         except RuntimeError as exc:  # CasADi raises when a Function or the QP cannot run: a failed solve
             converged, status, iterations = False, f"error: {str(exc).splitlines()[0][:80]}", 0
         U = np.clip(U, self.lbu, self.ubu)  # the QP keeps the box only to its tolerance
@@ -288,19 +288,22 @@ class GaussNewtonSQP(WarmStartedOCP):
         violation = float(out["violation"][0]) + (self.planes.violation(out["q"]) if self.budget else 0.0)
         return float(out["J"][0] + sigma_inv * out["P"][0]), violation
 
-    def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float) -> tuple[np.ndarray, bool, str, int]:
+    def _iterate(self, U: np.ndarray, pvec: np.ndarray, sigma_inv: float,
+                 budget: int = 0) -> tuple[np.ndarray, bool, str, int]:
         """Gauss-Newton SQP iterations from U: (U, converged and feasible, status, iterations).
 
         Converged: the full step is below STEP_TOL, or, at a feasible point, the QP model predicts a
         decrease below tol (1 + |f|) (Gauss-Newton converges only linearly where residuals stay large).
         With hard collision rows (`shape.hard`) a solve that does not converge returns its best feasible
         iterate instead of failing: the start (the committed plan) is feasible, so a safe plan no worse
-        than it always exists."""
+        than it always exists. So does a solve given an iteration `budget` (an inexact best response in
+        the bargaining), which stops after that many iterations."""
         mu, n = 1.0, self.nU
         f, viol = self._merit(U, pvec, sigma_inv)
-        best = (U, f) if self.shape.hard and viol <= FEASIBILITY_TOL else None
+        keep_best = self.shape.hard or budget > 0
+        best = (U, f) if keep_best and viol <= FEASIBILITY_TOL else None
         status = "maximum iterations"
-        for it in range(1, self.shape.max_iter + 1):
+        for it in range(1, (budget or self.shape.max_iter) + 1):
             data = dict(self.qp_data(U=U, p=pvec))  # a view of the buffers, plus H
             data["H"] = self._hessian(data)
             d, stats, lam = self._step(data, U)

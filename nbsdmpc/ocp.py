@@ -98,6 +98,7 @@ class LocalProblem:
     committed: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: the committed plan's states (H+1, nx) and
     # inputs (H, nu), a feasible first guess
     box: tuple[np.ndarray, np.ndarray] | None = None  # hard rows: lower and upper corners (3,) every sample keeps to
+    max_iter: int = 0  # gn-sqp: at most this many iterations, returning its best feasible iterate (0: shape's)
 
 
 @dataclass(frozen=True)

@@ -18,7 +18,7 @@ def test_scaled_show_keeps_slot_spacing_and_speed():
 
 
 def test_bench_writes_report_with_measured_rows(tmp_path):
-    ablations = tuple(a for a in ABLATIONS if not a[1].get("codegen"))  # a compile takes ~25 s
+    ablations = tuple(a for a in ABLATIONS if a[1].get("codegen") != "on")  # a compile takes seconds
     settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), swap_agents=(6,), swap_steps=3,
                              steps=3, workers=1, ablation_agents=10, ablations=ablations)
     result = bench(tmp_path, settings, progress=lambda _: None)

@@ -149,6 +149,19 @@ def test_warm_start_shifts_the_last_solution_and_saves_iterations():
     np.testing.assert_allclose(again, warm.inputs)
 
 
+def test_an_iteration_budget_returns_the_best_feasible_iterate():
+    """A problem's max_iter (the bargaining's inexact best responses) stops the solve early with its best
+    feasible iterate: a success, within every constraint, no better than the converged plan."""
+    model = make_model("unicycle", 0.1, {})
+    prob = unicycle_problems(model)[0]  # head-on: several iterations to converge
+    full = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp")).solve(prob)
+    assert full.status == "converged" and full.iterations > 2
+    cut = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp")).solve(replace(prob, max_iter=2))
+    assert cut.success and cut.iterations == 2 and cut.status.startswith("best feasible iterate"), cut.status
+    assert constraint_violation(model, prob, cut) <= 1e-6
+    assert full.Jhat <= cut.Jhat + 1e-9
+
+
 def test_stall_rule_is_shared_with_ipopt():
     """A unicycle at rest facing across a far reference, warm-started at rest: V = 0 is stationary (no
     gradient for the heading); the stall rule's retry from the pursuit guess turns it and moves on."""

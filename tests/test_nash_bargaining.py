@@ -92,6 +92,7 @@ def test_fallback_makes_every_outcome_individually_rational(tmp_path):
 @pytest.mark.parametrize("key,value,fragment", [
     ("bargaining", '"nbs"', 'planner.nbs.bargaining: unknown value "nbs"'),
     ("weight_cap", "0.0", "planner.nbs.weight_cap: expected a number > 0"),
+    ("solve_iterations", "-1", "planner.nbs.solve_iterations: expected an integer >= 0"),
 ])
 def test_bad_rule_settings(tmp_path, key, value, fragment):
     from nbsdmpc.errors import InputError
