@@ -129,7 +129,7 @@ class PlaneRows:
         keep = np.flatnonzero(least < self.window)
         self.G = np.zeros((len(keep), self.H, 3))
         self.G[np.arange(len(keep)), self.all_t[keep]] = normal[self.pair[keep]]
-        self.G, self.lower = self.G.reshape(len(keep), -1), lower[keep]
+        self.G, self.lower = self.G.reshape(len(keep), 3 * self.H), lower[keep]
 
     def room(self, q: np.ndarray) -> np.ndarray:
         """(R,) n . q(t) - lower of the kept rows for scaled positions q (3 H,)."""

@@ -198,7 +198,9 @@ def test_nan_planner_output_brakes_and_is_counted(tiny_unicycle, tmp_path):
 
 
 def test_sigterm_leaves_a_directory_that_check_reads(tmp_path):
-    path = write(tmp_path, TINY_UNICYCLE.replace("duration = 12.0", "duration = 3000.0"))
+    # long enough not to finish; codegen off, or its compile (auto: a long run) could take the 8 s
+    path = write(tmp_path, TINY_UNICYCLE.replace("duration = 12.0", "duration = 3000.0")
+                 .replace("[planner.decentral]", '[planner.decentral]\ncodegen = "off"'))
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "nbsdmpc", "run", str(path), "--planner", "decentral",
                              "--out", str(out), "--workers", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
