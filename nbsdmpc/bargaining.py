@@ -233,9 +233,9 @@ class NBSDMPC:
         owners, _ = pair_slots([len(nb) for nb in neighbors])
         others = np.concatenate([*neighbors, np.zeros(0, int)])
         own = np.array([s.positions[1:] for s in plans])[owners]
-        scale = np.array([1.0, 1.0, 1.0 / self.fleet.scenario.downwash])
         gaps = np.full(len(plans), np.inf)
-        np.minimum.at(gaps, owners, np.linalg.norm((proposals[others, 1:] - own) * scale, axis=2).min(axis=1, initial=np.inf))
+        distance = np.linalg.norm((proposals[others, 1:] - own) * self.fleet.scale, axis=2)
+        np.minimum.at(gaps, owners, distance.min(axis=1, initial=np.inf))
         return gaps
 
     def _neighbors_matter(self) -> bool:

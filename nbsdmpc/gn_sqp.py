@@ -45,6 +45,7 @@ import numpy as np
 
 from .buffered import Buffered
 from .models import Model
+from .separation import scaling
 from .ocp import Formulation, LocalProblem, LocalSolution, OCPShape, WarmStartedOCP, formulate
 
 REGULARIZATION = 1e-6  # eps I keeps the Hessian positive definite (DAQP needs it) where an input has no effect
@@ -103,7 +104,7 @@ class PlaneRows:
     def __init__(self, model: Model, horizon: int, neighbors: int, downwash: float, window: float):
         H, M = horizon, neighbors
         self.model, self.H, self.window = model, H, window
-        self.theta_inv = np.array([1.0, 1.0, 1.0 / downwash])
+        self.theta_inv = scaling(downwash)
         m, h = np.meshgrid(np.arange(M), np.arange(H), indexing="ij")
         # interval h ends at t = h + 1 (lower row 1) and, for h >= 1, starts at t = h (row 0; h = 0 starts at x0)
         pair = np.concatenate([(m * H + h).ravel(), (m * H + h)[:, 1:].ravel()])  # into the (M H) planes
