@@ -355,13 +355,13 @@ class Fleet:
         first: the first M are its neighbours, the first Mp those it has separating planes to."""
         if count == 0:
             return [np.zeros(0, int) for _ in range(self.n)]
-        tree = cKDTree(positions)
-        result = []
-        for i, candidates in enumerate(tree.query_ball_point(positions, self.settings.d_com)):
-            cand = np.array(sorted(j for j in candidates if j != i), int)
-            gap = np.linalg.norm((predictions[cand] - predictions[i]) * self.scale, axis=2).min(axis=1)
-            result.append(cand[np.argsort(gap, kind="stable")[:count]])
-        return result
+        pairs = cKDTree(positions).query_pairs(self.settings.d_com, output_type="ndarray")  # i < j
+        gap = np.linalg.norm((predictions[pairs[:, 1]] - predictions[pairs[:, 0]]) * self.scale, axis=2).min(axis=1)
+        owner, other = np.concatenate([pairs[:, 0], pairs[:, 1]]), np.concatenate([pairs[:, 1], pairs[:, 0]])
+        gap = np.concatenate([gap, gap])
+        order = np.lexsort((other, gap, owner))  # by drone, then gap, ties to the lower index
+        starts = np.searchsorted(owner[order], np.arange(self.n + 1))
+        return [other[order[a:b]][:count] for a, b in zip(starts[:-1], starts[1:])]
 
     def _biased(self, own: np.ndarray, others: np.ndarray) -> np.ndarray:
         """Right-hand rule: shift each neighbour's predicted position `others` (..., H, 3) to the left of the

@@ -56,7 +56,7 @@ FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state r
 QP_SOLVERS = ("daqp", "qpoases")
 WORKING_SETS = (0, 1, 2, 4)  # x H rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
 ACTIVE_TOL = 1e-9  # a rate, path or state row this close to a bound starts in the QP's working set
-COMPILE_FLAGS = ("-O0", "-fPIC", "-shared")  # -O1 runs ~15 % faster but compiles ~9x longer (docstring)
+COMPILE_FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fPIC", "-shared")  # docstring: 5x faster than -O0
 PLANE_WINDOW = 0.1  # x d_safe: plane rows with less room than this to their bound enter the QP's working set
 
 
@@ -111,13 +111,28 @@ class PlaneRows:
         self.all_t = np.concatenate([h.ravel() + 1, h[:, 1:].ravel()]) - 1  # into the H positions
         self.lower_index = pair * 2 + np.concatenate([np.ones(M * H, int), np.zeros(M * (H - 1), int)])
         self.pair = pair
+        self.flat = pair * H + self.all_t  # into the (M H, H) table of plane x position
+        self._kept: dict[int, tuple[tuple, np.ndarray, np.ndarray]] = {}  # agent: (its data, G, lower)
         self.set(None)
 
     def set(self, prob: LocalProblem | None) -> None:
-        """Take the planes of `prob` (none: no rows), keeping the rows that can bind as G q >= lower."""
+        """Take the planes of `prob` (none: no rows), keeping the rows that can bind as G q >= lower. The rows
+        of the agent's last problem are reused when its planes and start are the same (bargaining solves of
+        one control step)."""
         if prob is None or prob.plane_normal is None:
             self.G, self.lower = np.zeros((0, 3 * self.H)), np.zeros(0)
             return
+        data = tuple(None if a is None else np.array(a, float)  # copies: the caller may reuse its buffers
+                     for a in (prob.x0, prob.altitude, prob.drift, prob.plane_normal, prob.plane_lower))
+        last = self._kept.get(prob.agent)
+        if last is not None and all(_equal(a, b) for a, b in zip(data, last[0])):
+            self.G, self.lower = last[1], last[2]
+            return
+        self._select(prob)
+        self._kept[prob.agent] = (data, self.G, self.lower)
+
+    def _select(self, prob: LocalProblem) -> None:
+        """The rows of `prob` some plan can bring within `window` of their bound (class docstring)."""
         normal = np.asarray(prob.plane_normal, float).reshape(-1, 3)  # (M H, 3) by plane
         lower = np.ravel(prob.plane_lower)[self.lower_index]
         centre, radius = self.model.reach(prob.x0, prob.altitude, self.H)
@@ -126,7 +141,7 @@ class PlaneRows:
             centre = centre + np.outer(self.model.dt * np.arange(1, self.H + 1), drift)
         radius = radius * self.theta_inv.max() * (1 + 1e-9) + 1e-9
         size = np.sqrt(np.einsum("ij,ij->i", normal, normal))
-        least = (normal @ (centre * self.theta_inv).T - np.outer(size, radius))[self.pair, self.all_t] - lower
+        least = (normal @ (centre * self.theta_inv).T - size[:, None] * radius).ravel()[self.flat] - lower
         keep = np.flatnonzero(least < self.window)
         self.G = np.zeros((len(keep), self.H, 3))
         self.G[np.arange(len(keep)), self.all_t[keep]] = normal[self.pair[keep]]
@@ -142,6 +157,13 @@ class PlaneRows:
     def jacobian(self, rows: np.ndarray, Q: np.ndarray) -> np.ndarray:
         """(len(rows), n_U) the rows' gradients from the dense Jacobian Q (3 H x n_U, column-major) of q."""
         return self.G[rows] @ Q.reshape(-1, self.G.shape[1]).T
+
+
+def _equal(a, b) -> bool:
+    """Whether two pieces of problem data (arrays, numbers or None) are the same."""
+    if a is None or b is None:
+        return a is b
+    return np.array_equal(a, b)
 
 
 def compiler() -> str | None:
@@ -174,7 +196,7 @@ class DenseQP:
     """A dense QP of fixed size, built once: its solver (through the zero-copy buffers) and its row data."""
 
     def __init__(self, qp_solver: str, n_u: int, rows: int, opts: dict):
-        self.A = np.zeros((rows, n_u))
+        self.A = np.zeros((rows, n_u), order="F")  # column-major, as the solver's buffer
         self.lba, self.uba = np.full(rows, -np.inf), np.full(rows, np.inf)
         self.solver = Buffered(ca.conic(f"gn_qp_{rows}", qp_solver, {"h": ca.Sparsity.dense(n_u, n_u),
                                                                      "a": ca.Sparsity.dense(rows, n_u)}, opts))
@@ -182,7 +204,9 @@ class DenseQP:
 
 class GaussNewtonSQP(WarmStartedOCP):
     """The local NLP of one agent solved by condensed Gauss-Newton SQP (module docstring); same interface
-    and warm starts as ocp.LocalOCP."""
+    and warm starts as ocp.LocalOCP (primal only: it keeps no multipliers)."""
+
+    duals = False
 
     def __init__(self, model: Model, shape: OCPShape, qp_solver: str = "daqp"):
         if qp_solver not in QP_SOLVERS:
@@ -253,8 +277,8 @@ class GaussNewtonSQP(WarmStartedOCP):
             qp.A[nf:k] = self.planes.jacobian(planes, data["Q"])
             qp.lba[nf:k], qp.uba[nf:k] = -room[planes], np.inf
         qp.A[k:], qp.lba[k:], qp.uba[k:] = 0.0, -np.inf, np.inf
-        out = qp.solver(h=data["H"].ravel(order="F"), g=data["g"], a=qp.A.ravel(order="F"), lbx=self.lbu - U, ubx=self.ubu - U,
-                        lba=qp.lba, uba=qp.uba)
+        lbx, ubx = self.lbu - U, self.ubu - U
+        out = qp.solver(h=data["H"].ravel(), g=data["g"], a=qp.A.ravel(order="F"), lbx=lbx, ubx=ubx, lba=qp.lba, uba=qp.uba)
         return out["x"].copy(), qp.solver.stats(), out["lam_a"]
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,

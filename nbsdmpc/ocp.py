@@ -284,6 +284,8 @@ class WarmStartedOCP:
     """What every local solver of the NLP shares: parameters, costs, per-agent warm starts (shifted by one
     step), and the stall rule. Subclasses build a solver and implement `_run` (one solve from a guess)."""
 
+    duals = True  # the solver warm-starts from multipliers (False: the guesses carry zeros, not shifted ones)
+
     def __init__(self, model: Model, shape: OCPShape, form: Formulation):
         self.model, self.shape = model, shape
         self.costs = LocalCosts(model, shape, form)
@@ -368,7 +370,7 @@ class WarmStartedOCP:
             return self._pursuit_guess(prob)
         else:
             guess = {"x": _shift(last["x"], nx, nu, H, prob.x0)}
-        if last is None:
+        if last is None or not self.duals:
             guess.update(lam_x=np.zeros(self.nw), lam_g=np.zeros(ng))
         else:
             guess.update(lam_x=_shift_duals(last["lam_x"], nx, nu, H),

@@ -776,3 +776,67 @@ def test_the_workspace_holds_between_samples_and_a_drone_at_its_edge_keeps_a_fea
             assert metrics["solver_failures"] == 0 and metrics["failed_local_solves"] == 0
             assert result.states[-1, :, 0].max() > 1.99  # the slot on the face is reached to within delta
     assert outside["penalty"] and not outside["hard"]
+
+
+# ---------------------------------------------------------------- the bookkeeping made fast: same answers
+
+def test_ranked_neighbours_are_the_closest_predicted_paths_within_d_com(tmp_path):
+    """Fleet.ranked (all pairs at once) against its definition, drone by drone: the drones within d_com,
+    closest predicted path first, ties to the lower index."""
+    from nbsdmpc import reference
+    from nbsdmpc.fleet import Fleet, LocalSettings
+
+    sc = scenario.load(write(tmp_path, unicycle_swap(n=12, radius=20.0)))
+    fleet = Fleet(sc, reference.build(sc), LocalSettings(workers=1))
+    try:
+        rng = np.random.default_rng(3)
+        predictions = rng.uniform(-60, 60, (fleet.n, fleet.H + 1, 3))  # some pairs beyond d_com = 60 m
+        predictions[3] = predictions[5]  # a tie
+        now = predictions[:, 0]
+        for count in (2, 4, fleet.n):
+            got = fleet.ranked(now, predictions, count)
+            for i in range(fleet.n):
+                near = [j for j in range(fleet.n) if j != i and np.linalg.norm(now[j] - now[i]) <= fleet.settings.d_com]
+                gap = {j: np.linalg.norm((predictions[j] - predictions[i]) * fleet.scale, axis=1).min() for j in near}
+                want = sorted(near, key=lambda j: (gap[j], j))[:count]
+                assert list(got[i]) == want, (i, count)
+    finally:
+        fleet.close()
+
+
+def test_plane_rows_are_reused_only_for_the_same_planes_and_start():
+    """PlaneRows keeps each agent's selected rows for a repeat of the same problem (the bargaining's solves
+    in one control step), and selects them anew when the planes or the start differ, or the caller changes
+    its arrays in place afterwards."""
+    from dataclasses import replace
+
+    from nbsdmpc.gn_sqp import PlaneRows
+    from tests.test_gn_sqp import problem, unicycle_shape
+
+    model = make_model("unicycle", 0.1, {})
+    shape = unicycle_shape()
+    H, Mp = shape.horizon, 2
+    rng = np.random.default_rng(0)
+    normal = rng.normal(size=(Mp, H, 3))
+    normal /= np.linalg.norm(normal, axis=2, keepdims=True)
+    lower = rng.uniform(-30, -5, (Mp, H, 2))
+    prob = replace(problem(model, shape, [0.0, 0.0, 0.0], np.zeros((H, 3)), []), plane_normal=normal, plane_lower=lower)
+
+    def fresh(p):
+        rows = PlaneRows(model, H, Mp, 1.0, 0.5)
+        rows.set(p)
+        return rows.G, rows.lower
+
+    rows = PlaneRows(model, H, Mp, 1.0, 0.5)
+    rows.set(prob)
+    first = rows.G
+    rows.set(replace(prob, plane_normal=normal.copy(), plane_lower=lower.copy()))
+    assert rows.G is first  # same content: reused
+    for other in (replace(prob, plane_lower=lower + 20.0), replace(prob, x0=np.array([3.0, 0.0, 0.0]))):
+        rows.set(other)
+        G, low = fresh(other)
+        np.testing.assert_array_equal(rows.G, G)
+        np.testing.assert_array_equal(rows.lower, low)
+    lower += 20.0  # in place, after the first problem was seen
+    rows.set(prob)
+    np.testing.assert_array_equal(rows.G, fresh(prob)[0])

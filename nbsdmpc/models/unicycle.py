@@ -104,7 +104,9 @@ class Unicycle(Model):
 
     def positions(self, states: np.ndarray, altitude: np.ndarray) -> np.ndarray:
         states = np.atleast_2d(states)
-        return np.column_stack([states[:, 0], states[:, 1], np.broadcast_to(altitude, len(states))])
+        out = np.empty((len(states), 3))
+        out[:, :2], out[:, 2] = states[:, :2], altitude
+        return out
 
     def velocities(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         states, inputs = np.atleast_2d(states), np.atleast_2d(inputs)
