@@ -25,8 +25,10 @@ with success False (the fleet then flies its documented fallback).
 When compiled (`codegen`; "auto" compiles long runs, fleet.compiles) the two Functions are generated as
 C and compiled once by the system compiler (`CC`, default gcc) with COMPILE_FLAGS, cached on disk by the
 hash of the code and flags (NBSDMPC_CACHE, default ~/.cache/nbsdmpc). Measured for star_to_spiral's
-unicycle problem (H = 20, 8 neighbours): the QP-data Function takes 4.6 s to compile at -O0 and runs in
-0.063 ms against 0.14 ms in CasADi's virtual machine (-O1: 42 s to compile, 0.053 ms).
+unicycle problem (H = 20, 8 neighbours; 38 k instructions), one call of the QP-data Function: 124 us in
+CasADi's virtual machine, 140 us compiled at -O0 (5 s), 29 us at -O1 (47 s to compile, nearly all of it
+in GCC's dominator optimizations on one long function) and 27 us at -O1 -fno-tree-dominator-opts (12 s):
+the flags used.
 """
 
 from __future__ import annotations
