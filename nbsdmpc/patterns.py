@@ -30,6 +30,7 @@ PATTERNS: dict[str, dict[str, object]] = {
     "spiral": {"radius": 50.0, "turns": 2.0, "inner": 0.1, **COMMON},
     "heart": {"radius": 50.0, **COMMON},
     "line": {"length": 100.0, **COMMON},
+    "crossing": {"length": 100.0, "offset": 60.0, "end": False, **COMMON},
     "wave": {"length": 100.0, "amplitude": 10.0, "periods": 2.0, **COMMON},
     "text": {"text": None, "height": 20.0, "width": None, "font": "DejaVu Sans", **COMMON},
     "image": {"file": None, "height": 50.0, "width": None, "threshold": 0.5, **COMMON},
@@ -40,6 +41,7 @@ PATTERNS: dict[str, dict[str, object]] = {
 
 # The key to blame when the slots end up closer than d_safe.
 SIZE_KEY: dict[str, str] = {"grid": "spacing", "random": "separation", "points": "positions", "line": "length",
+                            "crossing": "length",
                             "wave": "length", "text": "height", "image": "height"}
 
 RANDOM_ATTEMPTS_PER_POINT = 100  # rejection-sampling budget: this many candidates per point, plus 1000
@@ -266,6 +268,20 @@ def _line(n: int, p: Mapping[str, Any]) -> np.ndarray:
     return np.column_stack([x, np.zeros_like(x)])
 
 
+def _crossing(n: int, p: Mapping[str, Any]) -> np.ndarray:
+    """Two streams that cross at right angles: the first ceil(n/2) slots evenly along a segment of `length`
+    parallel to y at x = -offset, the others along one parallel to x at y = -offset; with `end` = true at
+    x = +offset and y = +offset. Slot i of the start and of the end formation are the same stream's ends."""
+    length = _number("length", p["length"], low=0)
+    offset = _number("offset", p["offset"], low=0)
+    if not isinstance(p["end"], bool):
+        raise InputError(f"end: expected true or false, got {_show(p['end'])}")
+    side = offset if p["end"] else -offset
+    first = (n + 1) // 2
+    a, b = _line(first, p)[:, 0], _line(n - first, p)[:, 0] if n > first else np.zeros(0)
+    return np.vstack([np.column_stack([np.full(first, side), a]), np.column_stack([b, np.full(len(b), side)])])
+
+
 def _wave(n: int, p: Mapping[str, Any]) -> np.ndarray:
     """n points evenly by arc length along y = amplitude sin(2 pi periods x / length), x centred."""
     length = _number("length", p["length"], low=0)
@@ -380,7 +396,8 @@ def _image(n: int, p: Mapping[str, Any]) -> np.ndarray:
 
 SHAPES: dict[str, Callable[[int, Mapping[str, Any]], np.ndarray]] = {
     "grid": _grid, "circle": _circle, "ring": _ring, "star": _star,
-    "spiral": _spiral, "heart": _heart, "line": _line, "wave": _wave, "text": _text, "image": _image,
+    "spiral": _spiral, "heart": _heart, "line": _line, "crossing": _crossing, "wave": _wave, "text": _text,
+    "image": _image,
 }
 
 

@@ -41,6 +41,8 @@ def sized(pattern: str, n: int) -> dict:
         return {"radius": 150.0}
     if pattern == "line":
         return {"length": 300.0}
+    if pattern == "crossing":
+        return {"length": 300.0, "offset": 180.0}
     return {}
 
 
@@ -121,6 +123,18 @@ def test_rotation_90_puts_the_line_on_the_y_axis() -> None:
     assert np.allclose(np.sort(out[:, 1]), [-20.0, -10.0, 0.0, 10.0, 20.0])
 
 
+def test_crossing_streams_fly_west_to_east_and_south_to_north() -> None:
+    """Slot i of the start and of the end formation are one stream's ends: the first half moves along +x
+    at a fixed y, the rest along +y at a fixed x, so the two streams cross at right angles."""
+    start = make("crossing", 7, {"length": 60.0, "offset": 40.0})
+    end = make("crossing", 7, {"length": 60.0, "offset": 40.0, "end": True})
+    move = end - start
+    np.testing.assert_allclose(move[:4], np.tile([80.0, 0.0, 0.0], (4, 1)))
+    np.testing.assert_allclose(move[4:], np.tile([0.0, 80.0, 0.0], (3, 1)))
+    np.testing.assert_allclose(start[:4, 0], -40.0)
+    np.testing.assert_allclose(np.sort(start[:4, 1]), [-30.0, -10.0, 10.0, 30.0])
+
+
 def test_altitude_is_honoured() -> None:
     assert np.allclose(make("circle", 8, {"altitude": 33.0})[:, 2], 33.0)
     assert np.allclose(make("grid", 8, {"center": [1.0, 2.0, 3.0], "altitude": 44.0})[:, 2], 44.0)
@@ -167,6 +181,8 @@ def test_unknown_key_suggests_a_name() -> None:
     ("width", "ring", {"radius": 10.0, "width": 20.0}),
     ("columns", "grid", {"columns": -1}),
     ("rotation", "line", {"rotation": False}),
+    ("end", "crossing", {"end": 1}),
+    ("offset", "crossing", {"offset": -5.0}),
     ("plane", "circle", {"plane": "yz"}),
     ("center", "circle", {"center": [1.0]}),
     ("altitude", "circle", {"altitude": "high"}),
