@@ -27,7 +27,7 @@ from nbsdmpc.gn_sqp import GaussNewtonSQP  # noqa: E402
 from nbsdmpc.models import make_model  # noqa: E402
 from nbsdmpc.ocp import LocalOCP  # noqa: E402
 from nbsdmpc.planning import make_planner  # noqa: E402
-from nbsdmpc.simulate import simulate  # noqa: E402
+from nbsdmpc.closed_loop import simulate  # noqa: E402
 
 
 def record(n: int, steps: int):

@@ -19,7 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from nbsdmpc import scenario
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 
 def measure(planner: str, agents: int, steps: int, **options) -> str:

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from nbsdmpc import rundir, scenario
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 
 def measure(sc, steps: int, **options):

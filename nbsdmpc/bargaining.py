@@ -96,6 +96,7 @@ class BargainingSettings:
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
     weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
     solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
+    patience: int = 0  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -104,12 +105,30 @@ class BargainingSettings:
                                  f'{", ".join(choices)}')
         if not 0 < self.relaxation <= 1:
             raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
+        if self.patience < 0:
+            raise InputError(f"{where}.patience: expected an integer >= 0, got {self.patience}")
         if self.solve_iterations < 0:
             raise InputError(f"{where}.solve_iterations: expected an integer >= 0, got {self.solve_iterations}")
         if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
             raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
         if not self.weight_cap > 0:
             raise InputError(f"{where}.weight_cap: expected a number > 0, got {self.weight_cap:g}")
+
+
+@dataclass(frozen=True)
+class Best:
+    """The joint profile with the largest Nash log-product so far in a step's bargaining (`patience`)."""
+
+    value: float
+    iteration: int
+    proposals: np.ndarray
+    plans: list[LocalSolution]
+
+    def update(self, value: float, iteration: int, proposals: np.ndarray, plans: list[LocalSolution]) -> "Best":
+        """This profile if it has a larger product (by more than round-off), else self."""
+        if value > self.value + IR_TOL * max(1.0, abs(self.value)):
+            return Best(value, iteration, proposals, list(plans))
+        return self
 
 
 class NBSDMPC:
@@ -167,6 +186,7 @@ class NBSDMPC:
 
         # 2. bargaining
         jhat_prev, iterations = d, 0
+        best = Best(rows[-1][0, -1], 0, proposals, list(current))
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
@@ -201,6 +221,12 @@ class NBSDMPC:
             jhat_prev = jhat
             if converged:
                 break
+            if nash and self.bargain.patience:
+                best = best.update(rows[-1][0, -1], p, proposals, current)
+                if p - best.iteration >= self.bargain.patience:
+                    proposals, current = best.proposals, list(best.plans)
+                    rows[-1] = self._log(k, p, current, sigma, d)  # a step's last rows: the outcome flown
+                    break
 
         # 3. individual rationality: who would lose against its disagreement point flies that plan
         fallbacks = np.zeros(n, bool)

@@ -29,7 +29,7 @@ from .errors import InputError  # noqa: E402
 from .gn_sqp import compiler  # noqa: E402
 from .planning import make_planner, planner_names  # noqa: E402
 from .scenario import Scenario, from_dict, load, resolve  # noqa: E402
-from .simulate import Result, simulate  # noqa: E402
+from .closed_loop import Result, simulate  # noqa: E402
 
 BENCH_SCENARIO = "star_to_spiral"
 SWAP_SCENARIO = "antipodal_circle"

@@ -230,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
 def cmd_run(args) -> int:
     from . import rundir, scenario
     from .planning import make_planner
-    from .simulate import simulate
+    from .closed_loop import simulate
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
     planner = make_planner(args.planner, **_executor_options(args))
@@ -413,7 +413,7 @@ def _stoppable(*signals: int):
 
 def _interrupt(signum, frame):
     """Stop the run: the flag ends the loop even when a solver swallows the KeyboardInterrupt (CasADi does)."""
-    from .simulate import request_stop
+    from .closed_loop import request_stop
     request_stop()
     raise KeyboardInterrupt
 

@@ -40,7 +40,7 @@ from . import nash, rundir, scenario as scenario_mod
 from .bargaining import COLUMNS, NBSDMPC, StepProfiles
 from .files import atomic_open
 from .reference import build as build_reference
-from .simulate import simulate
+from .closed_loop import simulate
 
 C = {name: i for i, name in enumerate(COLUMNS)}
 SEED_ITERATIONS = (5, 10)  # seed 003: "convergence occurred within 5-10 iterations per time step" (N = 100)

@@ -39,7 +39,7 @@ from . import scenario as scenario_mod
 from .errors import InputError
 from .scenario import Scenario
 from .disturbance import WindField, drifted
-from .simulate import initial_conditions, plant_inputs
+from .closed_loop import initial_conditions, plant_inputs
 
 DEFAULT_SCENARIO, DEFAULT_AGENTS = "antipodal_circle", 4
 RENDER_MODES = ("human", "rgb_array")

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .safety import SafetyReport
-from .simulate import Result
+from .closed_loop import Result
 
 GRAVITY = 9.81
 

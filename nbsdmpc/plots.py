@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from .metrics import energy_per_drone_j, tracking_errors  # noqa: E402
-from .simulate import Result  # noqa: E402
+from .closed_loop import Result  # noqa: E402
 
 
 def _save(fig, path: Path) -> Path:

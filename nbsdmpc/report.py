@@ -17,7 +17,7 @@ from . import plots, rundir
 from .errors import InputError
 from .planning import make_planner
 from .scenario import Scenario
-from .simulate import Result, simulate
+from .closed_loop import Result, simulate
 
 SEED_TABLE_1 = {  # seed 003, Table 1: 50-200 unicycle drones, 500 m x 500 m, averages of 10 runs
     "central": {"energy_kj": 125.3, "tracking_error_m": 0.15, "collision_rate_pct": 0.0,

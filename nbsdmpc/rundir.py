@@ -16,7 +16,7 @@ import numpy as np
 
 from . import __version__, metrics, safety
 from .files import atomic_open
-from .simulate import Result
+from .closed_loop import Result
 from .trajectory import Trajectory, write_csv
 
 
@@ -27,7 +27,7 @@ def atomic_write_text(path: Path, text: str) -> None:
 
 
 def write_json(path: Path, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=2, default=json_default) + "\n")
 
 
 def versions() -> dict:
@@ -116,7 +116,7 @@ def write_bargaining_csv(path: Path, rows: np.ndarray) -> None:
     atomic_write_text(path, ",".join(COLUMNS) + "\n" + body + "\n")
 
 
-def _json_default(obj):
+def json_default(obj):
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):

@@ -448,8 +448,11 @@ def _require_run_matches(csv_path: Path, traj: Trajectory, spec: CheckSpec, n_ag
 
 def read_run_spec(path: str | os.PathLike) -> tuple[CheckSpec, int]:
     """The CheckSpec and agent count described by run.json; InputError naming the key when malformed."""
-    path = Path(path)
-    data = _read_json(path)
+    return run_spec(_read_json(Path(path)), Path(path))
+
+
+def run_spec(data: dict, path: Path) -> tuple[CheckSpec, int]:
+    """The CheckSpec and agent count of a run.json's contents `data` (read from `path`, named in errors)."""
     model = data.get("model")
     if "model" not in data or not isinstance(model, str) or not model:
         raise InputError(_key_message(path, "model", data, "a model name string"))

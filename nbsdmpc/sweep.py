@@ -69,7 +69,7 @@ def run_trial(spec: TrialSpec) -> dict:
     """Simulate, write and check one trial; any exception becomes a failed row carrying the error."""
     from . import rundir, scenario
     from .planning import make_planner
-    from .simulate import simulate
+    from .closed_loop import simulate
 
     start, cpu = time.perf_counter(), time.process_time()
     row = {"scenario": spec.scenario, "planner": spec.planner, "n_agents": spec.n_agents, "trial": spec.trial,

@@ -88,6 +88,16 @@ def write_csv(path: str | os.PathLike, traj: Trajectory) -> None:
             fh.write((row_fmt * len(chunk)) % tuple(chunk.ravel().tolist()))
 
 
+def as_written(traj: Trajectory) -> Trajectory:
+    """`traj` as trajectory.csv holds it, every number through write_csv's '%.10g': what `nbsdmpc check`
+    reads back, so a check of this in memory finds exactly what the check of the file finds."""
+    rows = to_rows(traj)
+    grid = np.array(("%.10g " * rows.size % tuple(rows.ravel().tolist())).split(), float).reshape(
+        len(traj.t), traj.n_agents, rows.shape[1])
+    return Trajectory(t=grid[:, 0, 0].copy(), positions=grid[:, :, 2:5].copy(), velocities=grid[:, :, 5:8].copy(),
+                      extra=grid[:, :, 8:].copy(), extra_columns=tuple(traj.extra_columns))
+
+
 def read_csv(path: str | os.PathLike) -> Trajectory:
     """Read and validate trajectory.csv; any deviation from the contract raises InputError naming the file."""
     path = Path(path)

@@ -7,7 +7,7 @@ import numpy as np
 from nbsdmpc import convergence, nash, scenario
 from nbsdmpc.cli import main
 from nbsdmpc.convergence import RecordingNBS, pick_sensitivity_agents
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import TINY_UNICYCLE, write
 

@@ -10,7 +10,7 @@ from nbsdmpc.env import FormationEnv, env, parallel_env
 from nbsdmpc.errors import InputError
 from nbsdmpc.planning import make_planner
 from nbsdmpc.policies import DecentralizedPolicy, NBSPolicy
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import TINY_UNICYCLE, write
 

@@ -18,7 +18,7 @@ from nbsdmpc.ocp import LocalSolution, OCPShape, formulate
 from nbsdmpc.planning import make_planner
 from nbsdmpc.safety import check_run
 from nbsdmpc.separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import TINY_DI, write
 

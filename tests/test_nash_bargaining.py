@@ -7,7 +7,7 @@ import pytest
 from nbsdmpc import nash, scenario
 from nbsdmpc.bargaining import IR_TOL, NBSDMPC
 from nbsdmpc.convergence import RecordingNBS
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import write
 from .test_bargaining import CROSSING

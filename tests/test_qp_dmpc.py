@@ -8,7 +8,7 @@ from baselines.qp_dmpc import QPDMPC, Prediction
 from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.errors import InputError
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import initial_conditions, simulate
+from nbsdmpc.closed_loop import initial_conditions, simulate
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 

@@ -10,7 +10,7 @@ from baselines.qp_dmpc import QPDMPC, QPProblem
 from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.fleet import obstacle_tracks
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import initial_conditions, simulate
+from nbsdmpc.closed_loop import initial_conditions, simulate
 
 from .conftest import TINY_DI, write
 

@@ -12,7 +12,7 @@ from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
 from nbsdmpc.parallel import RayExecutor, SolverSpec, make_executor, start_ray
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import write
 from .test_bargaining import CROSSING

@@ -8,7 +8,7 @@ from nbsdmpc import reference, scenario
 from nbsdmpc.errors import InputError
 from nbsdmpc.metrics import mission_time, tracking_errors
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 from .conftest import write
 

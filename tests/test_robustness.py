@@ -20,7 +20,7 @@ from nbsdmpc.models import make_model
 from nbsdmpc.ocp import LocalOCP
 from nbsdmpc.planning import make_planner
 from nbsdmpc.safety import check_run, interval_positions
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 from nbsdmpc.trajectory import read_csv
 
 from .conftest import TINY_UNICYCLE, write

@@ -9,7 +9,7 @@ from nbsdmpc import rundir, scenario
 from nbsdmpc.cli import main
 from nbsdmpc.planning import make_planner
 from nbsdmpc.safety import check_run
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 from nbsdmpc.trajectory import read_csv, write_csv
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write

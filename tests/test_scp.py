@@ -6,7 +6,7 @@ import pytest
 from nbsdmpc import rundir, scenario
 from nbsdmpc.errors import InputError
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 from tests.conftest import TINY_DI, TINY_UNICYCLE, write
 
 SQUARE = [[-1.5, 0.0, 1.5], [1.5, 0.0, 1.5], [0.0, -1.5, 1.5], [0.0, 1.5, 1.5]]

@@ -27,7 +27,7 @@ from nbsdmpc import rundir, scenario
 from nbsdmpc.faults import Faults
 from nbsdmpc.files import atomic_open
 from nbsdmpc.planning import make_planner
-from nbsdmpc.simulate import simulate
+from nbsdmpc.closed_loop import simulate
 
 NAMES = {"nbs": "NBS-DMPC", "decentral": "decentralized"}
 

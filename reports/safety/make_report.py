@@ -123,7 +123,7 @@ def run_case(case: str, source, planner: str, overrides: dict) -> dict:
     """Run one case (serial local solves) and write its run directory; the row of results.csv."""
     from nbsdmpc import rundir, scenario
     from nbsdmpc.planning import make_planner
-    from nbsdmpc.simulate import simulate
+    from nbsdmpc.closed_loop import simulate
     out = RUNS / case
     if (out / "metrics.json").exists():
         metrics = json.loads((out / "metrics.json").read_text())

@@ -32,7 +32,7 @@ import numpy as np  # noqa: E402
 from nbsdmpc import rundir, safety, scenario  # noqa: E402
 from nbsdmpc.errors import InputError  # noqa: E402
 from nbsdmpc.planning import make_planner  # noqa: E402
-from nbsdmpc.simulate import Result, simulate  # noqa: E402
+from nbsdmpc.closed_loop import Result, simulate  # noqa: E402
 from nbsdmpc.trajectory import read_csv  # noqa: E402
 
 SCENARIO = "seed000_square_obstacles"

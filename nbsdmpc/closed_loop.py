@@ -10,8 +10,12 @@ SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps a
 
 from __future__ import annotations
 
+import json
+import os
 import sys
 from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
@@ -52,6 +56,27 @@ class Result:
     invalid_inputs: int  # planner outputs replaced because they were not finite
     winds: np.ndarray | None = None  # (K, N, 3) wind over each step (None: calm)
     active: np.ndarray | None = None  # (K+1, N) drones still in the show (None: all, no dropout)
+
+    @cached_property
+    def safety(self):
+        """The continuous-time checker's SafetyReport on the trajectory as its run directory holds it
+        (numbers through trajectory.csv's format): what `nbsdmpc check` finds on the written run."""
+        from . import rundir, safety, trajectory
+        info = json.loads(json.dumps(rundir.run_info(self), default=rundir.json_default))
+        spec, _ = safety.run_spec(info, Path("run.json (in memory)"))
+        return safety.check(trajectory.as_written(rundir.trajectory_of(self)), spec)
+
+    @cached_property
+    def metrics(self) -> dict:
+        """The run's metrics (DESIGN 4.2), as metrics.json of its run directory would hold them."""
+        from .metrics import compute
+        return compute(self, self.safety)
+
+    def write(self, out: str | os.PathLike) -> dict:
+        """Write the run directory (DESIGN 4.2) to `out`, checked again from the written trajectory.csv;
+        its metrics."""
+        from . import rundir
+        return rundir.write(self, Path(out))[0]
 
 
 def initial_conditions(scenario: Scenario, model, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
