@@ -61,13 +61,17 @@ class CentralizedMPC:
         # one NLP: nothing to spread over processes
         self.overrides = {k: v for k, v in overrides.items() if k not in EXECUTOR_KEYS}
 
+    @staticmethod
+    def read_settings(table: dict, where: str) -> CentralSettings:
+        """The settings of a [planner.central] table (executor keys ignored: one NLP), checked."""
+        defaults = {f: getattr(CentralSettings, f) for f in CentralSettings.__dataclass_fields__}
+        settings = CentralSettings(**read_table({k: v for k, v in table.items() if k not in EXECUTOR_KEYS}, defaults, where))
+        settings.check(where)
+        return settings
+
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"
-        defaults = {f: getattr(CentralSettings, f) for f in CentralSettings.__dataclass_fields__}
-        table = {**scenario.planner_settings(self.name), **self.overrides}
-        table = {k: v for k, v in table.items() if k not in EXECUTOR_KEYS}
-        self.settings = CentralSettings(**read_table(table, defaults, where))
-        self.settings.check(where)
+        self.settings = self.read_settings({**scenario.planner_settings(self.name), **self.overrides}, where)
         if scenario.q_formation > 0 or scenario.beta > 0:
             raise InputError(f"{scenario.source}: cost: the centralized MPC has no formation or temporal "
                              "term; expected cost.formation = 0 and cost.temporal = 0")

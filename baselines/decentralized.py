@@ -21,9 +21,14 @@ class DecentralizedMPC:
         self.overrides = overrides
         self.fleet: Fleet | None = None
 
+    @staticmethod
+    def read_settings(table: dict, where: str) -> LocalSettings:
+        """The settings of a [planner.decentral] table, checked."""
+        return LocalSettings.from_table(table, where)[0]
+
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         table = {**scenario.planner_settings(self.name), **self.overrides}
-        settings, _ = LocalSettings.from_table(table, f"{scenario.source}: planner.{self.name}")
+        settings = self.read_settings(table, f"{scenario.source}: planner.{self.name}")
         self.close()
         self.fleet = Fleet(scenario, reference, settings)
         self.sigma_inv = np.full(scenario.n_agents, 1.0 / settings.sigma)

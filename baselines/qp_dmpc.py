@@ -410,9 +410,14 @@ class QPDMPC:
         return out
 
     # ---- Planner protocol
+    @staticmethod
+    def read_settings(table: dict, where: str) -> QPSettings:
+        """The settings of a [planner.qp-dmpc] (or -hard, bvc) table, checked."""
+        return QPSettings.from_table(table, where)
+
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
-        self.settings = settings = QPSettings.from_table({**scenario.planner_settings(self.name), **self.overrides},
-                                                         f"{scenario.source}: planner.{self.name}")
+        self.settings = settings = self.read_settings({**scenario.planner_settings(self.name), **self.overrides},
+                                                      f"{scenario.source}: planner.{self.name}")
         self.close()
         self.scenario, self.reference = scenario, reference
         self.model = model = scenario.make_model()

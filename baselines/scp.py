@@ -313,13 +313,17 @@ class _OfflineSCP:
         # one process: the QPs are solved one after another
         self.overrides = {k: v for k, v in overrides.items() if k not in EXECUTOR_KEYS}
 
+    @staticmethod
+    def read_settings(table: dict, where: str) -> SCPSettings:
+        """The settings of a [planner.scp] or [planner.dec-scp] table (executor keys ignored), checked."""
+        defaults = {f: getattr(SCPSettings, f) for f in SCPSettings.__dataclass_fields__}
+        settings = SCPSettings(**read_table({k: v for k, v in table.items() if k not in EXECUTOR_KEYS}, defaults, where))
+        settings.check(where)
+        return settings
+
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"
-        defaults = {f: getattr(SCPSettings, f) for f in SCPSettings.__dataclass_fields__}
-        table = {**scenario.planner_settings(self.name), **self.overrides}
-        table = {k: v for k, v in table.items() if k not in EXECUTOR_KEYS}
-        self.settings = SCPSettings(**read_table(table, defaults, where))
-        self.settings.check(where)
+        self.settings = self.read_settings({**scenario.planner_settings(self.name), **self.overrides}, where)
         self.task = transition(scenario, reference, self.settings)
         self.scenario, self.rng = scenario, rng
         self.acc: np.ndarray | None = None

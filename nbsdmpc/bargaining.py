@@ -141,13 +141,18 @@ class NBSDMPC:
         self.fleet: Fleet | None = None
         self.last_step: StepProfiles | None = None
 
+    @staticmethod
+    def read_settings(table: dict, where: str) -> tuple[LocalSettings, BargainingSettings]:
+        """The local MPC's and the bargaining's settings of a [planner.nbs] table, checked."""
+        settings, extra = LocalSettings.from_table(table, where, asdict(BargainingSettings()))
+        bargain = BargainingSettings(**extra)
+        bargain.check(where)
+        return settings, bargain
+
     def configure(self, scenario: Scenario) -> None:
         """Read and check the settings of [planner.nbs] and the overrides (without building solvers)."""
-        where = f"{scenario.source}: planner.{self.name}"
         table = {**scenario.planner_settings(self.name), **self.overrides}
-        self.settings, extra = LocalSettings.from_table(table, where, asdict(BargainingSettings()))
-        self.bargain = BargainingSettings(**extra)
-        self.bargain.check(where)
+        self.settings, self.bargain = self.read_settings(table, f"{scenario.source}: planner.{self.name}")
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         self.configure(scenario)

@@ -76,6 +76,22 @@ def planner_names() -> list[str]:
     return sorted(_registry())
 
 
+def planner_class(name: str) -> type:
+    """The class registered as `name` (imported on demand; KeyError for an unknown name)."""
+    module, _, attribute = _registry()[name].partition(":")
+    return getattr(import_module(module), attribute)
+
+
+def check_settings(tables: dict[str, dict], source: str) -> None:
+    """Check every [planner.NAME] table of a scenario with its planner's `read_settings(table, where)`
+    (InputError naming the file and key, with a did-you-mean for unknown keys), whichever planner runs;
+    a plug-in without `read_settings` is checked only when it runs."""
+    for name, table in tables.items():
+        read = getattr(planner_class(name), "read_settings", None)
+        if read is not None:
+            read(dict(table), f"{source}: planner.{name}")
+
+
 def make_planner(name: str, **options) -> Planner:
     """The planner registered as `name`; InputError with a did-you-mean for unknown names."""
     target = _registry().get(name)

@@ -328,11 +328,12 @@ class _Reader:
         obstacles = self.obstacles(raw)
         energy = self.energy(raw)
         q, r, q_formation, beta = self.cost(raw, model)
-        from .planning import planner_names  # built-in planners plus entry-point plug-ins
+        from .planning import check_settings, planner_names  # built-in planners plus entry-point plug-ins
         planner = self.table(raw, "planner", "", tuple(planner_names()))
         for key, value in planner.items():
             if not isinstance(value, dict):
                 raise self.fail(f"planner.{key}", f"expected a table, got {_show(value)}")
+        check_settings(planner, self.source)
 
         faults = self.faults(raw, n, duration)
         if faults.reassign:
