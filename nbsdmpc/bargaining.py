@@ -224,14 +224,12 @@ class NBSDMPC:
             if not nash:
                 sigma = self._update_sigma(sigma, d, jhat, neighbors)
             jhat_prev = jhat
-            if converged:
+            best = best.update(rows[-1][0, -1], p, proposals, current)
+            if converged or (nash and self.bargain.patience and p - best.iteration >= self.bargain.patience):
                 break
-            if nash and self.bargain.patience:
-                best = best.update(rows[-1][0, -1], p, proposals, current)
-                if p - best.iteration >= self.bargain.patience:
-                    proposals, current = best.proposals, list(best.plans)
-                    rows[-1] = self._log(k, p, current, sigma, d)  # a step's last rows: the outcome flown
-                    break
+        if nash and self.bargain.patience and best.iteration != iterations:
+            proposals, current = best.proposals, list(best.plans)
+            rows[-1] = self._log(k, iterations, current, sigma, d)  # a step's last rows: the outcome flown
 
         # 3. individual rationality: who would lose against its disagreement point flies that plan
         fallbacks = np.zeros(n, bool)

@@ -3,6 +3,8 @@
 import csv
 import json
 
+import tomllib
+
 import numpy as np
 import pytest
 
@@ -76,9 +78,12 @@ def test_nbs_serial_equals_processes(tmp_path):
     ("max_iteratons = 3", 'did you mean "max_iterations"'),
 ])
 def test_nbs_bad_settings(tmp_path, line, fragment):
-    sc = scenario.load(write(tmp_path, TINY_UNICYCLE + f"\n[planner.nbs]\n{line}\n"))
+    """Rejected when the scenario loads, and as an override when the planner is built."""
     with pytest.raises(InputError, match=fragment):
-        make_planner("nbs").reset(sc, build(sc), np.random.default_rng(0))
+        scenario.load(write(tmp_path, TINY_UNICYCLE + f"\n[planner.nbs]\n{line}\n"))
+    sc = scenario.load(write(tmp_path, TINY_UNICYCLE))
+    with pytest.raises(InputError, match=fragment):
+        make_planner("nbs", **tomllib.loads(line)).reset(sc, build(sc), np.random.default_rng(0))
 
 
 @pytest.mark.parametrize("terms", ["formation = 0.5", "temporal = 2.0", "formation = 0.5\ntemporal = 2.0"])

@@ -611,7 +611,8 @@ def test_unknown_collision_rule_is_rejected(tmp_path, capsys, planner):
     assert main(["run", str(path), "--planner", planner, "--out", str(out), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1, err
-    assert f"planner.{planner}.collision" in err and '"soft"' in err and "hard, penalty" in err, err
+    # every planner table is checked at load: the first with the bad value is named, whichever planner runs
+    assert ".collision" in err and '"soft"' in err and "hard, penalty" in err, err
     assert not out.exists()
 
 
@@ -658,7 +659,7 @@ def test_plane_neighbors_below_max_neighbors_is_rejected(tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(path), "--planner", "nbs", "--out", str(out), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "planner.nbs.plane_neighbors" in err and ">= max_neighbors" in err, err
+    assert len(err.splitlines()) == 1 and ".plane_neighbors" in err and ">= max_neighbors" in err, err
     assert not out.exists()
 
 

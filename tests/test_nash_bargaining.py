@@ -89,16 +89,39 @@ def test_fallback_makes_every_outcome_individually_rational(tmp_path):
     assert summarize(np.vstack([i.log for i in result.infos]))["individual_rationality_share"] == 1.0
 
 
+def test_patience_flies_the_best_profile_and_stops_early(tmp_path):
+    """Plain Jacobi oscillates where four drones cross, so the bargaining runs to max_iterations. With
+    patience it stops after that many iterations without a better Nash log-product, and the outcome flown
+    (a step's last log rows) is the best profile of the step (where no drone fell back)."""
+    sc = scenario.load(write(tmp_path, CROSSING + "\n[planner.nbs]\nworkers = 1\n"))
+    runs = {}
+    for patience in (0, 1):
+        result = simulate(sc, NBSDMPC(max_iterations=8, relaxation=1.0, patience=patience), n_steps=50, progress=False)
+        runs[patience] = result.infos
+    mean = {p: np.mean([i.iterations for i in infos]) for p, infos in runs.items()}
+    assert mean[1] < mean[0], mean
+    checked = 0
+    for info in runs[1]:
+        if info.iterations < 2 or info.ir_fallbacks:
+            continue
+        product = {int(p): info.log[info.log[:, 1] == p][0, -1] for p in np.unique(info.log[:, 1])}
+        assert product[info.iterations] >= max(product.values()) - 1e-9 * max(1.0, abs(max(product.values())))
+        checked += 1
+    assert checked >= 5, "too few bargaining steps to check"
+    from nbsdmpc.bargaining import summarize
+    assert summarize(np.vstack([i.log for i in runs[1]]))["individual_rationality_share"] == 1.0
+
+
 @pytest.mark.parametrize("key,value,fragment", [
     ("bargaining", '"nbs"', 'planner.nbs.bargaining: unknown value "nbs"'),
     ("weight_cap", "0.0", "planner.nbs.weight_cap: expected a number > 0"),
     ("solve_iterations", "-1", "planner.nbs.solve_iterations: expected an integer >= 0"),
+    ("patience", "-1", "planner.nbs.patience: expected an integer >= 0"),
 ])
 def test_bad_rule_settings(tmp_path, key, value, fragment):
     from nbsdmpc.errors import InputError
-    sc = scenario.load(write(tmp_path, THREE.replace("workers = 1\n", f"workers = 1\n{key} = {value}\n")))
-    with pytest.raises(InputError, match=fragment):
-        NBSDMPC().configure(sc)
+    with pytest.raises(InputError, match=fragment):  # at load: every planner table is checked
+        scenario.load(write(tmp_path, THREE + f"{key} = {value}\n"))  # THREE ends in [planner.nbs]
 
 
 def test_seed_rule_is_unchanged(tmp_path):
