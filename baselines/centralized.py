@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
 from nbsdmpc.faults import braking
-from nbsdmpc.fleet import read_table
+from nbsdmpc.fleet import read_settings
 from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
 from nbsdmpc.parallel import EXECUTOR_KEYS
 from nbsdmpc.planning import StepInfo
@@ -64,10 +64,7 @@ class CentralizedMPC:
     @staticmethod
     def read_settings(table: dict, where: str) -> CentralSettings:
         """The settings of a [planner.central] table (executor keys ignored: one NLP), checked."""
-        defaults = {f: getattr(CentralSettings, f) for f in CentralSettings.__dataclass_fields__}
-        settings = CentralSettings(**read_table({k: v for k, v in table.items() if k not in EXECUTOR_KEYS}, defaults, where))
-        settings.check(where)
-        return settings
+        return read_settings(CentralSettings, table, where, ignore=EXECUTOR_KEYS)
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"

@@ -44,7 +44,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.fleet import read_table
+from nbsdmpc.fleet import read_settings
 from nbsdmpc.parallel import EXECUTOR_KEYS
 from nbsdmpc.planning import StepInfo
 from nbsdmpc.reference import Reference
@@ -316,10 +316,7 @@ class _OfflineSCP:
     @staticmethod
     def read_settings(table: dict, where: str) -> SCPSettings:
         """The settings of a [planner.scp] or [planner.dec-scp] table (executor keys ignored), checked."""
-        defaults = {f: getattr(SCPSettings, f) for f in SCPSettings.__dataclass_fields__}
-        settings = SCPSettings(**read_table({k: v for k, v in table.items() if k not in EXECUTOR_KEYS}, defaults, where))
-        settings.check(where)
-        return settings
+        return read_settings(SCPSettings, table, where, ignore=EXECUTOR_KEYS)
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         where = f"{scenario.source}: planner.{self.name}"

@@ -118,6 +118,15 @@ def read_table(table: dict, defaults: dict, where: str) -> dict:
     return values
 
 
+def read_settings(cls, table: dict, where: str, ignore: tuple[str, ...] = ()):
+    """The settings dataclass `cls` (defaults = its field defaults, a `check(where)` method) from a
+    [planner.NAME] table, the keys in `ignore` dropped first; checked."""
+    defaults = {f: getattr(cls, f) for f in cls.__dataclass_fields__}
+    settings = cls(**read_table({k: v for k, v in table.items() if k not in ignore}, defaults, where))
+    settings.check(where)
+    return settings
+
+
 def _typed(value, default, key: str):
     """Check a planner setting against the type of its default."""
     if isinstance(default, bool):
