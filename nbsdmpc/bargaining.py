@@ -96,7 +96,7 @@ class BargainingSettings:
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
     weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
     solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
-    patience: int = 0  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
+    patience: int = 2  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):

@@ -81,7 +81,8 @@ def test_fallback_makes_every_outcome_individually_rational(tmp_path):
             return inputs, info
 
     fallbacks, losses = [], []
-    result = simulate(sc, Watched(workers=1, max_iterations=2, relaxation=1.0), n_steps=50, progress=False)
+    # patience off: flying the best profile of the step leaves nobody worse off here, so nothing to fall back from
+    result = simulate(sc, Watched(workers=1, max_iterations=2, relaxation=1.0, patience=0), n_steps=50, progress=False)
     assert sum(f for f, _ in fallbacks) > 0, "nobody lost: the test no longer exercises the fallback"
     assert all(back >= f for f, back in fallbacks)
     assert max(losses) <= IR_TOL
