@@ -210,6 +210,14 @@ def _reading(s: Scenario, rows: dict) -> list[str]:
         why = "collisions or limit violations" if r["safety_violations"] else "drones did not all arrive"
         text.append(f"- {LABELS.get(n, n)} did not succeed ({why}; final worst tracking error "
                     f"{r['final_tracking_error_max_m']:.2f} m, goal tolerance {s.goal_tolerance:g} m).")
+    for n, r in ok.items():
+        if r["solver_failures"]:
+            drone_steps = r["steps"] * r["n_agents"]
+            text.append(f"- {LABELS.get(n, n)} had {r['solver_failures']} solver failures in {drone_steps} drone-steps "
+                        f"({100 * r['solver_failures'] / max(drone_steps, 1):.2f} %): there the drone flew its documented "
+                        "fallback, its previous plan shifted by one step (docs/planners.md, Fallback), judged by the "
+                        "checker with the rest of the run.")
+
     def caveat(*names: str) -> str:
         lost = [LABELS.get(n, n) for n in names if not ok[n]["success"]]
         return f" — but {' and '.join(lost)} did not succeed, so this comparison says little" if lost else ""

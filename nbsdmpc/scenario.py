@@ -313,6 +313,8 @@ class _Reader:
         n = file_count if n_override is None else n_override
         if n < 1:
             raise InputError(f"{self.source}: agents.count: expected at least 1 agent, got {n}")
+        if n != file_count and description:  # the file's text speaks of its own fleet
+            description = f"{description} (here with N = {n} drones instead of the file's {file_count})"
         scale = self.workspace_scale(raw, n, file_count)
         center = (ws_min + ws_max) / 2
         ws_min, ws_max = center + (ws_min - center) * scale, center + (ws_max - center) * scale
@@ -351,8 +353,12 @@ class _Reader:
     def limits(self, raw: dict, model_name: str) -> dict:
         specs = MODELS[model_name].LIMITS
         table = self.table(raw, "limits", "", tuple(specs))
-        return {key: self.number(table, key, "limits.", default=spec.default, low=spec.low, high=spec.high,
-                                 strict=spec.strict) for key, spec in specs.items()}
+        limits = {key: self.number(table, key, "limits.", default=spec.default, low=spec.low, high=spec.high,
+                                   strict=spec.strict) for key, spec in specs.items()}
+        for low, high in MODELS[model_name].ORDERED:  # bounds of one quantity: crossed ones leave no input
+            if limits[low] > limits[high]:
+                raise self.fail(f"limits.{low}", f"expected {low} <= {high} ({limits[high]:g}), got {limits[low]:g}")
+        return limits
 
     def workspace(self, raw: dict) -> tuple[np.ndarray, np.ndarray]:
         ws = self.table(raw, "workspace", "", ("min", "max", "scale", "density"), required=True)

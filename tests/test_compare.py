@@ -96,3 +96,20 @@ def test_compare_of_a_transition_sets_nbs_beside_the_qp_dmpc_and_seed_004(tmp_pa
     assert "Beside seed 004's computation times" in text and "seed 003's published" not in text
     assert f"| qp-dmpc | {rows['qp-dmpc']['compute_time_total_s']:.2f} / 0.5 |" in text
     assert "Against the QP DMPC, NBS-DMPC flew" in text
+
+
+def test_reports_say_what_ran_and_explain_counted_failures(tmp_path):
+    """A fleet size other than the file's is said beside the file's description, and a report's reading
+    explains the solver failures its table counts."""
+    import nbsdmpc
+    from nbsdmpc.report import _reading
+
+    sc = nbsdmpc.load_scenario("antipodal_circle", n_agents=8)
+    assert sc.description.endswith("(here with N = 8 drones instead of the file's 20)")
+    assert "instead of" not in nbsdmpc.load_scenario("antipodal_circle").description
+    tiny = scenario.load(write(tmp_path, SHORT))
+    row = {"planner": "central", **nbsdmpc.simulate(tiny, planner="decentral", steps=10, workers=1).metrics}
+    assert not any("solver failures" in line for line in _reading(tiny, {"central": row}))
+    row["solver_failures"] = 4
+    text = " ".join(_reading(tiny, {"central": row}))
+    assert "Centralized MPC had 4 solver failures in 20 drone-steps (20.00 %)" in text and "fallback" in text

@@ -39,6 +39,7 @@ class Model(ABC):
     input_names: ClassVar[tuple[str, ...]]
     extra_columns: ClassVar[tuple[str, ...]]  # trajectory.csv columns after t,agent,x,y,z,vx,vy,vz
     LIMITS: ClassVar[dict[str, LimitSpec]]
+    ORDERED: ClassVar[tuple[tuple[str, str], ...]] = ()  # pairs (low, high) of LIMITS keys with low <= high
 
     @property
     def nx(self) -> int:

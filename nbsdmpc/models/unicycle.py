@@ -43,6 +43,7 @@ class Unicycle(Model):
         "omega_max": LimitSpec(1.0, 0.0, 100.0, "largest turn rate |omega| (rad/s)"),
         "n_max": LimitSpec(1.5, 1.0, 20.0, "maximum load factor n_max, sets the minimum turn radius"),
     }
+    ORDERED: ClassVar[tuple[tuple[str, str], ...]] = (("v_min", "v_max"),)
 
     @property
     def lateral_accel_max(self) -> float:
