@@ -166,6 +166,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--d-safe", type=_positive, help="separation the flying drones need (default the run's)")
     export.add_argument("--tolerance", type=_positive, help="crazyswarm: max fitting error in m (default 0.05)")
     export.add_argument("--force", action="store_true", help="export even if closer than d_safe")
+    export.add_argument("--split", action="store_true",
+                        help="crazyswarm: a show of more pieces than the firmware holds as uploads part_00/, ...")
 
     conv = sub.add_parser("convergence", help="convergence study of the NBS-DMPC bargaining (issue 7)")
     conv.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
@@ -369,11 +371,14 @@ def cmd_export(args) -> int:
     from .export import DEFAULT_TOLERANCE, export
 
     r = export(args.run_dir, args.format, args.out, area=args.area, d_safe=args.d_safe, force=args.force,
-               tolerance=args.tolerance or DEFAULT_TOLERANCE)
+               tolerance=args.tolerance or DEFAULT_TOLERANCE, split=args.split)
     pieces = "" if r.pieces is None else f", {r.pieces} polynomial pieces per drone"
+    if r.parts:
+        pieces += f" in {len(r.parts)} uploads starting at {', '.join(f'{s:g}' for s in r.parts)} s"
     print(f"wrote {r.path} ({r.files} drones, {args.format}{pieces}); max position error {r.max_error_m:.3g} m; "
           f"scale {r.placement.scale:.4g}, offset {[round(o, 3) for o in r.placement.offset]}; "
-          f"checked min distance {r.min_separation_m:.4g} m (d_safe {r.d_safe:g} m); max speed {r.max_speed_m_s:.3g} m/s")
+          f"checked min distance {r.min_separation_m:.4g} m (d_safe {r.d_safe:g} m); max speed {r.max_speed_m_s:.3g} m/s; "
+          f"manifest {r.manifest}")
     for warning in r.warnings:
         print(f"warning: {warning}", file=sys.stderr)
     return EXIT_OK

@@ -8,9 +8,14 @@
   format), fitted by least squares to the model's exact motion with position, velocity and
   acceleration continuous at the joints; the fewest equal pieces that meet the tolerance.
 
-Positions may be scaled (one factor) and offset into a flight area. The run is re-checked by the
-continuous-time checker; a show whose minimum distance, after scaling, is below d_safe is refused
-(InputError, exit 2) unless forced. Every output appears atomically.
+Positions may be scaled (one factor) and offset into a flight area (for crazyswarm into the area shrunk
+by the fit tolerance, so the fitted motion stays inside it). The run is re-checked by the continuous-time
+checker; a show whose minimum distance, after scaling, is below d_safe is refused (InputError, exit 2)
+unless forced. A crazyswarm show of more pieces per drone than the firmware holds (FIRMWARE_PIECES) is
+refused too, unless `split`: then it is written as consecutive uploads `part_00/`, `part_01/`, ... of at
+most that many pieces, each to be started at its start time. Every export writes `manifest.json` (beside
+the ZIP for skybrush-csv: `<name>.manifest.json`) with the placement, the checked distance, the fit and
+the parts. Every output appears atomically.
 """
 
 from __future__ import annotations
@@ -19,7 +24,7 @@ import io
 import json
 import math
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -85,6 +90,8 @@ class ExportResult:
     max_speed_m_s: float  # after scaling
     pieces: int | None  # crazyswarm only
     warnings: tuple[str, ...]
+    parts: tuple[float, ...] = ()  # crazyswarm with split: start time (s) of every upload, in order
+    manifest: Path | None = None
 
 
 # ---------------------------------------------------------------- entry point
@@ -92,7 +99,8 @@ class ExportResult:
 
 def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
            area: tuple[float, ...] | None = None, d_safe: float | None = None, force: bool = False,
-           tolerance: float = DEFAULT_TOLERANCE, color: tuple[int, int, int] = WHITE) -> ExportResult:
+           tolerance: float = DEFAULT_TOLERANCE, color: tuple[int, int, int] = WHITE,
+           split: bool = False) -> ExportResult:
     """Check the run, place it in the flight area, refuse it if unsafe, then write `fmt` to `out`."""
     if fmt not in FORMATS:
         raise InputError(f'--format: unknown format "{fmt}"{did_you_mean(str(fmt), FORMATS)}; '
@@ -105,7 +113,8 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
     spec, _ = safety.read_run_spec(run_dir / "run.json")
     report = safety.check_run(run_dir)
     traj = read_csv(run_dir / "trajectory.csv")
-    placement = fit_area(traj.positions, area) if area is not None else Placement()
+    margin = tolerance if fmt == "crazyswarm" else 0.0  # the fit strays from the motion by up to this
+    placement = fit_area(traj.positions, area, margin) if area is not None else Placement()
     required = spec.d_safe if d_safe is None else d_safe
     min_sep = report.min_separation_m * placement.scale
     warnings = _safety_gate(run_dir, report, min_sep, required, placement.scale, force)
@@ -120,7 +129,7 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
     positions = placement.apply(traj.positions)
     velocities = traj.velocities * placement.scale
     speed = float(np.max(np.linalg.norm(velocities, axis=2)))
-    pieces = None
+    pieces, parts = None, ()
     if fmt == "csv":
         error = write_csv_dir(out, traj.t, positions, velocities)
     elif fmt == "skybrush-csv":
@@ -129,17 +138,40 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
             warnings.append("skybrush-csv: sample times are not whole milliseconds; rounded to 1 ms")
     else:
         fit = fit_run(traj, spec, placement, tolerance)
-        write_crazyswarm_dir(out, fit)
+        if fit.pieces > FIRMWARE_PIECES and not split:
+            raise InputError(f"{run_dir}: crazyswarm: every drone ({drone_name(0, traj.n_agents)} to "
+                             f"{drone_name(traj.n_agents - 1, traj.n_agents)}) needs {fit.pieces} pieces to stay within "
+                             f"{tolerance:g} m, more than the {FIRMWARE_PIECES} the Crazyflie firmware holds (4096 bytes, "
+                             f"132 per piece); raise --tolerance, or --split to write uploads of at most "
+                             f"{FIRMWARE_PIECES} pieces with their start times")
+        parts = write_crazyswarm_dir(out, fit, FIRMWARE_PIECES if split else fit.pieces)
         error, pieces = fit.max_error_m, fit.pieces
         if fit.max_error_m > tolerance:
             warnings.append(f"crazyswarm: fitting error {fit.max_error_m:.3g} m exceeds the tolerance "
                             f"{tolerance:g} m even with {fit.pieces} pieces (one per two control steps)")
-        if fit.pieces > FIRMWARE_PIECES:
-            warnings.append(f"crazyswarm: {fit.pieces} pieces per drone exceed the Crazyflie firmware's limit "
-                            f"of {FIRMWARE_PIECES}; raise --tolerance or upload the show in parts")
-    return ExportResult(path=out, fmt=fmt, files=traj.n_agents, placement=placement, min_separation_m=min_sep,
-                        d_safe=required, max_error_m=float(error), max_speed_m_s=speed, pieces=pieces,
-                        warnings=tuple(warnings))
+    result = ExportResult(path=out, fmt=fmt, files=traj.n_agents, placement=placement, min_separation_m=min_sep,
+                          d_safe=required, max_error_m=float(error), max_speed_m_s=speed, pieces=pieces,
+                          warnings=tuple(warnings), parts=parts if split else ())
+    return write_manifest(result, run_dir, float(traj.t[-1]), tolerance if fmt == "crazyswarm" else None)
+
+
+def write_manifest(result: ExportResult, run_dir: Path, duration: float, tolerance: float | None) -> ExportResult:
+    """manifest.json of an export (module docstring): what a show operator needs beside the files."""
+    path = (result.path.with_name(result.path.stem + ".manifest.json") if result.fmt == "skybrush-csv"
+            else result.path / "manifest.json")
+    manifest = {
+        "format": result.fmt, "run_dir": str(run_dir), "drones": result.files, "duration_s": duration,
+        "placement": {"scale": result.placement.scale, "offset_m": list(result.placement.offset),
+                      "rule": "p_export = scale * p_run + offset"},
+        "checked_min_distance_m": result.min_separation_m, "d_safe_m": result.d_safe,
+        "max_position_error_m": result.max_error_m, "fit_tolerance_m": tolerance, "max_speed_m_s": result.max_speed_m_s,
+        "pieces_per_drone": result.pieces,
+        "parts": [{"dir": f"part_{j:02d}", "start_s": start} for j, start in enumerate(result.parts)],
+        "warnings": list(result.warnings),
+    }
+    with atomic_open(path) as fh:
+        fh.write(json.dumps(manifest, indent=2) + "\n")
+    return replace(result, manifest=path)
 
 
 def _safety_gate(run_dir: Path, report: safety.SafetyReport, min_sep: float, required: float,
@@ -160,13 +192,17 @@ def _safety_gate(run_dir: Path, report: safety.SafetyReport, min_sep: float, req
     return warnings
 
 
-def fit_area(positions: np.ndarray, area: tuple[float, ...]) -> Placement:
-    """The largest uniform scale and the offset that put the show's bounding box centred in `area`."""
+def fit_area(positions: np.ndarray, area: tuple[float, ...], margin: float = 0.0) -> Placement:
+    """The largest uniform scale and the offset that put the show's bounding box centred in `area`, kept
+    `margin` m inside every face."""
     if len(area) != 6 or not all(math.isfinite(a) for a in area):
         raise InputError(f"--area: expected xmin,ymin,zmin,xmax,ymax,zmax (6 finite numbers), got {list(area)}")
     lo_a, hi_a = np.array(area[:3], float), np.array(area[3:], float)
     if np.any(hi_a <= lo_a):
         raise InputError(f"--area: max {hi_a.tolist()} must exceed min {lo_a.tolist()} on every axis")
+    if np.any(hi_a - lo_a <= 2 * margin):
+        raise InputError(f"--area: {list(area)} is no wider than twice the fit tolerance {margin:g} m on some axis")
+    lo_a, hi_a = lo_a + margin, hi_a - margin
     pts = np.asarray(positions).reshape(-1, 3)
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     extent = hi - lo
@@ -322,14 +358,22 @@ def evaluate(coeffs: np.ndarray, duration: float, times: np.ndarray, order: int 
     return np.einsum("sk,nsak->sna", rows, coeffs[:, piece])
 
 
-def write_crazyswarm_dir(out: Path, fit: PolyFit) -> None:
-    """One Crazyswarm CSV per drone: Duration then x, y, z, yaw coefficients (yaw held at 0)."""
+def write_crazyswarm_dir(out: Path, fit: PolyFit, per_part: int) -> tuple[float, ...]:
+    """One Crazyswarm CSV per drone: Duration then x, y, z, yaw coefficients (yaw held at 0); in
+    directories part_00, part_01, ... of `per_part` pieces each when the fit has more. The parts' start times."""
     n, m = fit.coeffs.shape[:2]
+    starts = tuple(float(j * fit.duration) for j in range(0, m, per_part))
     with atomic_dir(out) as tmp:
-        for i in range(n):
-            table = np.zeros((m, len(CRAZYSWARM_COLUMNS)))
-            table[:, 0] = fit.duration
-            table[:, 1: 1 + 3 * (POLY_ORDER + 1)] = fit.coeffs[i].reshape(m, -1)
-            path = tmp / f"{drone_name(i, n)}.csv"
-            np.savetxt(path, table, fmt="%.12g", delimiter=",", header=",".join(CRAZYSWARM_COLUMNS), comments="")
-            path.chmod(0o644)
+        for part, first in enumerate(range(0, m, per_part)):
+            folder = tmp if len(starts) == 1 else tmp / f"part_{part:02d}"
+            folder.mkdir(exist_ok=True)
+            folder.chmod(0o755)
+            rows = range(first, min(first + per_part, m))
+            for i in range(n):
+                table = np.zeros((len(rows), len(CRAZYSWARM_COLUMNS)))
+                table[:, 0] = fit.duration
+                table[:, 1: 1 + 3 * (POLY_ORDER + 1)] = fit.coeffs[i, rows].reshape(len(rows), -1)
+                path = folder / f"{drone_name(i, n)}.csv"
+                np.savetxt(path, table, fmt="%.12g", delimiter=",", header=",".join(CRAZYSWARM_COLUMNS), comments="")
+                path.chmod(0o644)
+    return starts

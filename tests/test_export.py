@@ -52,7 +52,8 @@ def _one_line_error(capsys) -> str:
 def test_csv_reproduces_the_samples(run_dir, tmp_path):
     result = export(run_dir, "csv", tmp_path / "csv")
     traj = read_csv(run_dir / "trajectory.csv")
-    files = sorted((tmp_path / "csv").iterdir())
+    files = sorted((tmp_path / "csv").glob("drone_*.csv"))
+    assert sorted(f.name for f in (tmp_path / "csv").iterdir()) == [f.name for f in files] + ["manifest.json"]
     assert [f.name for f in files] == [f"drone_{i:03d}.csv" for i in range(traj.n_agents)]
     for i, f in enumerate(files):
         assert f.read_text().splitlines()[0] == "t,x,y,z,vx,vy,vz"
@@ -119,9 +120,15 @@ def test_crazyswarm_reproduces_the_motion_within_its_stated_error(run_dir, tmp_p
         assert np.allclose(_evaluate(rows, traj.t[:1], 1)[0], traj.velocities[0, i], atol=1e-6)
 
 
+def _all_pieces(out: Path, drone: str) -> np.ndarray:
+    """A drone's rows over every upload of a (possibly split) Crazyswarm export, in order."""
+    parts = sorted(out.glob("part_*")) or [out]
+    return np.vstack([_pieces(part / f"{drone}.csv") for part in parts])
+
+
 def test_crazyswarm_pieces_are_continuous_at_their_joints(run_dir, tmp_path):
-    export(run_dir, "crazyswarm", tmp_path / "cf", tolerance=0.002)  # tight: many pieces, many joints
-    rows = _pieces(tmp_path / "cf" / "drone_001.csv")
+    export(run_dir, "crazyswarm", tmp_path / "cf", tolerance=0.002, split=True)  # tight: many pieces, many joints
+    rows = _all_pieces(tmp_path / "cf", "drone_001")
     assert len(rows) >= 3
     for j in range(len(rows) - 1):
         for axis in range(3):
@@ -132,13 +139,59 @@ def test_crazyswarm_pieces_are_continuous_at_their_joints(run_dir, tmp_path):
                 assert abs(end - start) <= tol * max(1.0, abs(end)), (j, axis, order, end, start)
 
 
-def test_crazyswarm_warns_above_the_firmware_limit(run_dir, tmp_path):
-    result = export(run_dir, "crazyswarm", tmp_path / "cf", tolerance=1e-7)
-    assert any("exceeds the tolerance" in w for w in result.warnings)  # 0.1 um is out of reach
-    steps = len(read_csv(run_dir / "trajectory.csv").t) - 1
-    assert result.pieces == steps // 2  # it tried the most pieces it allows
-    if result.pieces > FIRMWARE_PIECES:  # the unicycle run is long enough for more than 31
-        assert any(f"limit of {FIRMWARE_PIECES}" in w for w in result.warnings)
+def test_crazyswarm_above_the_firmware_limit_is_refused_or_split(run_dir, tmp_path, capsys):
+    """More pieces than the firmware holds: exit 2 naming the drones and the count, nothing written; with
+    --split, uploads of at most FIRMWARE_PIECES pieces whose start times chain and which together fly the
+    same motion; the manifest lists them."""
+    traj = read_csv(run_dir / "trajectory.csv")
+    steps = len(traj.t) - 1
+    out = tmp_path / "cf"
+    if steps // 2 <= FIRMWARE_PIECES:
+        pytest.skip("this run is too short to need more pieces than the firmware holds")
+    args = ["export", str(run_dir), "--format", "crazyswarm", "--tolerance", "1e-7", "--out", str(out)]
+    assert main(args) == 2
+    err = _one_line_error(capsys)
+    assert f"needs {steps // 2} pieces" in err and f"the {FIRMWARE_PIECES} the Crazyflie firmware holds" in err
+    assert "drone_000 to drone_001" in err and "--split" in err and not out.exists()
+    assert main(args + ["--split"]) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    parts = sorted(out.glob("part_*"))
+    assert [p["dir"] for p in manifest["parts"]] == [p.name for p in parts] and len(parts) >= 2
+    assert manifest["pieces_per_drone"] == steps // 2  # it tried the most pieces it allows
+    assert any("exceeds the tolerance" in w for w in manifest["warnings"])  # 0.1 um is out of reach
+    for i in range(traj.n_agents):
+        chunks = [_pieces(p / f"drone_{i:03d}.csv") for p in parts]
+        assert all(len(c) <= FIRMWARE_PIECES for c in chunks)
+        starts = np.cumsum([0.0] + [c[:, 0].sum() for c in chunks[:-1]])
+        assert np.allclose(starts, [p["start_s"] for p in manifest["parts"]])
+        rows = np.vstack(chunks)
+        assert np.abs(_evaluate(rows, traj.t) - traj.positions[:, i]).max() <= manifest["max_position_error_m"] + 1e-9
+
+
+def test_manifest_records_what_was_written(run_dir, tmp_path):
+    area = (0.0, 0.0, 0.0, 4.0, 3.0, 2.0)
+    for fmt, out in (("csv", tmp_path / "csv"), ("skybrush-csv", tmp_path / "show.zip"), ("crazyswarm", tmp_path / "cf")):
+        result = export(run_dir, fmt, out, area=area, d_safe=1e-3)
+        path = out / "manifest.json" if fmt != "skybrush-csv" else tmp_path / "show.manifest.json"
+        assert result.manifest == path
+        manifest = json.loads(path.read_text())
+        assert manifest["format"] == fmt and manifest["drones"] == result.files
+        assert manifest["placement"]["scale"] == result.placement.scale
+        assert manifest["placement"]["offset_m"] == list(result.placement.offset)
+        assert manifest["checked_min_distance_m"] == result.min_separation_m
+        assert manifest["max_position_error_m"] == result.max_error_m
+        assert manifest["pieces_per_drone"] == result.pieces and manifest["parts"] == []
+
+
+def test_crazyswarm_fit_stays_inside_the_area(run_dir, tmp_path):
+    """The show is placed in the area shrunk by the fit tolerance, so the fitted polynomials, which stray
+    from the motion by at most the tolerance, never leave the area (the floor included)."""
+    area = (0.0, 0.0, 0.0, 4.0, 3.0, 2.0)
+    result = export(run_dir, "crazyswarm", tmp_path / "cf", area=area, d_safe=1e-3, tolerance=0.05, split=True)
+    t = np.linspace(0.0, float(read_csv(run_dir / "trajectory.csv").t[-1]), 2000)
+    for i in range(result.files):
+        p = _evaluate(_all_pieces(tmp_path / "cf", f"drone_{i:03d}"), t)
+        assert np.all(p >= np.array(area[:3]) - 1e-9) and np.all(p <= np.array(area[3:]) + 1e-9)
 
 
 def test_area_scales_and_offsets_the_show(run_dir, tmp_path):
@@ -148,7 +201,7 @@ def test_area_scales_and_offsets_the_show(run_dir, tmp_path):
     s, offset = result.placement.scale, np.array(result.placement.offset)
     report = json.loads((run_dir / "safety.json").read_text())
     assert np.isclose(result.min_separation_m, s * report["min_separation_m"])
-    for i, f in enumerate(sorted((tmp_path / "csv").iterdir())):
+    for i, f in enumerate(sorted((tmp_path / "csv").glob("drone_*.csv"))):
         table = np.loadtxt(f, delimiter=",", skiprows=1)
         assert np.all(table[:, 1:4] >= np.array(area[:3]) - 1e-9) and np.all(table[:, 1:4] <= np.array(area[3:]) + 1e-9)
         assert np.allclose(table[:, 1:4], s * traj.positions[:, i] + offset)
