@@ -130,3 +130,24 @@ def test_study_without_sensitivity_agents_runs_it_after_the_scaling_runs(tmp_pat
     text = (out / "convergence.md").read_text()
     assert "Sensitivity runs at N = 2: no scaling run had a conflict step, so the smallest N" in text
     assert "Not measured here. The centralized NBS" in text and "reports/convergence_antipodal_circle/" in text
+
+
+def test_iterations_per_step_are_counted_from_the_log():
+    """step_rows against a hand-made log: a step logged at iterations 0..3 bargained 3 times, one logged
+    at 0..1 once, and G's rises are counted where G went up."""
+    from types import SimpleNamespace
+
+    from nbsdmpc.bargaining import COLUMNS
+    from nbsdmpc.convergence import step_rows
+
+    rows = []
+    for k, G in ((0, [10.0, 8.0, 9.0, 7.0]), (1, [5.0, 5.0])):
+        for p, g in enumerate(G):
+            for agent in range(2):
+                values = {"step": k, "iteration": p, "agent": agent, "J": g / 2, "Jhat": g / 2, "P": 1.0, "sigma": 0.01,
+                          "d": G[0] / 2, "gain": (G[0] - g) / 2, "G": g, "nash_log_product": 0.0}
+                rows.append([values[c] for c in COLUMNS])
+    out = step_rows(np.array(rows), np.array([0.5, 0.25]), SimpleNamespace(label="hand"))
+    assert [r["iterations"] for r in out] == [3, 1]
+    assert [r["G_increases"] for r in out] == [1, 0] and out[0]["G_final"] == 7.0
+    assert [r["compute_time_s"] for r in out] == [0.5, 0.25]

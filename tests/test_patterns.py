@@ -86,7 +86,7 @@ def test_ring_lies_in_the_annulus() -> None:
 
 def test_star_has_a_tip_on_plus_y() -> None:
     out = make("star", 10, {"radius": 40.0, "points": 5})
-    assert np.any(np.allclose(p[:2], [0.0, 40.0]) for p in out)
+    assert any(np.allclose(p[:2] - np.array(CENTER[:2]), [0.0, 40.0]) for p in out), out  # any(), not np.any(generator)
 
 
 def test_grid_spacing_and_centring() -> None:

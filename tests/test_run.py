@@ -142,3 +142,31 @@ def test_centralized_mpc_crossing_is_safe(tmp_path):
     assert main(["run", str(write(tmp_path, CROSSING)), "--planner", "central", "--out", str(out)]) == 0
     report = check_run(out)
     assert report.ok and report.min_separation_m >= 5.0
+
+
+def test_energy_is_the_power_model_integrated_over_time(tiny_unicycle):
+    """energy_per_drone_j against the model written out by hand (metrics.py docstring): a hovering drone
+    draws P_hover for every interval, one flying 5 m/s level at constant velocity the induced power of
+    its thrust |m g e_z + drag |v| v| plus drag |v|^3; both for K intervals of dt."""
+    import dataclasses
+    import math
+
+    from nbsdmpc import metrics, scenario
+
+    sc = scenario.load(tiny_unicycle)
+    result = nbsdmpc_simulate(sc, steps=4)
+    K, dt, e = len(result.t) - 1, sc.dt, sc.energy
+    v = np.zeros((K + 1, 2, 3))
+    v[:, 1] = [3.0, 4.0, 0.0]
+    fake = dataclasses.replace(result, velocities=v)
+    g = metrics.GRAVITY
+    thrust = math.sqrt((e.drag * 5.0 * 3.0) ** 2 + (e.drag * 5.0 * 4.0) ** 2 + (e.mass * g) ** 2)
+    flying = e.hover_power * (thrust / (e.mass * g)) ** 1.5 + e.drag * 5.0**3
+    np.testing.assert_allclose(metrics.energy_per_drone_j(fake), [K * dt * e.hover_power, K * dt * flying], rtol=1e-12)
+    assert math.isclose(metrics.compute(fake, result.safety)["energy_kj"], K * dt * (e.hover_power + flying) / 1e3,
+                        rel_tol=1e-12)
+
+
+def nbsdmpc_simulate(sc, steps):
+    import nbsdmpc
+    return nbsdmpc.simulate(sc, planner="decentral", steps=steps, workers=1)
