@@ -253,3 +253,27 @@ def test_compiled_solver_matches_the_virtual_machine(tmp_path, monkeypatch):
     assert a.success and b.success and a.iterations == b.iterations
     np.testing.assert_allclose(b.states, a.states, atol=1e-9)
     assert b.Jhat == pytest.approx(a.Jhat, rel=1e-9)
+
+
+def test_temporal_term_is_the_squared_time_gap_to_the_reference():
+    """The temporal-alignment term (seed 003) of a plan against its hand-computed value: beta times the sum over
+    the horizon of ((|p - waypoint| - |p_ref - waypoint|) / v_ref)^2, so a plan ahead of its reference pays for
+    its lead as much as one behind it pays for its lag."""
+    from nbsdmpc.ocp import LocalCosts
+
+    model = make_model("unicycle", 0.1, {})
+    beta, v_ref = 2.0, 5.0
+    waypoint = np.tile([30.0, 0.0, 100.0], (H, 1))
+    ref = line([0.0, 0.0, 100.0], [10.0, 0.0, 100.0], H)
+    prob = replace(problem(model, unicycle_shape(), [0.0, 0.0, 0.0], ref, []), waypoint=waypoint)
+    inputs = np.tile([8.0, 0.0], (H, 1))  # 8 m/s against the reference's 5: ahead of schedule
+    states = [np.zeros(3)]
+    for u in inputs:
+        states.append(model.step(states[-1], u)[0])
+    states = np.array(states)
+    with_term = LocalCosts(model, unicycle_shape(beta=beta, v_ref=v_ref))(prob, states, inputs)[0]
+    without = LocalCosts(model, unicycle_shape())(prob, states, inputs)[0]
+    pos = model.positions(states[1:], np.full(H, 100.0))
+    lead = (np.linalg.norm(pos - waypoint, axis=1) - np.linalg.norm(ref - waypoint, axis=1)) / v_ref
+    assert np.all(lead < 0)  # ahead: closer to the waypoint than the reference
+    assert np.isclose(with_term - without, beta * np.sum(lead**2), rtol=1e-6)
