@@ -172,11 +172,11 @@ def import_ray():
 def start_ray(address: str | None, num_cpus: int | None) -> bool:
     """Start a local Ray with num_cpus (None: all), or connect to the cluster at `address`, shipping our
     packages as py_modules; True if we did (False: Ray was already initialized in this process)."""
+    if address:  # first: a dead address is the user's first problem, whether or not Ray is installed here
+        _check_reachable(address)
     ray = import_ray()
     import baselines
     import nbsdmpc
-    if address:
-        _check_reachable(address)
     if ray.is_initialized():
         return False
     modules = [str(Path(nbsdmpc.__file__).parent), str(Path(baselines.__file__).parent)]

@@ -1,4 +1,5 @@
-"""Ray executor: the same bargaining as in one process, actors per rank, one-line errors (exit 2)."""
+"""Ray executor: the same bargaining as in one process, actors per rank, one-line errors (exit 2). The error
+tests need no Ray and run everywhere; the others skip where Ray is not installed."""
 
 import os
 import socket
@@ -17,8 +18,6 @@ from nbsdmpc.closed_loop import simulate
 from .conftest import write
 from .test_bargaining import CROSSING
 
-ray = pytest.importorskip("ray")
-
 # four unicycles 20 m apart cross in the middle: they bargain (4 iterations) from step 6 on
 NEAR = CROSSING.replace("[-20.0,", "[-10.0,").replace("[20.0,", "[10.0,").replace("20.0, 100.0", "10.0, 100.0")
 STEPS = 12
@@ -26,9 +25,11 @@ STEPS = 12
 
 @pytest.fixture(scope="module")
 def ray_session():
-    """One small local Ray for the module (2 CPUs, no dashboard), shut down afterwards if we started it."""
+    """One small local Ray for the module (2 CPUs, no dashboard), shut down afterwards if we started it; the
+    ray module. Skips the tests that need it where Ray is not installed."""
+    ray = pytest.importorskip("ray")
     started = start_ray(None, 2)
-    yield
+    yield ray
     if started:
         ray.shutdown()
 
@@ -86,11 +87,11 @@ def test_actors_per_rank_and_cpu_limit(tmp_path, ray_session):
     executor = make_executor(fleet_spec, 0, 4, "ray")  # 0: one actor per CPU of the (2-CPU) Ray
     try:
         assert isinstance(executor, RayExecutor) and len(executor.actors) == 2
-        pids = ray.get([a.__ray_call__.remote(lambda self: os.getpid()) for a in executor.actors])
+        pids = ray_session.get([a.__ray_call__.remote(lambda self: os.getpid()) for a in executor.actors])
         assert len(set(pids)) == 2 and os.getpid() not in pids  # two actor processes, not this one
     finally:
         executor.close()
-    assert ray.is_initialized()  # the module's session: not ours to shut down
+    assert ray_session.is_initialized()  # the module's session: not ours to shut down
     with pytest.raises(InputError, match="3 Ray actors need 3 CPUs"):
         make_executor(fleet_spec, 3, 4, "ray")
 
