@@ -174,12 +174,12 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
     """Run every timing of the module docstring; bench.json, bench.md and the figures are rewritten after
     each run, so an interrupted bench keeps what it finished (and says so)."""
     out = Path(out)
+    todo = cases(settings)
+    scenarios = [make_scenario() for _, _, _, make_scenario, _, _ in todo]  # bad sizes fail before anything runs
     (out / "runs").mkdir(parents=True, exist_ok=True)
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     rows: list[dict] = []
-    todo = cases(settings)
-    for index, (label, variant, planner, make_scenario, steps, options) in enumerate(todo):
-        scenario = make_scenario()
+    for index, ((label, variant, planner, _, steps, options), scenario) in enumerate(zip(todo, scenarios)):
         progress(f"bench {index + 1}/{len(todo)}: {planner} N={scenario.n_agents} ({label}{' ' + variant if variant else ''})")
         options = {**({} if settings.workers is None else {"workers": settings.workers}), **options}
         row = timed_run(planner, scenario, steps, out / "runs" / f"{label}{index}-{planner}-{scenario.n_agents}", options)

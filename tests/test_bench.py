@@ -80,3 +80,24 @@ def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert len(saved["rows"]) == 2 and saved["complete"] is False
     assert "incomplete" in (tmp_path / "bench.md").read_text()
+
+
+def test_bench_command_end_to_end(tmp_path, capsys):
+    """`nbsdmpc bench` at its smallest: every section measured in one run, exit 0."""
+    out = tmp_path / "bench"
+    args = ["bench", "--agents", "10,20", "--central-agents", "10", "--qp-agents", "4", "--swap-agents", "2",
+            "--steps", "2", "--workers", "1", "--out", str(out)]
+    assert main(args) == 0
+    assert "NBS-DMPC scaling exponent" in capsys.readouterr().out
+    saved = json.loads((out / "bench.json").read_text())
+    assert saved["complete"] and {r["case"] for r in saved["rows"]} == {"show", "swap", "transition"}
+    text = (out / "bench.md").read_text()
+    for heading in ("## Time per control step", "## Full antipodal swaps", "## QP DMPC planners"):
+        assert heading in text
+
+
+def test_bench_with_a_size_too_small_for_the_show_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "bench"
+    assert main(["bench", "--agents", "4", "--central-agents", "10", "--qp-agents", "4", "--swap-agents", "2",
+                 "--steps", "2", "--out", str(out)]) == 2
+    assert "scaled to N = 4" in capsys.readouterr().err and not out.exists()

@@ -130,3 +130,15 @@ def test_cli_bad_arguments(args, fragment, capsys):
     assert main(args) == 2
     err = capsys.readouterr().err
     assert fragment in err and len(err.strip().splitlines()) == 1
+
+
+def test_scenarios_command_lists_every_builtin(capsys):
+    from nbsdmpc.cli import main
+    from nbsdmpc.scenario import builtin_names, load
+
+    assert main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [line.split()[0] for line in lines] == builtin_names()
+    for line, name in zip(lines, builtin_names()):
+        sc = load(name)
+        assert line.split()[1] == sc.model_name and f"N={sc.n_agents}" in line

@@ -124,3 +124,12 @@ def test_a_non_converged_solve_fails_the_trial(tmp_path):
     (row,) = rows_of(tmp_path / "out" / "sweep.csv")
     assert row["failed_solves"] == "1" and row["success"] == "false" and row["arrived"] == "true"
     assert row["error"] == ""
+
+
+def test_sweep_command_succeeds_and_writes_its_report(tiny_di, tmp_path, capsys):
+    out = tmp_path / "sweep"
+    assert cli.main(["sweep", str(tiny_di), "--planner", "scp", "--agents", "2", "--trials", "2", "--executor", "serial",
+                     "--out", str(out)]) == 0
+    rows = rows_of(out / "sweep.csv")
+    assert [(r["n_agents"], r["trial"]) for r in rows] == [("2", "0"), ("2", "1")] and all(r["success"] == "true" for r in rows)
+    assert (out / "sweep.md").is_file() and str(out) in capsys.readouterr().out
