@@ -15,6 +15,11 @@
 - the scenario's `[wind]` moves the drones like in `nbsdmpc run` (same seeded gusts; observed velocities are
   ground velocities over the last step), and a drone of `[faults]` dropouts terminates at its dropout time and hovers on as an
   obstacle; communication loss and re-assignment act on planners, not on the plant, so the env ignores them;
+- episodes are drawn from the seed, as in MPE: `reset(seed=s)` reloads the scenario with seed s (new random
+  patterns) and moves every start by a random offset of at most `start_jitter` x d_safe (horizontal for the
+  unicycle), capped at half the room the starts leave above d_safe and kept in the workspace, so the starts
+  stay valid; `reset()` without a seed draws the next episode of the same stream. `randomize=False` replays
+  the scenario exactly (as `nbsdmpc run` flies it);
 - infos: `t`, `min_distance` (ellipsoidal, to the nearest other drone), `reference` (3,);
 - `state()`: every drone's state and velocity (float32); `render_mode` "human" or "rgb_array".
 
@@ -52,13 +57,19 @@ class FormationEnv(ParallelEnv):
     def __init__(self, scenario: str | Path | Scenario = DEFAULT_SCENARIO, n_agents: int | None = None,
                  seed: int | None = None, max_cycles: int | None = None, k_neighbors: int = 4,
                  k_obstacles: int = 2, collision_penalty: float = 100.0, terminate_on_collision: bool = True,
-                 terminate_on_exit: bool = True, render_mode: str | None = None):
+                 terminate_on_exit: bool = True, render_mode: str | None = None, randomize: bool = True,
+                 start_jitter: float = 0.1):
         if scenario == DEFAULT_SCENARIO and n_agents is None:
             n_agents = DEFAULT_AGENTS
         _check_args(n_agents, seed, max_cycles, k_neighbors, k_obstacles, collision_penalty, render_mode)
-        _check_kinds(scenario, terminate_on_collision=terminate_on_collision, terminate_on_exit=terminate_on_exit)
+        _check_kinds(scenario, terminate_on_collision=terminate_on_collision, terminate_on_exit=terminate_on_exit,
+                     randomize=randomize)
+        if isinstance(start_jitter, bool) or not isinstance(start_jitter, (int, float)) or not 0 <= start_jitter < 1e3:
+            raise InputError(f"FormationEnv: start_jitter: expected a number >= 0 (x d_safe), got {start_jitter!r}")
         self._source, self._n_override = scenario, n_agents
-        self.scenario = self._load(seed)
+        self.randomize, self.start_jitter = randomize, float(start_jitter)
+        self.scenario = self._loaded = self._load(seed)
+        self._episodes = np.random.default_rng(self.scenario.seed)
         self.model = self.scenario.make_model()
         self.max_cycles = max_cycles if max_cycles is not None else self.scenario.n_steps
         self.k_neighbors = min(k_neighbors, self.scenario.n_agents - 1)
@@ -89,7 +100,9 @@ class FormationEnv(ParallelEnv):
     # ---- episode
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self.scenario = self._load(seed)
+            self._loaded = self._load(seed)
+            self._episodes = np.random.default_rng(seed)
+        self.scenario = self._jittered(self._loaded) if self.randomize else self._loaded
         self.np_random = np.random.default_rng(self.scenario.seed)
         self.reference = reference_mod.build(self.scenario)
         self.x, self.u_prev = initial_conditions(self.scenario, self.model, self.reference)
@@ -246,6 +259,19 @@ class FormationEnv(ParallelEnv):
             import matplotlib.pyplot as plt
             plt.close(self._figure)
             self._figure = None
+
+    def _jittered(self, sc: Scenario) -> Scenario:
+        """`sc` with every start moved by a random offset (class docstring): uniform in a ball (a disc for
+        the unicycle) of radius start_jitter d_safe, at most half the smallest gap above d_safe."""
+        n, planar = sc.n_agents, self.model.planar
+        scaled = sc.starts / np.array([1.0, 1.0, sc.downwash])
+        gap = cKDTree(scaled).query(scaled, k=2)[0][:, 1].min() if n > 1 else np.inf
+        radius = min(self.start_jitter * sc.d_safe, max(0.0, (gap - sc.d_safe) / 2) * min(1.0, sc.downwash))
+        direction = self._episodes.normal(size=(n, 3)) * ([1.0, 1.0, 0.0] if planar else 1.0)
+        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+        length = radius * self._episodes.uniform(size=(n, 1)) ** (1 / (2 if planar else 3))
+        starts = np.clip(sc.starts + direction * length, sc.workspace_min, sc.workspace_max)
+        return replace(sc, starts=starts)
 
     def _load(self, seed: int | None) -> Scenario:
         if isinstance(self._source, Scenario):

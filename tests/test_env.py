@@ -90,7 +90,7 @@ def test_nbs_policy_reproduces_nbsdmpc_run(tmp_path):
     sc = scenario.load(path)
     steps = 40
     expected = simulate(sc, make_planner("nbs"), progress=False, n_steps=steps)
-    e = FormationEnv(scenario=path, max_cycles=steps)
+    e = FormationEnv(scenario=path, max_cycles=steps, randomize=False)  # replay exactly
     policy = NBSPolicy(e)
     obs, _ = e.reset()
     positions = [e.positions()]
@@ -118,6 +118,7 @@ def test_mixed_fleet(tmp_path):
 @pytest.mark.parametrize("kwargs,fragment", [
     ({"n_agents": 0}, "n_agents"), ({"max_cycles": -3}, "max_cycles"), ({"render_mode": "gif"}, "render_mode"),
     ({"k_neighbors": 1.5}, "k_neighbors"), ({"scenario": "no_such"}, "not a scenario"),
+    ({"start_jitter": -0.1}, "start_jitter"), ({"randomize": "yes"}, "randomize"),
 ])
 def test_bad_constructor_arguments(kwargs, fragment):
     with pytest.raises(InputError, match=fragment):
@@ -149,7 +150,7 @@ def test_wind_and_dropouts_move_the_env_like_nbsdmpc_run(tmp_path):
     path = write(tmp_path, text)
     steps, u = 12, [1.0, 0.1]
     expected = simulate(scenario.load(path), _Steady(u), progress=False, n_steps=steps)
-    e = FormationEnv(scenario=path, max_cycles=steps)
+    e = FormationEnv(scenario=path, max_cycles=steps, randomize=False)  # replay exactly
     e.reset()
     positions, ended = [e.positions()], {}
     while e.agents:
@@ -160,3 +161,40 @@ def test_wind_and_dropouts_move_the_env_like_nbsdmpc_run(tmp_path):
     assert ended == {"drone_1": 6}  # the first step ending at t >= 0.55 s (dt 0.1 s)
     assert np.all(np.linalg.norm(e.wind, axis=1) > 0.5)  # ground velocity = the model's + the wind's
     np.testing.assert_allclose(e.velocities(), e.model.velocities(e.x, e.u_prev) + e.wind)
+
+
+def test_episodes_are_drawn_from_the_seed():
+    """antipodal_circle has no random pattern: the seed draws the episode by jittering the starts (within
+    start_jitter d_safe, horizontally for the unicycle, the starts still >= d_safe apart); the same seed
+    gives the same episode, another seed or a reset without seed another one; randomize=False replays."""
+    from scipy.spatial.distance import pdist
+
+    e = parallel_env(scenario="antipodal_circle", n_agents=8)
+    file_starts = scenario.load("antipodal_circle", n_agents=8).starts
+    draws = {}
+    for seed in (1, 1, 2):
+        obs, _ = e.reset(seed=seed)
+        draws.setdefault(seed, []).append(e.scenario.starts.copy())
+        np.testing.assert_allclose(e.positions(), e.scenario.starts)
+    again = (e.reset()[0], e.scenario.starts.copy())[1]  # no seed: the next episode of seed 2's stream
+    np.testing.assert_array_equal(draws[1][0], draws[1][1])
+    for other in (draws[2][0], again):
+        assert not np.allclose(other, draws[1][0])
+    for starts in (draws[1][0], draws[2][0], again):
+        move = starts - file_starts
+        assert np.all(move[:, 2] == 0.0) and np.all(np.linalg.norm(move, axis=1) <= 0.1 * e.scenario.d_safe + 1e-12)
+        assert np.linalg.norm(move, axis=1).max() > 0.01 * e.scenario.d_safe
+        assert pdist(starts).min() >= e.scenario.d_safe
+    exact = parallel_env(scenario="antipodal_circle", n_agents=8, randomize=False)
+    for seed in (1, 2):
+        exact.reset(seed=seed)
+        np.testing.assert_array_equal(exact.scenario.starts, file_starts)
+
+
+def test_jitter_never_brings_tight_starts_below_d_safe(tmp_path):
+    """Starts exactly 1.01 d_safe apart leave room for 0.005 d_safe of jitter, whatever start_jitter asks."""
+    text = TINY_UNICYCLE.replace("[[-20.0, 0.0, 100.0], [20.0, 0.0, 100.0]]", "[[-2.525, 0.0, 100.0], [2.525, 0.0, 100.0]]")
+    e = FormationEnv(scenario=write(tmp_path, text), start_jitter=0.5)
+    for seed in range(20):
+        e.reset(seed=seed)
+        assert np.linalg.norm(e.scenario.starts[0] - e.scenario.starts[1]) >= e.scenario.d_safe - 1e-12
