@@ -2,8 +2,9 @@
 
     python reports/make_readme.py
 
-Reads reports/safety/results.csv, reports/sweep_safety_random_transition/sweep.csv and reports/bench/bench.json
-and rewrites the block between the README's markers; prints the block.
+Reads reports/safety/results.csv, reports/sweep_safety_random_transition/sweep.csv, reports/bench/bench.json and
+the summary.json of reports/convergence_antipodal_circle and reports/convergence_crossing_flows, and rewrites the
+block between the README's markers; prints the block.
 """
 
 from __future__ import annotations
@@ -74,10 +75,36 @@ def bench_lines() -> list[str]:
     return out
 
 
+CONVERGENCE = ("antipodal_circle", "crossing_flows")
+
+
+def convergence_table() -> list[str]:
+    """The bargaining's Nash log-product gap to the centralized NBS (median over compared conflict steps) and
+    the players' individual rationality, per scenario, rule and N, from the committed convergence studies."""
+    runs = {name: [s for s in json.loads((ROOT / f"reports/convergence_{name}/summary.json").read_text())
+                   if s["group"] == "scaling"] for name in CONVERGENCE}
+    sizes = sorted({s["n_agents"] for summaries in runs.values() for s in summaries})
+    lines = ["| scenario, rule | " + " | ".join(f"N = {n}" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
+    for name, summaries in runs.items():
+        for rule in dict.fromkeys(s["bargaining"] for s in summaries):
+            cells = {s["n_agents"]: s for s in summaries if s["bargaining"] == rule}
+            out = [f"{_gap(cells[n]['nbs_gap_median'])}, IR {100 * cells[n]['players_rational_share']:.0f} %"
+                   if n in cells else "–" for n in sizes]
+            lines.append(f"| `{name}`, {rule} rule | " + " | ".join(out) + " |")
+    return lines
+
+
+def _gap(value) -> str:
+    return "gap ∞" if value is None or not np.isfinite(value) else f"gap {value:.3f}"
+
+
 def block() -> str:
     lines = [safety_line(), "- **Success rate** (`reports/sweep_safety_random_transition/`, 20 seeded trials a cell; "
              "safe and arrived, unsafe trials, mean planner compute per transition):", "", *sweep_table(), "",
-             *bench_lines()]
+             *bench_lines(), "",
+             "- **Bargaining** (`reports/convergence_*/`, `nbsdmpc convergence`): Nash log-product gap to the "
+             "centralized NBS (median over sampled conflict steps; 0.1 = 90 % of the NBS's product) and the share "
+             "of players no worse off than their disagreement point", "", *convergence_table()]
     return "\n".join(lines)
 
 
