@@ -37,6 +37,10 @@ Per control step k:
      Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * scale_i (relative, so one tolerance fits
      costs of any scale) or at P_max: the seed rule's scale is max(1, |Jhat_i^{p-1}|), the nash rule's the
      gain |d_i - Jhat_i^{p-1}| (floored), as gains are small beside the costs.
+     Under the nash rule (`patience` > 0) the bargaining keeps the joint profile with the largest Nash
+     log-product of the step (iteration 0 included), stops after `patience` iterations without a better one
+     and flies that profile: where relaxed Jacobi keeps moving without settling (a jam) it stops early and
+     flies its best bargain, not its last.
      The right-hand rule's shift of the neighbours breaks the symmetry of the disagreement solve; under the
      nash rule the bargaining and the costs it compares see the neighbours unshifted (the game of nash.py).
   3. Individual rationality (nash rule): a drone whose final Jhat_i, at the final joint profile,
