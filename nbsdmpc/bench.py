@@ -35,7 +35,6 @@ BENCH_SCENARIO = "star_to_spiral"
 SWAP_SCENARIO = "antipodal_circle"
 QP_SCENARIO = "random_transition"
 TAU_S = 0.1  # the control period the real-time goal refers to (seed 003)
-LENGTH_KEYS = ("radius", "spacing")
 ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or saves
     ("one process (workers = 1)", {"workers": 1}),
     ("Ipopt (solver = ipopt; the default before GN-SQP)", {"solver": "ipopt"}),
@@ -60,24 +59,8 @@ class BenchSettings:
 
 
 def scaled_show(n: int) -> Scenario:
-    """star_to_spiral with n drones: lengths, workspace and the transition's duration times n / 100."""
-    path = resolve(BENCH_SCENARIO)
-    raw = tomllib.loads(path.read_text())
-    factor = n / 100.0
-    for corner in ("min", "max"):
-        raw["workspace"][corner][:2] = [v * factor for v in raw["workspace"][corner][:2]]
-    for formation in [raw["agents"]["start"]] + [key["formation"] for key in raw["show"]]:
-        for key in LENGTH_KEYS:
-            if key in formation:
-                formation[key] *= factor
-        if "spin" in formation:  # the outermost slot keeps its speed
-            formation["spin"] /= factor
-    first, second = raw["show"][0], raw["show"][1]
-    leg_start = first["at"] + first.get("hold", 0.0)
-    new_at = leg_start + (second["at"] - leg_start) * factor
-    raw["duration"] += new_at - second["at"]
-    second["at"] = new_at
-    return from_dict(raw, source=f"{path} (scaled to N = {n})", n_agents=n)
+    """star_to_spiral with n drones at constant slot spacing (scenario.scaled_table)."""
+    return load(BENCH_SCENARIO, n_agents=n, scaled=True)
 
 
 def antipodal_table(n: int) -> dict:

@@ -91,10 +91,15 @@ class Study:
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
     command: str = ""
+    scaled: bool = False  # the show grown with N at constant slot spacing (scenario.scaled_table)
+
+    def load(self, n: int):
+        """The study's scenario at N = n (scaled when asked)."""
+        return scenario_mod.load(self.scenario, n_agents=n, seed=self.seed, scaled=self.scaled)
 
     def baseline(self, n: int) -> Config:
         """The scenario's own [planner.nbs] settings (defaults where it has none) at N = n."""
-        sc = scenario_mod.load(self.scenario, n_agents=n, seed=self.seed)
+        sc = self.load(n)
         planner = NBSDMPC()
         planner.configure(sc)
         return Config("scaling", n, planner.settings.sigma, planner.bargain.tolerance,
@@ -171,7 +176,7 @@ class RunOutput:
 def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     """One closed-loop run (its run directory goes to out/runs/<label>/) and what it measured."""
     start = time.perf_counter()
-    sc = scenario_mod.load(study.scenario, n_agents=config.n_agents, seed=study.seed)
+    sc = study.load(config.n_agents)
     record = config.group == "scaling" and config.n_agents <= study.optimality_max_agents
     planner = RecordingNBS(record, sigma=config.sigma, tolerance=config.tolerance,
                            max_iterations=config.max_iterations, mode=config.mode, bargaining=config.bargaining,
@@ -547,13 +552,15 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
     info = rundir.versions()
     scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
     base = scaling[0].config if scaling else runs[0].config
-    sc = scenario_mod.load(study.scenario, n_agents=base.n_agents, seed=study.seed)
+    sc = study.load(base.n_agents)
     lines = [
         f"# Convergence of the NBS-DMPC bargaining: {sc.name}", "",
         "## What was run", "",
         f"- command: `{study.command}`" if study.command else "- command: (library call)",
         f"- scenario `{sc.name}` ({sc.source}), model `{sc.model_name}`, seed {sc.seed}, dt = {sc.dt:g} s, "
-        f"H = {sc.horizon}, d_safe = {sc.d_safe:g} m",
+        f"H = {sc.horizon}, d_safe = {sc.d_safe:g} m"
+        + ("; the show grown with N at constant slot spacing (lengths, workspace and leg times x N / the file's count)"
+           if study.scaled else ""),
         f"- closed-loop steps per run: {runs[0].summary['steps']} (of {sc.n_steps} in the scenario)",
         f"- baseline NBS settings: σ = {base.sigma:g}, ε = {base.tolerance:g} (relative), "
         f"P_max = {base.max_iterations}, mode {base.mode}; other settings from [planner.nbs] "

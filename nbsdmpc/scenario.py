@@ -8,6 +8,8 @@ spin faster than the speed limit, a planar model asked to change altitude, ...).
 
 from __future__ import annotations
 
+import copy
+
 import dataclasses
 import math
 import sys
@@ -155,9 +157,10 @@ def builtin_names() -> list[str]:
 
 
 def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | None = None,
-         density: float | None = None, assignment: str | None = None) -> Scenario:
+         density: float | None = None, assignment: str | None = None, scaled: bool = False) -> Scenario:
     """Read, validate and resolve a scenario; `n_agents` / `seed` / `density` (workspace.density) /
-    `assignment` (assignment.method) override the file's values."""
+    `assignment` (assignment.method) override the file's values. `scaled` with `n_agents`: the show grown
+    to the new fleet size at constant slot spacing (`scaled_table`)."""
     path = resolve(name_or_path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -165,7 +168,40 @@ def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | N
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"{path}: cannot read: {exc}") from None
-    return from_dict(raw, source=str(path), n_agents=n_agents, seed=seed, density=density, assignment=assignment)
+    source = str(path)
+    if scaled and n_agents is not None:
+        raw, source = scaled_table(raw, n_agents), f"{path} (scaled to N = {n_agents})"
+    return from_dict(raw, source=source, n_agents=n_agents, seed=seed, density=density, assignment=assignment)
+
+
+SCALED_LENGTHS = ("radius", "spacing", "length")  # formation keys that grow with the fleet (scaled_table)
+
+
+def scaled_table(raw: dict, n: int) -> dict:
+    """The scenario table grown from its `agents.count` to n drones at constant slot spacing: the formations'
+    lengths (radius, spacing, length) and the workspace's horizontal extent times f = n / count, every
+    leg's flight time times f (holds kept), spins divided by f. Slots along a curve (star, circle, spiral,
+    line) stay as far apart and drones fly as fast as in the file, so the problems each drone solves stay
+    alike as N grows: scaling at constant density, as `nbsdmpc bench` measures it."""
+    raw = copy.deepcopy(raw)
+    factor = n / raw["agents"]["count"]
+    for corner in ("min", "max"):
+        raw["workspace"][corner][:2] = [v * factor for v in raw["workspace"][corner][:2]]
+    keys = raw.get("show", [])
+    for formation in [raw["agents"]["start"]] + [key["formation"] for key in keys]:
+        for name in SCALED_LENGTHS:
+            if name in formation:
+                formation[name] *= factor
+        if "spin" in formation:  # the outermost slot keeps its speed
+            formation["spin"] /= factor
+    end, new_end = 0.0, 0.0  # the previous leg's end (arrival + hold) in the file and scaled
+    for key in keys:
+        leg = key["at"] - end
+        end = key["at"] + key.get("hold", 0.0)
+        key["at"] = new_end + leg * factor
+        new_end = key["at"] + key.get("hold", 0.0)
+    raw["duration"] = new_end + (raw["duration"] - end)
+    return raw
 
 
 def from_dict(raw: dict, *, source: str = "<scenario>", n_agents: int | None = None,

@@ -142,3 +142,19 @@ def test_scenarios_command_lists_every_builtin(capsys):
     for line, name in zip(lines, builtin_names()):
         sc = load(name)
         assert line.split()[1] == sc.model_name and f"N={sc.n_agents}" in line
+
+
+def test_scaled_table_grows_lengths_workspace_and_leg_times_not_holds():
+    from nbsdmpc.scenario import scaled_table
+
+    raw = {"duration": 50.0, "agents": {"count": 10, "start": {"pattern": "circle", "radius": 20.0}},
+           "workspace": {"min": [-50.0, -40.0, 0.0], "max": [50.0, 40.0, 100.0]},
+           "show": [{"at": 10.0, "hold": 5.0, "formation": {"pattern": "line", "length": 30.0, "spin": 0.2}},
+                    {"at": 30.0, "formation": {"pattern": "grid", "spacing": 6.0}}]}
+    out = scaled_table(raw, 30)  # f = 3
+    assert out["agents"]["start"]["radius"] == 60.0 and out["show"][0]["formation"]["length"] == 90.0
+    assert out["show"][1]["formation"]["spacing"] == 18.0 and abs(out["show"][0]["formation"]["spin"] - 0.2 / 3) < 1e-15
+    assert out["workspace"]["min"] == [-150.0, -120.0, 0.0] and out["workspace"]["max"] == [150.0, 120.0, 100.0]
+    assert [k["at"] for k in out["show"]] == [30.0, 30.0 + 5.0 + 45.0]  # legs 10 s and 15 s x 3, the hold kept
+    assert out["duration"] == 80.0 + 20.0  # the tail after the last arrival kept
+    assert raw["agents"]["start"]["radius"] == 20.0  # the input is not changed
