@@ -68,14 +68,16 @@ def _seed(text: str) -> int:
     return value
 
 
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        value = None
-    if value is None or not value > 0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
+def _limits(text: str) -> dict[str, float]:
+    """An argparse type: KEY=VALUE,... with positive finite values (the keys are checked by the exporter)."""
+    out = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        try:
+            out[key.strip()] = _positive(value)
+        except argparse.ArgumentTypeError:
+            raise argparse.ArgumentTypeError(f"expected KEY=VALUE,... with positive numbers, got {text!r}") from None
+    return out
 
 
 def _mode(text: str) -> str:
@@ -166,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--d-safe", type=_positive, help="separation the flying drones need (default the run's)")
     export.add_argument("--tolerance", type=_positive, help="crazyswarm: max fitting error in m (default 0.05)")
     export.add_argument("--force", action="store_true", help="export even if closer than d_safe")
+    export.add_argument("--limits", type=_limits,
+                        help="skybrush-csv: KEY=VALUE,... overriding Skybrush Studio's default safety limits")
     export.add_argument("--split", action="store_true",
                         help="crazyswarm: a show of more pieces than the firmware holds as uploads part_00/, ...")
 
@@ -373,7 +377,7 @@ def cmd_export(args) -> int:
     from .export import DEFAULT_TOLERANCE, export
 
     r = export(args.run_dir, args.format, args.out, area=args.area, d_safe=args.d_safe, force=args.force,
-               tolerance=args.tolerance or DEFAULT_TOLERANCE, split=args.split)
+               tolerance=args.tolerance or DEFAULT_TOLERANCE, split=args.split, limits=args.limits)
     pieces = "" if r.pieces is None else f", {r.pieces} polynomial pieces per drone"
     if r.parts:
         pieces += f" in {len(r.parts)} uploads starting at {', '.join(f'{s:g}' for s in r.parts)} s"

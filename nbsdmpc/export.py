@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
+from scipy.spatial import cKDTree
 
 from . import safety
 from .errors import InputError, did_you_mean
@@ -48,6 +49,9 @@ FIT_POINTS_PER_STEP = 4  # the fit sees the exact motion at this many times per 
 ERROR_POINTS_PER_STEP = 10  # ... and its error is measured at these (more, and different) times
 DEFAULT_TOLERANCE = 0.05  # m, the crazyswarm fit's default maximum position error
 WHITE = (255, 255, 255)
+# Skybrush Studio's safety-check defaults (its export code's fallbacks): what the tool flags in an imported show
+SKYBRUSH_LIMITS = {"min_distance": 3.0, "max_velocity_xy": 8.0, "max_velocity_z": 2.0, "max_acceleration": 4.0,
+                   "max_altitude": 150.0}
 REGULARIZATION = 1e-10  # on the normalized coefficients: keeps the KKT matrix regular
 
 
@@ -91,6 +95,7 @@ class ExportResult:
     pieces: int | None  # crazyswarm only
     warnings: tuple[str, ...]
     parts: tuple[float, ...] = ()  # crazyswarm with split: start time (s) of every upload, in order
+    limits: dict | None = None  # skybrush-csv: the show-tool limits checked
     manifest: Path | None = None
 
 
@@ -100,7 +105,7 @@ class ExportResult:
 def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
            area: tuple[float, ...] | None = None, d_safe: float | None = None, force: bool = False,
            tolerance: float = DEFAULT_TOLERANCE, color: tuple[int, int, int] = WHITE,
-           split: bool = False) -> ExportResult:
+           split: bool = False, limits: dict[str, float] | None = None) -> ExportResult:
     """Check the run, place it in the flight area, refuse it if unsafe, then write `fmt` to `out`."""
     if fmt not in FORMATS:
         raise InputError(f'--format: unknown format "{fmt}"{did_you_mean(str(fmt), FORMATS)}; '
@@ -133,6 +138,12 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
     if fmt == "csv":
         error = write_csv_dir(out, traj.t, positions, velocities)
     elif fmt == "skybrush-csv":
+        broken = limit_violations(traj.t, positions, velocities, {**SKYBRUSH_LIMITS, **(limits or {})})
+        if broken and not force:
+            raise InputError(f"{run_dir}: skybrush-csv: Skybrush Studio's safety check would flag this show: "
+                             f"{broken[0]}" + (f" (and {len(broken) - 1} more limit(s))" if len(broken) > 1 else "")
+                             + "; set the limits of the drones that fly it with --limits KEY=VALUE,... or --force")
+        warnings += [f"skybrush-csv: {b}; exported because of --force" for b in broken]
         error = write_skybrush_zip(out, traj.t, positions, color)
         if np.any(np.abs(traj.t * 1000 - np.round(traj.t * 1000)) > 1e-6):
             warnings.append("skybrush-csv: sample times are not whole milliseconds; rounded to 1 ms")
@@ -151,7 +162,8 @@ def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
                             f"{tolerance:g} m even with {fit.pieces} pieces (one per two control steps)")
     result = ExportResult(path=out, fmt=fmt, files=traj.n_agents, placement=placement, min_separation_m=min_sep,
                           d_safe=required, max_error_m=float(error), max_speed_m_s=speed, pieces=pieces,
-                          warnings=tuple(warnings), parts=parts if split else ())
+                          warnings=tuple(warnings), parts=parts if split else (),
+                          limits={**SKYBRUSH_LIMITS, **(limits or {})} if fmt == "skybrush-csv" else None)
     return write_manifest(result, run_dir, float(traj.t[-1]), tolerance if fmt == "crazyswarm" else None)
 
 
@@ -165,7 +177,7 @@ def write_manifest(result: ExportResult, run_dir: Path, duration: float, toleran
                       "rule": "p_export = scale * p_run + offset"},
         "checked_min_distance_m": result.min_separation_m, "d_safe_m": result.d_safe,
         "max_position_error_m": result.max_error_m, "fit_tolerance_m": tolerance, "max_speed_m_s": result.max_speed_m_s,
-        "pieces_per_drone": result.pieces,
+        "pieces_per_drone": result.pieces, "limits": result.limits,
         "parts": [{"dir": f"part_{j:02d}", "start_s": start} for j, start in enumerate(result.parts)],
         "warnings": list(result.warnings),
     }
@@ -190,6 +202,37 @@ def _safety_gate(run_dir: Path, report: safety.SafetyReport, min_sep: float, req
     if others:
         warnings.append(f"the checker found {len(others)} other violation(s), worst: {others[0].describe()}")
     return warnings
+
+
+def limit_violations(t: np.ndarray, positions: np.ndarray, velocities: np.ndarray, limits: dict[str, float]) -> list[str]:
+    """The show's worst breach of each limit (min_distance between drones, max_velocity_xy, max_velocity_z
+    up or down, max_acceleration, max_altitude), at the samples, naming the drones and the time."""
+    unknown = [k for k in limits if k not in SKYBRUSH_LIMITS]
+    if unknown:
+        raise InputError(f'--limits: unknown limit "{unknown[0]}"{did_you_mean(unknown[0], SKYBRUSH_LIMITS)}; '
+                         f"expected some of {', '.join(SKYBRUSH_LIMITS)}")
+    n, out = positions.shape[1], []
+    name = lambda i: drone_name(int(i), n)  # noqa: E731
+    closest = (np.inf, 0, 0, 0)  # distance, sample, drone, its nearest drone
+    for k, p in enumerate(positions if n > 1 else ()):
+        gap, near = cKDTree(p).query(p, k=2)
+        i = int(np.argmin(gap[:, 1]))
+        closest = min(closest, (float(gap[i, 1]), k, i, int(near[i, 1])))
+    if closest[0] < limits["min_distance"]:
+        gap, k, i, j = closest
+        out.append(f"min_distance: {name(min(i, j))} and {name(max(i, j))} are {gap:.3g} m apart at t = {t[k]:g} s "
+                   f"(limit {limits['min_distance']:g} m)")
+    accel = np.linalg.norm(np.diff(velocities, axis=0), axis=2) / np.diff(t)[:, None] if len(t) > 1 else np.zeros((0, n))
+    for key, values, times, unit in (
+            ("max_velocity_xy", np.linalg.norm(velocities[..., :2], axis=2), t, "m/s"),
+            ("max_velocity_z", np.abs(velocities[..., 2]), t, "m/s"),
+            ("max_acceleration", accel, t[:-1], "m/s^2"),
+            ("max_altitude", positions[..., 2], t, "m")):
+        if values.size and values.max() > limits[key]:
+            k, i = np.unravel_index(int(np.argmax(values)), values.shape)
+            out.append(f"{key}: {name(i)} reaches {values[k, i]:.3g} {unit} at t = {times[k]:g} s "
+                       f"(limit {limits[key]:g} {unit})")
+    return out
 
 
 def fit_area(positions: np.ndarray, area: tuple[float, ...], margin: float = 0.0) -> Placement:

@@ -37,6 +37,10 @@ def run_dir(request, tmp_path_factory) -> Path:
     return out
 
 
+LOOSE = {"min_distance": 1e-3, "max_velocity_xy": 1e3, "max_velocity_z": 1e3, "max_acceleration": 1e3,
+         "max_altitude": 1e3}  # limits no test run breaks, where the limits are not what is tested
+
+
 def _copy(run_dir: Path, tmp_path: Path) -> Path:
     target = tmp_path / "run"
     shutil.copytree(run_dir, target, ignore=shutil.ignore_patterns("export"))
@@ -66,7 +70,7 @@ def test_csv_reproduces_the_samples(run_dir, tmp_path):
 
 def test_skybrush_zip_reproduces_the_samples_within_1_mm(run_dir, tmp_path):
     out = tmp_path / "show.zip"
-    result = export(run_dir, "skybrush-csv", out)
+    result = export(run_dir, "skybrush-csv", out, limits=LOOSE)
     traj = read_csv(run_dir / "trajectory.csv")
     with zipfile.ZipFile(out) as archive:
         names = sorted(archive.namelist())
@@ -171,7 +175,7 @@ def test_crazyswarm_above_the_firmware_limit_is_refused_or_split(run_dir, tmp_pa
 def test_manifest_records_what_was_written(run_dir, tmp_path):
     area = (0.0, 0.0, 0.0, 4.0, 3.0, 2.0)
     for fmt, out in (("csv", tmp_path / "csv"), ("skybrush-csv", tmp_path / "show.zip"), ("crazyswarm", tmp_path / "cf")):
-        result = export(run_dir, fmt, out, area=area, d_safe=1e-3)
+        result = export(run_dir, fmt, out, area=area, d_safe=1e-3, limits=LOOSE if fmt == "skybrush-csv" else None)
         path = out / "manifest.json" if fmt != "skybrush-csv" else tmp_path / "show.manifest.json"
         assert result.manifest == path
         manifest = json.loads(path.read_text())
@@ -260,3 +264,45 @@ def test_an_interrupted_run_is_exported_with_a_warning(run_dir, tmp_path):
     result = export(run, "csv", tmp_path / "csv")
     assert any("interrupted" in w for w in result.warnings)
     assert not export(run_dir, "csv", tmp_path / "csv2").warnings
+
+
+def test_skybrush_limits_are_checked_before_writing(run_dir, tmp_path, capsys):
+    """Skybrush Studio's default limits (3 m apart, 8 m/s horizontal, 2 m/s vertical, 4 m/s^2, 150 m): a show
+    that breaks one is exit 2 naming the limit, the drones and the time, nothing written; --limits for the
+    drones that fly it, or --force (warnings, recorded in the manifest)."""
+    from nbsdmpc.export import SKYBRUSH_LIMITS, limit_violations
+
+    traj = read_csv(run_dir / "trajectory.csv")
+    broken = limit_violations(traj.t, traj.positions, traj.velocities, SKYBRUSH_LIMITS)
+    assert broken, "the test runs break Skybrush's defaults (drones 2 m or 10 m/s)"
+    out = tmp_path / "show.zip"
+    args = ["export", str(run_dir), "--format", "skybrush-csv", "--out", str(out)]
+    assert main(args) == 2
+    err = _one_line_error(capsys)
+    assert "Skybrush Studio's safety check would flag this show: " + broken[0] in err and not out.exists()
+    loose = ",".join(f"{k}={v:g}" for k, v in LOOSE.items())
+    assert main(args + ["--limits", loose]) == 0 and out.is_file()
+    manifest = json.loads((tmp_path / "show.manifest.json").read_text())
+    assert manifest["limits"] == LOOSE and manifest["warnings"] == [w for w in manifest["warnings"] if "limit" not in w]
+    assert main(args + ["--force"]) == 0
+    capsys.readouterr()
+    manifest = json.loads((tmp_path / "show.manifest.json").read_text())
+    assert [w for w in manifest["warnings"] if "--force" in w] == [f"skybrush-csv: {b}; exported because of --force" for b in broken]
+    assert main(args + ["--limits", "min_dist=1"]) == 2
+    assert 'did you mean "min_distance"' in _one_line_error(capsys)
+
+
+def test_limit_violations_name_the_worst_breach():
+    from nbsdmpc.export import SKYBRUSH_LIMITS, limit_violations
+
+    t = np.arange(4) * 0.5
+    p = np.zeros((4, 3, 3))
+    p[:, 1, 0], p[:, 2, 0] = 10.0, 20.0
+    p[2, 2, 0] = 11.5  # drone_002 comes within 1.5 m of drone_001 at t = 1 s
+    v = np.zeros((4, 3, 3))
+    v[3, 0, 2] = 2.5  # climbs at 2.5 m/s at t = 1.5 s (and so accelerates 5 m/s^2 over the last interval)
+    out = limit_violations(t, p, v, SKYBRUSH_LIMITS)
+    assert out[0] == "min_distance: drone_001 and drone_002 are 1.5 m apart at t = 1 s (limit 3 m)"
+    assert "max_velocity_z: drone_000 reaches 2.5 m/s at t = 1.5 s (limit 2 m/s)" in out
+    assert "max_acceleration: drone_000 reaches 5 m/s^2 at t = 1 s (limit 4 m/s^2)" in out
+    assert len(out) == 3
