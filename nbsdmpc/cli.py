@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     _executor_arguments(compare)
     compare.add_argument("--animate", action="store_true", help="also write show_<planner>.gif per planner")
 
-    anim = sub.add_parser("animate", help="animate a run directory (top view and 3-D view) as a GIF or MP4")
+    anim = sub.add_parser("animate", help="animate a run directory (top or front view and 3-D view) as a GIF or MP4")
     anim.add_argument("run_dir", type=Path)
     anim.add_argument("--out", type=Path, help="show.gif or show.mp4 (default DIR/show.gif; MP4 needs ffmpeg)")
     anim.add_argument("--max-frames", type=_integer(2), default=None, help="subsample to at most this many frames")
@@ -368,7 +368,7 @@ def cmd_animate(args) -> int:
 
     options = {k: v for k, v in (("max_frames", args.max_frames), ("fps", args.fps)) if v is not None}
     result = animate(args.run_dir, args.out, **options)
-    print(f"wrote {result.path} ({result.frames} frames in {result.seconds:.1f} s; near misses in "
+    print(f"wrote {result.path} ({result.frames} frames, {result.view} view, in {result.seconds:.1f} s; near misses in "
           f"{result.near_miss_frames} frames, closer than d_safe in {result.collision_frames})")
     return EXIT_OK
 

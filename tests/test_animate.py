@@ -89,3 +89,21 @@ def test_compare_animate_links_one_gif_per_planner(tmp_path):
           "--animate"])
     assert (out / "show_decentral.gif").stat().st_size > 0
     assert "[show_decentral.gif](show_decentral.gif)" in (out / "report.md").read_text()
+
+
+def test_the_flat_view_follows_the_show():
+    """Top view for a show spread horizontally, front (x-z) view for one drawn in a vertical plane."""
+    from nbsdmpc.animate import flat_view
+
+    rng = np.random.default_rng(0)
+    vertical = np.zeros((5, 10, 3))
+    vertical[..., 0], vertical[..., 2] = rng.uniform(-10, 10, (5, 10)), rng.uniform(2, 16, (5, 10))
+    vertical[..., 1] = rng.uniform(-0.5, 0.5, (5, 10))
+    assert flat_view(vertical) == ("front", (0, 2))
+    horizontal = vertical[..., [0, 2, 1]]
+    assert flat_view(horizontal) == ("top", (0, 1))
+
+
+def test_a_horizontal_run_is_drawn_from_the_top(run_dir, tmp_path, capsys):
+    result = animate(run_dir, tmp_path / "a.gif", max_frames=3)
+    assert result.view == "top"
