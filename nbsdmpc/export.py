@@ -212,7 +212,6 @@ def limit_violations(t: np.ndarray, positions: np.ndarray, velocities: np.ndarra
         raise InputError(f'--limits: unknown limit "{unknown[0]}"{did_you_mean(unknown[0], SKYBRUSH_LIMITS)}; '
                          f"expected some of {', '.join(SKYBRUSH_LIMITS)}")
     n, out = positions.shape[1], []
-    name = lambda i: drone_name(int(i), n)  # noqa: E731
     closest = (np.inf, 0, 0, 0)  # distance, sample, drone, its nearest drone
     for k, p in enumerate(positions if n > 1 else ()):
         gap, near = cKDTree(p).query(p, k=2)
@@ -220,7 +219,7 @@ def limit_violations(t: np.ndarray, positions: np.ndarray, velocities: np.ndarra
         closest = min(closest, (float(gap[i, 1]), k, i, int(near[i, 1])))
     if closest[0] < limits["min_distance"]:
         gap, k, i, j = closest
-        out.append(f"min_distance: {name(min(i, j))} and {name(max(i, j))} are {gap:.3g} m apart at t = {t[k]:g} s "
+        out.append(f"min_distance: {drone_name(min(i, j), n)} and {drone_name(max(i, j), n)} are {gap:.3g} m apart at t = {t[k]:g} s "
                    f"(limit {limits['min_distance']:g} m)")
     accel = np.linalg.norm(np.diff(velocities, axis=0), axis=2) / np.diff(t)[:, None] if len(t) > 1 else np.zeros((0, n))
     for key, values, times, unit in (
@@ -230,7 +229,7 @@ def limit_violations(t: np.ndarray, positions: np.ndarray, velocities: np.ndarra
             ("max_altitude", positions[..., 2], t, "m")):
         if values.size and values.max() > limits[key]:
             k, i = np.unravel_index(int(np.argmax(values)), values.shape)
-            out.append(f"{key}: {name(i)} reaches {values[k, i]:.3g} {unit} at t = {times[k]:g} s "
+            out.append(f"{key}: {drone_name(int(i), n)} reaches {values[k, i]:.3g} {unit} at t = {times[k]:g} s "
                        f"(limit {limits[key]:g} {unit})")
     return out
 
