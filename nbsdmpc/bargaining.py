@@ -195,6 +195,7 @@ class NBSDMPC:
 
         # 2. bargaining
         jhat_prev, iterations = d, 0
+        keep_best = nash and self.bargain.patience > 0  # the seed rule flies its last profile
         best = Best(rows[-1][0, -1], 0, proposals, list(current))
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
@@ -228,10 +229,11 @@ class NBSDMPC:
             if not nash:
                 sigma = self._update_sigma(sigma, d, jhat, neighbors)
             jhat_prev = jhat
-            best = best.update(rows[-1][0, -1], p, proposals, current)
-            if converged or (nash and self.bargain.patience and p - best.iteration >= self.bargain.patience):
+            if keep_best:
+                best = best.update(rows[-1][0, -1], p, proposals, current)
+            if converged or (keep_best and p - best.iteration >= self.bargain.patience):
                 break
-        if nash and self.bargain.patience and best.iteration != iterations:
+        if keep_best and best.iteration != iterations:
             proposals, current = best.proposals, list(best.plans)
             rows[-1] = self._log(k, iterations, current, sigma, d)  # a step's last rows: the outcome flown
 
