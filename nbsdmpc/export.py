@@ -32,7 +32,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.spatial import cKDTree
 
-from . import safety
+from . import rundir, safety
 from .errors import InputError, did_you_mean
 from .files import atomic_dir, atomic_open
 from .trajectory import Trajectory, read_csv
@@ -181,8 +181,7 @@ def write_manifest(result: ExportResult, run_dir: Path, duration: float, toleran
         "parts": [{"dir": f"part_{j:02d}", "start_s": start} for j, start in enumerate(result.parts)],
         "warnings": list(result.warnings),
     }
-    with atomic_open(path) as fh:
-        fh.write(json.dumps(manifest, indent=2) + "\n")
+    rundir.write_json(path, manifest)
     return replace(result, manifest=path)
 
 

@@ -94,10 +94,8 @@ def check_settings(tables: dict[str, dict], source: str) -> None:
 
 def make_planner(name: str, **options) -> Planner:
     """The planner registered as `name`; InputError with a did-you-mean for unknown names."""
-    target = _registry().get(name)
-    if target is None:
+    if name not in _registry():
         names = planner_names()
         raise InputError(f"--planner: unknown planner \"{name}\"{did_you_mean(name, names)}; "
                          f"expected one of {', '.join(names)}")
-    module, _, attribute = target.partition(":")
-    return getattr(import_module(module), attribute)(**options)
+    return planner_class(name)(**options)
