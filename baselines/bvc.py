@@ -32,6 +32,7 @@ from baselines.qp_dmpc import QPDMPC, QPSettings, Rows, clearance_offsets
 class BVC(QPDMPC):
     name = "bvc"
     soft = True
+    detour = True
 
     def row_layout(self, settings: QPSettings, n_agents: int, n_obstacles: int) -> tuple[int, tuple[int, ...]]:
         """K rows per neighbour (the `max_constraints` nearest), then K per obstacle; one slack per K rows."""

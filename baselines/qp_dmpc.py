@@ -45,10 +45,11 @@ the shifted previous solution.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import casadi as ca
 import numpy as np
+from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
 from nbsdmpc.fleet import obstacle_tracks, read_table
@@ -56,9 +57,11 @@ from nbsdmpc.models import Model, make_model
 from nbsdmpc.ocp import LocalSolution
 from nbsdmpc.parallel import check_executor, make_executor
 from nbsdmpc.planning import StepInfo
-from nbsdmpc.plans import Plans
+from nbsdmpc.plans import Detours, Plans
 from nbsdmpc.reference import Reference
 from nbsdmpc.scenario import Scenario
+from nbsdmpc.separation import (TOLERANCE_M, chord_deviation, clearance, near_pairs, obstacle_planes, planes,
+                                scaling)
 
 WORKSPACE_MARGIN = 0.01  # m: the position box is imposed at the samples; a_max h² / 8 = 5 mm overshoot between
 SOLVERS = ("daqp", "qpoases", "osqp")
@@ -133,6 +136,20 @@ class Prediction:
         return cls(Cs @ Ax, Cs @ Bx, Ax, Bx)
 
 
+def terminal_rows(model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The model's rest rows lo <= G [x(K); u(K-1)] <= hi (`Model.sym_terminal`); InputError if not linear."""
+    x, u = ca.SX.sym("x", model.nx), ca.SX.sym("u", model.nu)
+    rows = model.sym_terminal(x, u)
+    g, xu = ca.vertcat(*(r[0] for r in rows)), ca.vertcat(x, u)
+    G = ca.jacobian(g, xu)
+    if ca.depends_on(G, xu):
+        raise InputError(f"model {model.name}: the QP planners need linear rest rows")
+    offset = np.array(ca.evalf(ca.substitute(g, xu, ca.DM.zeros(xu.numel())))).ravel()
+    lo = np.concatenate([np.broadcast_to(r[1], (r[0].numel(),)) for r in rows]) - offset
+    hi = np.concatenate([np.broadcast_to(r[2], (r[0].numel(),)) for r in rows]) - offset
+    return np.array(ca.evalf(G)), lo, hi
+
+
 @dataclass(frozen=True)
 class QPShape:
     """Picklable recipe of one drone's QP: model, horizon, weights, limits and the collision-row layout."""
@@ -148,6 +165,7 @@ class QPShape:
     workspace_max: tuple[float, float, float]
     q_formation: float = 0.0  # q_f of the formation term (0 = off)
     formation_neighbors: int = 0  # |F_i|: drones in each formation term
+    at_rest: bool = False  # the plan ends at rest (the model's terminal rows; qp-dmpc-hard)
 
     @property
     def slacks(self) -> int:
@@ -210,6 +228,16 @@ class LocalQP:
                                          np.tile(x_hi, K)[self.state_rows]])
         self.static_A = np.vstack([pred.Lam, pred.Bx[self.state_rows]])
         self.static_b = np.vstack([pred.A0, pred.Ax[self.state_rows]])
+        if shape.at_rest:  # the plan ends at rest (the model's terminal rows, linear here): G [x(K); u(K-1)] in [lo, hi]
+            G, lo, hi = terminal_rows(model)
+            last_u = np.zeros((nu, self.nU))
+            last_u[:, -nu:] = np.eye(nu)
+            end_A = np.vstack([pred.Bx[-nx:], last_u])
+            end_b = np.vstack([pred.Ax[-nx:], np.zeros((nu, nx))])
+            self.static_A = np.vstack([self.static_A, G @ end_A])
+            self.static_b = np.vstack([self.static_b, G @ end_b])
+            self.bounds_lo, self.bounds_hi = np.concatenate([self.bounds_lo, lo]), np.concatenate([self.bounds_hi, hi])
+        self.Lam_steps, self.A0_steps = pred.Lam.reshape(K, 3, self.nU), pred.A0.reshape(K, 3, nx)
         self.S = len(self.static_A)
         pattern = np.zeros((self.S + self.R, self.nU + self.nS))
         pattern[: self.S, : self.nU] = self.static_A != 0
@@ -262,14 +290,14 @@ class LocalQP:
         lbx, ubx = self.lbx.copy(), self.ubx.copy()
         lbx[nU:] = 0.0  # unused slacks fixed to 0
         n = len(p.steps)
-        for m in range(n):
-            rows = slice(3 * (p.steps[m] - 1), 3 * p.steps[m])
-            A[S + m, :nU] = p.normals[m] @ pred.Lam[rows]
-            lba[S + m] = p.rho[m] - p.normals[m] @ pred.A0[rows] @ p.x0
+        if n:  # row m: ν_mᵀ (A0 x0 + Λ U) at step steps[m]
+            at = p.steps - 1
+            A[S: S + n, :nU] = np.einsum("mk,mku->mu", p.normals, self.Lam_steps[at])
+            lba[S: S + n] = p.rho - np.einsum("mk,mk->m", p.normals, self.A0_steps[at] @ p.x0)
             if self.nS:
-                j = self.shape.slack_of_row[m]
-                A[S + m, nU + j] = -p.scale[m]
-                lbx[nU + j] = -np.inf
+                slack = np.asarray(self.shape.slack_of_row[:n]) + nU
+                A[S + np.arange(n), slack] = -p.scale
+                lbx[slack] = -np.inf
         x0, lam_x0, lam_a0 = self._warm_start(p)
         start = time.perf_counter()
         out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=g, a=ca.DM(self.A_sp, A[self.A_rows, self.A_cols]),
@@ -335,6 +363,7 @@ class QPDMPC:
 
     name = "qp-dmpc"
     soft = True
+    detour = False  # the deadlock rule of `nbsdmpc.plans` (right-hand detours of stuck drones)
 
     def __init__(self, **overrides):
         self.overrides = overrides
@@ -409,6 +438,14 @@ class QPDMPC:
             out.append(Rows(kc + 1, nu, rho, x[:, 0]))
         return out
 
+    def rows(self, k: int, predictions: np.ndarray) -> tuple[list[Rows], list[Rows]]:
+        """Every drone's collision rows and obstacle rows in step k."""
+        return self.collision_rows(predictions), self.obstacle_rows(predictions, obstacle_tracks(self.scenario, k, self.K))
+
+    def checked(self, solutions: list[LocalSolution]) -> tuple[list[LocalSolution], int]:
+        """The solutions to adopt and how many were rejected (none; the hard variant rejects unsafe ones)."""
+        return solutions, 0
+
     # ---- Planner protocol
     @staticmethod
     def read_settings(table: dict, where: str) -> QPSettings:
@@ -432,10 +469,11 @@ class QPDMPC:
         rows, slack_of_row = self.row_layout(settings, self.n, len(scenario.obstacles))
         shape = QPShape(model.name, scenario.dt, dict(model.limits), self.K, settings, rows, slack_of_row,
                         tuple(scenario.workspace_min), tuple(scenario.workspace_max), scenario.q_formation,
-                        self.formation_neighbors)
+                        self.formation_neighbors, at_rest=not self.soft)
         self.shape = shape
         self.executor = make_executor(shape, settings.workers, self.n, settings.executor, settings.address)
-        self.plans = Plans(model, self.K, scenario.starts[:, 2].copy())
+        self.plans = Plans(model, self.K, scenario.starts[:, 2].copy(), at_rest=not self.soft)
+        self.detours = Detours(self.n, self.K, scenario.d_safe, scenario.dt, reference)
         self.active_rows = np.zeros(self.n, int)
         self.active_obstacle_rows = np.zeros(self.n, int)
 
@@ -453,23 +491,26 @@ class QPDMPC:
         predictions = self.plans.shifted(states)
         times = (k + np.arange(1, self.K + 1)) * self.scenario.dt
         goals = self.reference.positions(times)  # (K, N, 3)
-        collision = self.collision_rows(predictions)
-        obstacle = self.obstacle_rows(predictions, obstacle_tracks(self.scenario, k, self.K))
+        if self.detour:
+            self.detours.update(k, predictions[:, 0], self.plans.positions)
+            goals = self.detours.apply(k, goals)
+        collision, obstacle = self.rows(k, predictions)
         rows = [c + o for c, o in zip(collision, obstacle)]
         formation = self.formation_targets(predictions, goals)
         problems = [QPProblem(i, states[i], u_prev[i], goals[:, i], rows[i].steps, rows[i].normals, rows[i].rho,
                               rows[i].scale, formation=formation[i]) for i in range(self.n)]
-        solutions = self.executor.solve(problems)
+        solutions, rejected = self.checked(self.executor.solve(problems))
         inputs, failures = self.plans.accept(states, solutions)
         self.active_rows = np.array([len(r.steps) for r in rows])
         self.active_obstacle_rows = np.array([len(r.steps) for r in obstacle])
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
-        return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures)
+        return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures - rejected,
+                                detours=self.detours.count(k) if self.detour else 0, rejected=rejected)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
-        self.reference = reference
+        self.reference = self.detours.reference = reference
 
     def close(self) -> None:
         if self.executor is not None:
@@ -478,7 +519,91 @@ class QPDMPC:
 
 
 class QPDMPCHard(QPDMPC):
-    """`qp-dmpc-hard`: the same rows without slack; infeasible QPs fly the fallback and are counted."""
+    """`qp-dmpc-hard`: separating-plane rows between committed plans, no slack, plans end at rest
+    (recursively feasible; module docstring). Solutions that miss a plane are rejected for the fallback."""
 
     name = "qp-dmpc-hard"
     soft = False
+    detour = True
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        super().reset(scenario, reference, rng)
+        self.scale = scaling(scenario.downwash)
+        delta = chord_deviation(self.model.accel_bound, scenario.dt, scenario.downwash)
+        self.required = self.radius / 2 + delta  # b: the half-gap each drone keeps (separation.py)
+        self.obstacle_keep = self.obstacle_radius + chord_deviation(self.model.accel_bound, scenario.dt, 1.0)
+        self.buffer = 1e-3 * scenario.d_safe  # the rows ask this much more: room for the solver's round-off
+        self.reach = self.model.v_max * max(self.scale) * scenario.dt  # scaled distance flown per step, at most
+
+    def row_layout(self, settings: QPSettings, n_agents: int, n_obstacles: int) -> tuple[int, tuple[int, ...]]:
+        """2K - 1 rows per neighbour with planes (the `max_constraints` nearest) and per obstacle; no slack."""
+        self.max_rows = min(settings.max_constraints, max(n_agents - 1, 1))
+        return (self.max_rows + n_obstacles) * (2 * self.K - 1), ()
+
+    def rows(self, k: int, predictions: np.ndarray) -> tuple[list[Rows], list[Rows]]:
+        """The plane rows of every drone to its nearest neighbours and to every obstacle, from the committed
+        plans `predictions` (N, K+1, 3) (separation.py)."""
+        q = predictions * self.scale
+        self.tree = cKDTree(q[:, 0])
+        count = min(self.max_rows, self.n - 1)
+        others = self.neighbours(q, count)
+        owners = np.repeat(np.arange(self.n), count)
+        plane = planes(predictions[owners], predictions[others.ravel()], self.scale, ahead=others.ravel() > owners)
+        lower = plane.lower(self.required + self.buffer).reshape(self.n, count, self.K, 2)
+        normal = (plane.normal * self.scale).reshape(self.n, count, self.K, 3)
+        collision = [plane_rows(normal[i], lower[i]) for i in range(self.n)]
+        if not self.scenario.obstacles:
+            return collision, [Rows.none()] * self.n
+        times = (k + np.arange(self.K + 1)) * self.scenario.dt
+        tracks = np.array([o.at(times) for o in self.scenario.obstacles])  # (O, K+1, 3)
+        metric = np.where(self.cylinder[:, None, None], np.array([1.0, 1.0, 0.0]), 1.0)  # (O, 1, 3)
+        O = len(tracks)
+        obstacle = []
+        for i in range(self.n):
+            plane = obstacle_planes(np.repeat(predictions[i][None], O, axis=0), tracks, metric)
+            obstacle.append(plane_rows(plane.normal * metric, plane.lower(self.obstacle_keep + self.buffer)))
+        return collision, obstacle
+
+    def neighbours(self, q: np.ndarray, count: int) -> np.ndarray:
+        """(N, count) each drone's neighbours with plane rows: of its 3 count nearest now, those whose committed
+        plans (scaled, q) come closest over the horizon."""
+        candidates = min(3 * count, self.n - 1)
+        nearest = self.tree.query(q[:, 0], k=candidates + 1)[1].reshape(self.n, -1)
+        out = np.zeros((self.n, count), int)
+        for i, ids in enumerate(nearest):
+            ids = ids[ids != i][:candidates]
+            closest = np.min(np.linalg.norm(q[ids] - q[i], axis=2), axis=1)
+            out[i] = ids[np.argsort(closest, kind="stable")[:count]]
+        return out
+
+    def checked(self, solutions: list[LocalSolution]) -> tuple[list[LocalSolution], int]:
+        """Reject (success False) a solution that misses its plane to any drone it could reach, not only the
+        `max_constraints` in its QP (the guard of `Fleet.safe`)."""
+        ok = [s for s in solutions if s.success]
+        if not ok:
+            return solutions, 0
+        agents = np.array([s.agent for s in ok])
+        positions = np.stack([s.positions for s in ok])
+        committed = self.plans.committed[1]
+        departure = np.max(np.linalg.norm((positions - committed[agents]) * self.scale, axis=2), axis=1)
+        radius = 2 * (self.required + departure) + 2 * self.reach * (self.K + 1)
+        rows, others = near_pairs(self.tree, committed[agents, 0] * self.scale, radius, agents)
+        worst = np.full(len(agents), np.inf)
+        if len(rows):
+            plane = planes(committed[agents[rows]], committed[others], self.scale, ahead=others > agents[rows])
+            room = clearance(plane.normal, positions[rows], plane.lower(self.required), self.scale)
+            np.minimum.at(worst, rows, room)
+        unsafe = set(agents[worst < -TOLERANCE_M].tolist())
+        return [replace(s, success=False, status="missed a plane") if s.agent in unsafe else s for s in solutions], \
+            len(unsafe)
+
+
+def plane_rows(normal: np.ndarray, lower: np.ndarray) -> Rows:
+    """Rows ν . p(h) >= ρ of planes with normals (P, K, 3) (for positions, unscaled) and lower bounds (P, K, 2) at
+    each interval's start and end: the end of every interval h (step h) and the start of every interval but the
+    first (step h - 1; the first starts at the measured state)."""
+    P, K = normal.shape[:2]
+    steps = np.concatenate([np.arange(1, K + 1), np.arange(1, K)])
+    nu = np.concatenate([normal, normal[:, 1:]], axis=1).reshape(-1, 3)
+    rho = np.concatenate([lower[:, :, 1], lower[:, 1:, 0]], axis=1).reshape(-1)
+    return Rows(np.tile(steps, P), nu, rho, np.ones(len(rho)))

@@ -25,7 +25,8 @@ from .parallel import SolverSpec, check_executor, make_executor
 from .plans import Detours, Plans
 from .reference import REFERENCE_SPEED_FRACTION, Reference
 from .scenario import Scenario
-from .separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
+from .separation import (TOLERANCE_M, Planes, chord_deviation, clearance, near_pairs, obstacle_planes, planes,
+                         scaling)
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 CODEGEN_RULES = ("auto", "on", "off")  # auto: on when a C compiler exists and the run is long (AUTO_CODEGEN_DRONE_STEPS)
@@ -316,11 +317,7 @@ class Fleet:
         departure = np.max(np.linalg.norm((positions - committed[agents]) * self.scale, axis=2), axis=1)
         widest = self.required + (0 if self.links is None else self.reach * self.links.age[agents].max(axis=1))
         radius = 2 * (widest + departure) + 2 * self.reach * (self.H + 1)
-        near = self.tree.query_ball_point(committed[agents, 0] * self.scale, radius)
-        rows = np.repeat(np.arange(len(agents)), [len(ids) for ids in near])
-        others = np.concatenate([np.asarray(ids, int) for ids in near] + [np.zeros(0, int)])
-        keep = others != agents[rows]
-        rows, others = rows[keep], others[keep]
+        rows, others = near_pairs(self.tree, committed[agents, 0] * self.scale, radius, agents)
         worst = np.full(len(agents), np.inf)
         if len(rows):
             plane, required = self._pair_planes(agents[rows], others, committed)

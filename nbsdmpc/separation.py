@@ -113,3 +113,12 @@ def clearance(normal: np.ndarray, positions: np.ndarray, lower: np.ndarray, scal
     end = np.einsum("phk,phk->ph", normal, q[:, 1:]) - lower[..., 1]
     start = np.einsum("phk,phk->ph", normal[:, 1:], q[:, 1:-1]) - lower[:, 1:, 0]
     return np.minimum(end.min(axis=1), start.min(axis=1) if start.size else np.inf)
+
+
+def near_pairs(tree, points: np.ndarray, radius: np.ndarray, agents: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (r, j): the drones j of the cKDTree `tree` within radius[r] of points[r], other than agents[r]."""
+    near = tree.query_ball_point(points, radius)
+    rows = np.repeat(np.arange(len(agents)), [len(ids) for ids in near])
+    others = np.concatenate([np.asarray(ids, int) for ids in near] + [np.zeros(0, int)])
+    keep = others != agents[rows]
+    return rows[keep], others[keep]

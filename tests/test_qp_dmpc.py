@@ -1,5 +1,7 @@
 """QP DMPC (on-demand soft / hard collision rows) and BVC on tiny double-integrator scenarios."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -7,6 +9,7 @@ from baselines.bvc import BVC
 from baselines.qp_dmpc import QPDMPC, Prediction
 from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.errors import InputError
+from nbsdmpc.ocp import LocalSolution
 from nbsdmpc.planning import make_planner
 from nbsdmpc.closed_loop import initial_conditions, simulate
 
@@ -116,14 +119,56 @@ def test_rows_appear_in_the_run_only_when_drones_meet(tmp_path):
     assert counts.sum() > 0 and counts[-1].sum() == 0  # rows while they meet, none once past
 
 
-def test_hard_variant_records_infeasible_qp_and_flies_fallback(tmp_path):
-    _, hard = run(tmp_path, TOO_CLOSE, "qp-dmpc-hard", steps=3)
-    assert hard.infos[0].failed_solves == 2 and hard.infos[0].solver_failures == 2
-    assert np.all(np.isfinite(hard.states))
-    assert np.allclose(hard.inputs[0], 0.0)  # no previous plan: the fallback brakes (at rest: zero input)
+def test_hard_variant_stays_feasible_where_drones_start_too_close(tmp_path):
+    """Planes between committed plans keep the gap the drones have (b = |r*| / 2): feasible, never closer."""
+    sc, hard = run(tmp_path, TOO_CLOSE, "qp-dmpc-hard", steps=6)
+    assert sum(i.failed_solves + i.solver_failures for i in hard.infos) == 0
+    gaps = np.linalg.norm(hard.positions[:, 0] - hard.positions[:, 1], axis=1)
+    assert np.all(gaps >= 0.38 - 1e-6)
     _, soft = run(tmp_path, TOO_CLOSE, "qp-dmpc", steps=3)
     assert sum(i.failed_solves for i in soft.infos) == 0
     assert not np.allclose(soft.inputs[0], 0.0)  # the soft rows push the two apart
+
+
+def _hard_after(tmp_path, steps, **overrides):
+    """A qp-dmpc-hard planner on CROSSING after `steps` steps, the states before and after the last one."""
+    sc = scenario.load(write(tmp_path, CROSSING))
+    planner = make_planner("qp-dmpc-hard", **overrides)
+    ref = reference.build(sc)
+    planner.reset(sc, ref, np.random.default_rng(0))
+    x, u = initial_conditions(sc, planner.model, ref)
+    before = x
+    for k in range(steps):
+        u, info = planner.step(k, x, u)
+        before, x = x, planner.model.step(x, u)
+    return planner, before, x, info
+
+
+def test_hard_rows_hold_for_the_committed_plan_and_plans_end_at_rest(tmp_path):
+    planner, before, x, info = _hard_after(tmp_path, 12)
+    assert info.failed_solves == 0 and info.rejected == 0
+    v_end = before[:, 3:] + planner.scenario.dt * planner.plans.inputs.sum(axis=1)  # v(K) = v0 + dt Σ u
+    assert np.allclose(v_end, 0.0, atol=1e-6)
+    committed = planner.plans.shifted(x)
+    collision, obstacle = planner.rows(12, committed)
+    for i, rows in enumerate(collision):
+        assert len(rows.steps) == 3 * (2 * planner.K - 1)  # 3 neighbours, 2K - 1 rows each
+        assert np.all(np.einsum("mk,mk->m", rows.normals, committed[i, rows.steps]) >= rows.rho - 1e-9)
+    planner.close()
+
+
+def test_hard_rejects_a_plan_across_the_plane_to_a_drone_outside_its_qp(tmp_path):
+    planner, _, x, _ = _hard_after(tmp_path, 1, max_constraints=1)
+    committed = planner.plans.shifted(x)
+    planner.rows(1, committed)  # this step's neighbour tree
+    far = int(np.argmax(np.linalg.norm(committed[:, 0] - committed[0, 0], axis=1)))  # not drone 0's QP neighbour
+    path = committed[0, :1] + np.linspace(0, 1, planner.K + 1)[:, None] * (committed[far, 0] - committed[0, 0])
+    through = LocalSolution(0, True, "", np.zeros((planner.K + 1, 6)), np.zeros((planner.K, 3)), path, 0.0, 0.0,
+                            0.0, 0.0, 1)
+    stays = replace(through, agent=far, positions=committed[far])
+    checked, rejected = planner.checked([through, stays])
+    planner.close()
+    assert rejected == 1 and not checked[0].success and checked[0].status == "missed a plane" and checked[1].success
 
 
 def test_bvc_keeps_two_drones_in_their_cells(tmp_path):
