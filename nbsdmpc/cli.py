@@ -166,7 +166,7 @@ def build_parser() -> argparse.ArgumentParser:
     export.add_argument("--out", type=Path, help="output directory (zip file for skybrush-csv); default DIR/export/")
     export.add_argument("--area", type=_numbers(6), help="xmin,ymin,zmin,xmax,ymax,zmax: scale the show into it")
     export.add_argument("--d-safe", type=_positive, help="separation the flying drones need (default the run's)")
-    export.add_argument("--tolerance", type=_positive, help="crazyswarm: max fitting error in m (default 0.05)")
+    export.add_argument("--tolerance", type=_positive, help="crazyswarm: max fitting error in m (default 0.05, times the scale when --area shrinks the show)")
     export.add_argument("--force", action="store_true", help="export even if closer than d_safe")
     export.add_argument("--limits", type=_limits,
                         help="skybrush-csv: KEY=VALUE,... overriding Skybrush Studio's default safety limits")
@@ -374,10 +374,10 @@ def cmd_animate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import DEFAULT_TOLERANCE, export
+    from .export import export
 
     r = export(args.run_dir, args.format, args.out, area=args.area, d_safe=args.d_safe, force=args.force,
-               tolerance=args.tolerance or DEFAULT_TOLERANCE, split=args.split, limits=args.limits)
+               tolerance=args.tolerance, split=args.split, limits=args.limits)
     pieces = "" if r.pieces is None else f", {r.pieces} polynomial pieces per drone"
     if r.parts:
         pieces += f" in {len(r.parts)} uploads starting at {', '.join(f'{s:g}' for s in r.parts)} s"

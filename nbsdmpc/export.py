@@ -104,20 +104,25 @@ class ExportResult:
 
 def export(run_dir: str | Path, fmt: str, out: str | Path | None = None, *,
            area: tuple[float, ...] | None = None, d_safe: float | None = None, force: bool = False,
-           tolerance: float = DEFAULT_TOLERANCE, color: tuple[int, int, int] = WHITE,
+           tolerance: float | None = None, color: tuple[int, int, int] = WHITE,
            split: bool = False, limits: dict[str, float] | None = None) -> ExportResult:
-    """Check the run, place it in the flight area, refuse it if unsafe, then write `fmt` to `out`."""
+    """Check the run, place it in the flight area, refuse it if unsafe, then write `fmt` to `out`. The
+    crazyswarm fit `tolerance` (m in the flight area) defaults to DEFAULT_TOLERANCE scaled with the show
+    when `area` shrinks it, so the fit distorts the formations by the same fraction at every size."""
     if fmt not in FORMATS:
         raise InputError(f'--format: unknown format "{fmt}"{did_you_mean(str(fmt), FORMATS)}; '
                          f"expected one of {', '.join(FORMATS)}")
     run_dir = Path(run_dir)
     if not (run_dir / "run.json").is_file() or not (run_dir / "trajectory.csv").is_file():
         raise InputError(f"{run_dir}: not a run directory; expected run.json and trajectory.csv in it")
-    if not (math.isfinite(tolerance) and tolerance > 0):
+    if tolerance is not None and not (math.isfinite(tolerance) and tolerance > 0):
         raise InputError(f"--tolerance: expected a positive number of metres, got {tolerance:g}")
     spec, _ = safety.read_run_spec(run_dir / "run.json")
     report = safety.check_run(run_dir)
     traj = read_csv(run_dir / "trajectory.csv")
+    if tolerance is None:
+        shrink = fit_area(traj.positions, area).scale if area is not None else 1.0
+        tolerance = DEFAULT_TOLERANCE * min(1.0, shrink)
     margin = tolerance if fmt == "crazyswarm" else 0.0  # the fit strays from the motion by up to this
     placement = fit_area(traj.positions, area, margin) if area is not None else Placement()
     required = spec.d_safe if d_safe is None else d_safe

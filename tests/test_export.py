@@ -15,9 +15,11 @@ from numpy.polynomial import polynomial as P
 from nbsdmpc.cli import main
 from nbsdmpc.export import (
     CRAZYSWARM_COLUMNS,
+    DEFAULT_TOLERANCE,
     FIRMWARE_PIECES,
     Placement,
     exact_motion,
+    fit_area,
     export,
 )
 from nbsdmpc.safety import read_run_spec
@@ -196,6 +198,18 @@ def test_crazyswarm_fit_stays_inside_the_area(run_dir, tmp_path):
     for i in range(result.files):
         p = _evaluate(_all_pieces(tmp_path / "cf", f"drone_{i:03d}"), t)
         assert np.all(p >= np.array(area[:3]) - 1e-9) and np.all(p <= np.array(area[3:]) + 1e-9)
+
+
+def test_default_fit_tolerance_scales_with_the_show(run_dir, tmp_path):
+    """Shrunk into a small area, the default tolerance shrinks by the same factor; unscaled it is 5 cm."""
+    area = (0.0, 0.0, 0.0, 1.0, 1.0, 1.0)
+    small = export(run_dir, "crazyswarm", tmp_path / "small", area=area, d_safe=1e-3, split=True)
+    manifest = json.loads((tmp_path / "small" / "manifest.json").read_text())
+    shrink = fit_area(read_csv(run_dir / "trajectory.csv").positions, area).scale
+    assert shrink < 1 and np.isclose(manifest["fit_tolerance_m"], DEFAULT_TOLERANCE * shrink)
+    assert small.max_error_m <= manifest["fit_tolerance_m"]
+    export(run_dir, "crazyswarm", tmp_path / "full", split=True)
+    assert json.loads((tmp_path / "full" / "manifest.json").read_text())["fit_tolerance_m"] == DEFAULT_TOLERANCE
 
 
 def test_area_scales_and_offsets_the_show(run_dir, tmp_path):
