@@ -5,7 +5,10 @@ Energy model (multirotor, momentum theory plus parasitic drag), per drone and sa
     power   P_k = P_hover (|T_k| / (m g))^(3/2) + drag |v_k|^3   (W)
     energy  = sum_k P_k dt over the run, summed over the fleet, in kJ.
 m = energy.mass, P_hover = energy.hover_power, drag = energy.drag from the scenario. The unicycle flies
-level, so its a_k is horizontal. Tracking error is the mean over drones and samples of the distance to the
+level, so its a_k is horizontal (the change of its velocity vector: the centripetal part V omega included).
+Manoeuvre measures, which hover does not swamp: the excess energy sum_k (P_k - P_hover) dt (the energy above
+hovering for the same time, fleet total, kJ), the integrated squared acceleration sum_k |a_k|^2 dt per drone
+(m^2/s^3, fleet mean) and the mean |a_k| over drones and intervals (m/s^2). Tracking error is the mean over drones and samples of the distance to the
 reference slot. A drone has arrived when it is within goal_tolerance of its reference; the mission time is
 the first time after the last keyframe's arrival from which every drone stays arrived to the end.
 """
@@ -20,6 +23,11 @@ from .closed_loop import Result
 GRAVITY = 9.81
 
 
+def accelerations(result: Result) -> np.ndarray:
+    """(K, N, 3) each drone's acceleration over every interval, from the sampled velocities."""
+    return np.diff(result.velocities, axis=0) / result.scenario.dt
+
+
 def energy_per_drone_j(result: Result) -> np.ndarray:
     """(N,) energy each drone used over the run (J), by the power model above."""
     e = result.scenario.energy
@@ -27,7 +35,7 @@ def energy_per_drone_j(result: Result) -> np.ndarray:
     if len(v) < 2:
         return np.zeros(v.shape[1])
     dt = result.scenario.dt
-    a = np.diff(v, axis=0) / dt  # (K, N, 3)
+    a = accelerations(result)
     vk = v[:-1]
     speed = np.linalg.norm(vk, axis=2, keepdims=True)
     thrust = e.mass * (a + np.array([0.0, 0.0, GRAVITY])) + e.drag * speed * vk
@@ -81,8 +89,13 @@ def compute(result: Result, safety: SafetyReport) -> dict:
     failures = int(sum(i.solver_failures for i in infos)) + result.invalid_inputs
     r = np.array(s.r)
     effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt if len(result.inputs) else np.zeros(s.n_agents)
+    accel = np.linalg.norm(accelerations(result), axis=2)  # (K, N)
+    hover_kj = s.energy.hover_power * s.dt * accel.size / 1e3  # every drone hovering for every interval
     metrics = {
         "energy_kj": float(energy.sum() / 1e3),
+        "excess_energy_kj": float(energy.sum() / 1e3 - hover_kj),
+        "accel_sq_per_drone": float((accel**2).sum(axis=0).mean() * s.dt) if accel.size else 0.0,
+        "accel_mean": _mean(accel),
         "tracking_error_m": float(errors[in_show(result)].mean()),
         "collision_rate_pct": float(safety.collision_rate_pct),
         "min_separation_m": _finite(safety.min_separation_m),

@@ -163,8 +163,30 @@ def test_energy_is_the_power_model_integrated_over_time(tiny_unicycle):
     thrust = math.sqrt((e.drag * 5.0 * 3.0) ** 2 + (e.drag * 5.0 * 4.0) ** 2 + (e.mass * g) ** 2)
     flying = e.hover_power * (thrust / (e.mass * g)) ** 1.5 + e.drag * 5.0**3
     np.testing.assert_allclose(metrics.energy_per_drone_j(fake), [K * dt * e.hover_power, K * dt * flying], rtol=1e-12)
-    assert math.isclose(metrics.compute(fake, result.safety)["energy_kj"], K * dt * (e.hover_power + flying) / 1e3,
-                        rel_tol=1e-12)
+    values = metrics.compute(fake, result.safety)
+    assert math.isclose(values["energy_kj"], K * dt * (e.hover_power + flying) / 1e3, rel_tol=1e-12)
+    assert math.isclose(values["excess_energy_kj"], K * dt * (flying - e.hover_power) / 1e3, rel_tol=1e-9)
+    assert values["accel_sq_per_drone"] == 0.0 and values["accel_mean"] == 0.0  # constant velocities
+
+
+def test_manoeuvre_metrics_integrate_the_acceleration(tiny_unicycle):
+    """Drone 1 speeds up by 1 m/s in x in the first interval and turns (velocity rotated 90 degrees at 1 m/s)
+    in the last: |a| = 1/dt and sqrt(2)/dt there, 0 elsewhere; drone 0 keeps still."""
+    import dataclasses
+    import math
+
+    from nbsdmpc import metrics, scenario
+
+    sc = scenario.load(tiny_unicycle)
+    result = nbsdmpc_simulate(sc, steps=4)
+    K, dt = len(result.t) - 1, sc.dt
+    v = np.zeros((K + 1, 2, 3))
+    v[1:, 1] = [1.0, 0.0, 0.0]
+    v[-1, 1] = [0.0, 1.0, 0.0]
+    values = metrics.compute(dataclasses.replace(result, velocities=v), result.safety)
+    a1, a2 = 1.0 / dt, math.sqrt(2.0) / dt
+    assert math.isclose(values["accel_sq_per_drone"], (a1**2 + a2**2) * dt / 2, rel_tol=1e-12)
+    assert math.isclose(values["accel_mean"], (a1 + a2) / (2 * K), rel_tol=1e-12)
 
 
 def nbsdmpc_simulate(sc, steps):
