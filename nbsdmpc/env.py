@@ -261,17 +261,10 @@ class FormationEnv(ParallelEnv):
             self._figure = None
 
     def _jittered(self, sc: Scenario) -> Scenario:
-        """`sc` with every start moved by a random offset (class docstring): uniform in a ball (a disc for
-        the unicycle) of radius start_jitter d_safe, at most half the smallest gap above d_safe."""
-        n, planar = sc.n_agents, self.model.planar
-        scaled = sc.starts / np.array([1.0, 1.0, sc.downwash])
-        gap = cKDTree(scaled).query(scaled, k=2)[0][:, 1].min() if n > 1 else np.inf
-        radius = min(self.start_jitter * sc.d_safe, max(0.0, (gap - sc.d_safe) / 2) * min(1.0, sc.downwash))
-        direction = self._episodes.normal(size=(n, 3)) * ([1.0, 1.0, 0.0] if planar else 1.0)
-        direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
-        length = radius * self._episodes.uniform(size=(n, 1)) ** (1 / (2 if planar else 3))
-        starts = np.clip(sc.starts + direction * length, sc.workspace_min, sc.workspace_max)
-        return replace(sc, starts=starts)
+        """`sc` with every start moved by a random offset of at most start_jitter d_safe (class docstring)."""
+        return replace(sc, starts=scenario_mod.jittered(sc.starts, self.start_jitter * sc.d_safe, self._episodes,
+                                                        self.model.planar, sc.d_safe, sc.downwash,
+                                                        sc.workspace_min, sc.workspace_max))
 
     def _load(self, seed: int | None) -> Scenario:
         if isinstance(self._source, Scenario):

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import patterns
 from .assignment import METHODS as ASSIGNMENT_METHODS
@@ -37,6 +38,7 @@ OBSTACLE_SHAPES = ("sphere", "cylinder")
 DEFAULT_R = {"unicycle": (0.1, 1.0), "double_integrator": (1.0, 1.0, 1.0)}
 MAX_HORIZON = 500  # the NLP is built with H copies of the dynamics: beyond this, minutes just to build
 REASSIGN_STREAM = 0x52454153  # "REAS": the random stream of the closed formations (faults.reassign)
+JITTER_STREAM = 0x4A495454  # "JITT": the random stream of the start jitter (agents.start.jitter)
 MAX_STEPS = 200_000  # duration / dt: beyond this a run would not finish in any reasonable time
 
 
@@ -358,8 +360,12 @@ class _Reader:
         rng = np.random.default_rng(seed)
         ctx = _PatternContext(n, rng, center, ws_min, ws_max, d_safe)
 
-        starts = self.formation(agents, "start", "agents.", ctx)[0]
+        starts, extra = self.formation(agents, "start", "agents.", ctx, extras=("jitter",))
         show = self.show(raw, ctx, duration)
+        jitter = self.number(extra, "jitter", "agents.start.", default=0.0, low=0.0, high=1e6)
+        if jitter > 0:  # a stream of its own, so the patterns draw the same slots with and without jitter
+            starts = jittered(starts, jitter, np.random.default_rng((seed, JITTER_STREAM)), model.planar, d_safe,
+                              downwash, ws_min, ws_max)
         assignment = self.table(raw, "assignment", "", ("method",))
         method = self.string(assignment, "method", "assignment.", default="hungarian",
                              choices=ASSIGNMENT_METHODS)
@@ -420,7 +426,9 @@ class _Reader:
         half = (n / density) ** (1 / 3) / 2
         return center - half, center + half
 
-    def formation(self, parent: dict, key: str, where: str, ctx: "_PatternContext") -> tuple[np.ndarray, dict]:
+    def formation(self, parent: dict, key: str, where: str, ctx: "_PatternContext",
+                  extras: tuple[str, ...] = ("spin",)) -> tuple[np.ndarray, dict]:
+        """The slots of the pattern table parent[key], and its `extras` keys (not the pattern's own)."""
         full = f"{where}{key}"
         if key not in parent:
             raise self.fail(full, "missing; expected a table like { pattern = \"grid\", spacing = 10.0 }")
@@ -435,7 +443,7 @@ class _Reader:
             raise self.fail(f"{full}.pattern", f'unknown pattern "{pattern}"'
                             f"{did_you_mean(str(pattern), patterns.PATTERNS)}; expected one of "
                             f"{', '.join(patterns.PATTERNS)}")
-        extra = {k: params.pop(k) for k in ("spin",) if k in params}
+        extra = {k: params.pop(k) for k in extras if k in params}
         try:
             slots = patterns.slots(pattern, ctx.n, params, rng=ctx.rng, center=ctx.center,
                                    workspace_min=ctx.ws_min, workspace_max=ctx.ws_max, d_safe=ctx.d_safe,
@@ -629,7 +637,6 @@ class _Consistency:
                             f"[{lo.tolist()}, {hi.tolist()}]; expected every {what} inside it")
 
     def separated(self, points: np.ndarray, key: str) -> None:
-        from scipy.spatial import cKDTree
         if len(points) < 2:
             return
         scaled = points / np.array([1.0, 1.0, self.s.downwash])
@@ -664,6 +671,21 @@ class _Consistency:
         if inside.any():
             raise self.fail(key, f"drone {int(np.argmax(inside))} starts inside the obstacle; expected all starts "
                             "outside every obstacle")
+
+
+def jittered(starts: np.ndarray, radius: float, rng: np.random.Generator, planar: bool, d_safe: float,
+             downwash: float, ws_min: np.ndarray, ws_max: np.ndarray) -> np.ndarray:
+    """(N, 3) `starts` each moved by a random offset, uniform in a ball (a horizontal disc when `planar`) of
+    `radius` m, at most half the smallest gap above d_safe (ellipsoidal), so the starts stay d_safe apart;
+    kept in the workspace."""
+    n = len(starts)
+    scaled = starts / np.array([1.0, 1.0, downwash])
+    gap = cKDTree(scaled).query(scaled, k=2)[0][:, 1].min() if n > 1 else np.inf
+    radius = min(radius, max(0.0, (gap - d_safe) / 2) * min(1.0, downwash))
+    direction = rng.normal(size=(n, 3)) * ([1.0, 1.0, 0.0] if planar else 1.0)
+    direction /= np.maximum(np.linalg.norm(direction, axis=1, keepdims=True), 1e-12)
+    length = radius * rng.uniform(size=(n, 1)) ** (1 / (2 if planar else 3))
+    return np.clip(starts + direction * length, ws_min, ws_max)
 
 
 def _formation_center(spec: dict, default: np.ndarray) -> np.ndarray:

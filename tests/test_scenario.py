@@ -158,3 +158,22 @@ def test_scaled_table_grows_lengths_workspace_and_leg_times_not_holds():
     assert [k["at"] for k in out["show"]] == [30.0, 30.0 + 5.0 + 45.0]  # legs 10 s and 15 s x 3, the hold kept
     assert out["duration"] == 80.0 + 20.0  # the tail after the last arrival kept
     assert raw["agents"]["start"]["radius"] == 20.0  # the input is not changed
+
+
+def test_start_jitter_is_drawn_from_the_seed_and_keeps_starts_apart(tmp_path):
+    """agents.start.jitter moves each start by at most that many metres (a horizontal disc for the
+    unicycle), the same for the same seed, differently for another; the slots of the show are unchanged."""
+    text = TINY_UNICYCLE.replace("[20.0, 0.0, 100.0]] }", "[20.0, 0.0, 100.0]], jitter = 1.5 }")
+    assert text != TINY_UNICYCLE
+    plain = scenario.load(write(tmp_path, TINY_UNICYCLE))
+    a, b = (scenario.load(write(tmp_path, text)) for _ in range(2))
+    other = scenario.load(write(tmp_path, text), seed=plain.seed + 1)
+    assert np.array_equal(a.starts, b.starts) and not np.allclose(a.starts, other.starts)
+    moved = np.linalg.norm(a.starts - plain.starts, axis=1)
+    assert np.all(moved <= 1.5 + 1e-12) and moved.max() > 0.1
+    assert np.allclose(a.starts[:, 2], plain.starts[:, 2])  # planar: in the horizontal plane
+    gaps = np.linalg.norm(a.starts[:, None] - a.starts[None], axis=2) + np.eye(len(a.starts)) * 1e9
+    assert gaps.min() >= a.d_safe
+    assert all(np.array_equal(f.slots, g.slots) for f, g in zip(a.show, plain.show))
+    with pytest.raises(InputError, match="agents.start.jitter: expected"):
+        scenario.load(write(tmp_path, text.replace("jitter = 1.5", "jitter = -1")))
