@@ -31,6 +31,7 @@ PATTERNS: dict[str, dict[str, object]] = {
     "heart": {"radius": 50.0, **COMMON},
     "line": {"length": 100.0, **COMMON},
     "crossing": {"length": 100.0, "offset": 60.0, "end": False, **COMMON},
+    "lines": {"length": 100.0, "gap": 60.0, "swap": False, **COMMON},
     "wave": {"length": 100.0, "amplitude": 10.0, "periods": 2.0, **COMMON},
     "text": {"text": None, "height": 20.0, "width": None, "font": "DejaVu Sans", **COMMON},
     "image": {"file": None, "height": 50.0, "width": None, "threshold": 0.5, **COMMON},
@@ -41,7 +42,7 @@ PATTERNS: dict[str, dict[str, object]] = {
 
 # The key to blame when the slots end up closer than d_safe.
 SIZE_KEY: dict[str, str] = {"grid": "spacing", "random": "separation", "points": "positions", "line": "length",
-                            "crossing": "length",
+                            "crossing": "length", "lines": "length",
                             "wave": "length", "text": "height", "image": "height"}
 
 RANDOM_ATTEMPTS_PER_POINT = 100  # rejection-sampling budget: this many candidates per point, plus 1000
@@ -282,6 +283,19 @@ def _crossing(n: int, p: Mapping[str, Any]) -> np.ndarray:
     return np.vstack([np.column_stack([np.full(first, side), a]), np.column_stack([b, np.full(len(b), side)])])
 
 
+def _lines(n: int, p: Mapping[str, Any]) -> np.ndarray:
+    """Two parallel rows facing each other: the first ceil(n/2) slots evenly along a segment of `length`
+    parallel to x at y = +gap/2, the others at y = -gap/2; with `swap` = true the rows exchanged, so slot i
+    of the start and of the swapped formation are the two ends of a head-on crossing."""
+    gap = _number("gap", p["gap"], low=0)
+    if not isinstance(p["swap"], bool):
+        raise InputError(f"swap: expected true or false, got {_show(p['swap'])}")
+    first = (n + 1) // 2
+    a, b = _line(first, p)[:, 0], _line(n - first, p)[:, 0] if n > first else np.zeros(0)
+    side = -gap / 2 if p["swap"] else gap / 2
+    return np.vstack([np.column_stack([a, np.full(first, side)]), np.column_stack([b, np.full(len(b), -side)])])
+
+
 def _wave(n: int, p: Mapping[str, Any]) -> np.ndarray:
     """n points evenly by arc length along y = amplitude sin(2 pi periods x / length), x centred."""
     length = _number("length", p["length"], low=0)
@@ -396,7 +410,8 @@ def _image(n: int, p: Mapping[str, Any]) -> np.ndarray:
 
 SHAPES: dict[str, Callable[[int, Mapping[str, Any]], np.ndarray]] = {
     "grid": _grid, "circle": _circle, "ring": _ring, "star": _star,
-    "spiral": _spiral, "heart": _heart, "line": _line, "crossing": _crossing, "wave": _wave, "text": _text,
+    "spiral": _spiral, "heart": _heart, "line": _line, "crossing": _crossing, "lines": _lines,
+    "wave": _wave, "text": _text,
     "image": _image,
 }
 

@@ -176,12 +176,12 @@ def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | N
     return from_dict(raw, source=source, n_agents=n_agents, seed=seed, density=density, assignment=assignment)
 
 
-SCALED_LENGTHS = ("radius", "spacing", "length")  # formation keys that grow with the fleet (scaled_table)
+SCALED_LENGTHS = ("radius", "spacing", "length", "offset", "gap")  # formation keys that grow with the fleet
 
 
 def scaled_table(raw: dict, n: int) -> dict:
     """The scenario table grown from its `agents.count` to n drones at constant slot spacing: the formations'
-    lengths (radius, spacing, length) and the workspace's horizontal extent times f = n / count, every
+    lengths (SCALED_LENGTHS) and the workspace's horizontal extent times f = n / count, every
     leg's flight time times f (holds kept), spins divided by f. Slots along a curve (star, circle, spiral,
     line) stay as far apart and drones fly as fast as in the file, so the problems each drone solves stay
     alike as N grows: scaling at constant density, as `nbsdmpc bench` measures it."""

@@ -135,6 +135,16 @@ def test_crossing_streams_fly_west_to_east_and_south_to_north() -> None:
     np.testing.assert_allclose(np.sort(start[:4, 1]), [-30.0, -10.0, 10.0, 30.0])
 
 
+def test_lines_swap_rows_head_on() -> None:
+    """Slot i of the rows and of the swapped rows are the two ends of a head-on crossing at the same x."""
+    start = make("lines", 8, {"length": 30.0, "gap": 20.0})
+    end = make("lines", 8, {"length": 30.0, "gap": 20.0, "swap": True})
+    np.testing.assert_allclose(start[:4, 1], 10.0)
+    np.testing.assert_allclose(start[4:, 1], -10.0)
+    np.testing.assert_allclose(end[:, :2], start[:, :2] * [1.0, -1.0])
+    np.testing.assert_allclose(np.sort(start[:4, 0]), [-15.0, -5.0, 5.0, 15.0])
+
+
 def test_altitude_is_honoured() -> None:
     assert np.allclose(make("circle", 8, {"altitude": 33.0})[:, 2], 33.0)
     assert np.allclose(make("grid", 8, {"center": [1.0, 2.0, 3.0], "altitude": 44.0})[:, 2], 44.0)
