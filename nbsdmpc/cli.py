@@ -219,6 +219,19 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--density", type=_positive, help="drones per m^3: the workspace becomes a cube of N / density")
     sweep.add_argument("--assignment", help="target assignment for every trial: hungarian, swap or fixed")
 
+    table1 = sub.add_parser("table1", help="seed 003's Table 1 over scenarios x N x seeds x planner variants")
+    table1.add_argument("--scenarios", type=_list(str), help="comma-separated scenarios (default the Table 1 family)")
+    table1.add_argument("--agents", type=_sizes, default=(50, 100, 200), help="fleet sizes (default 50,100,200)")
+    table1.add_argument("--seeds", type=_integer(1), default=10, help="seeds 0..S-1 per cell (default 10)")
+    table1.add_argument("--variants", type=_list(str), help="planner variants (default all: nbs, decentral, central, "
+                                                             "the ablations)")
+    table1.add_argument("--central-max-agents", type=_integer(1), default=100,
+                        help="centralized MPC only up to this N (default 100)")
+    table1.add_argument("--jitter", type=float, default=0.1, help="start jitter, fraction of d_safe (default 0.1)")
+    table1.add_argument("--steps", type=_integer(1), help="simulate only this many control steps per run")
+    table1.add_argument("--workers", type=_integer(0), default=0, help="parallel runs (0 = one per core)")
+    table1.add_argument("--out", type=Path, default=Path("reports/table1"), help="study directory")
+
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
@@ -228,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
         args = build_parser().parse_args(argv)
         commands = {"run": cmd_run, "compare": cmd_compare, "check": cmd_check, "scenarios": cmd_scenarios,
                     "bench": cmd_bench, "animate": cmd_animate, "export": cmd_export,
-                    "convergence": cmd_convergence, "sweep": cmd_sweep}
+                    "convergence": cmd_convergence, "sweep": cmd_sweep, "table1": cmd_table1}
         return commands[args.command](args)
     except InputError as exc:
         print(f"nbsdmpc: error: {exc}", file=sys.stderr)
@@ -324,6 +337,21 @@ def cmd_sweep(args) -> int:
         return EXIT_FAILED
     print(f"wrote {out}/sweep.md, sweep.csv, sweep.png")
     print((out / "sweep.md").read_text())
+    return EXIT_OK
+
+
+def cmd_table1(args) -> int:
+    from .table1 import FAMILY, VARIANTS, Table1Config, run
+
+    config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
+                          args.central_max_agents, args.jitter, args.steps, args.workers, args.out)
+    try:
+        with _stoppable(signal.SIGTERM):
+            run(config)
+    except KeyboardInterrupt:
+        print(f"interrupted; {args.out}/runs.csv holds the finished runs (run again to resume)", file=sys.stderr)
+        return EXIT_FAILED
+    print(f"wrote {args.out}/report.md, table.csv, runs.csv, table1.png")
     return EXIT_OK
 
 

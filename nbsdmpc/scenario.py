@@ -159,10 +159,11 @@ def builtin_names() -> list[str]:
 
 
 def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | None = None,
-         density: float | None = None, assignment: str | None = None, scaled: bool = False) -> Scenario:
+         density: float | None = None, assignment: str | None = None, scaled: bool = False,
+         jitter: float | None = None) -> Scenario:
     """Read, validate and resolve a scenario; `n_agents` / `seed` / `density` (workspace.density) /
-    `assignment` (assignment.method) override the file's values. `scaled` with `n_agents`: the show grown
-    to the new fleet size at constant slot spacing (`scaled_table`)."""
+    `assignment` (assignment.method) / `jitter` (agents.start.jitter, m) override the file's values.
+    `scaled` with `n_agents`: the show grown to the new fleet size at constant slot spacing (`scaled_table`)."""
     path = resolve(name_or_path)
     try:
         raw = tomllib.loads(path.read_text())
@@ -173,6 +174,8 @@ def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | N
     source = str(path)
     if scaled and n_agents is not None:
         raw, source = scaled_table(raw, n_agents), f"{path} (scaled to N = {n_agents})"
+    if jitter is not None and isinstance(raw.get("agents"), dict) and isinstance(raw["agents"].get("start"), dict):
+        raw = {**raw, "agents": {**raw["agents"], "start": {**raw["agents"]["start"], "jitter": jitter}}}
     return from_dict(raw, source=source, n_agents=n_agents, seed=seed, density=density, assignment=assignment)
 
 

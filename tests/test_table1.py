@@ -1,0 +1,55 @@
+"""nbsdmpc table1 on a tiny grid: runs, aggregation, resume, jitter per seed, bad input."""
+
+import csv
+
+import numpy as np
+import pytest
+
+from nbsdmpc.cli import main
+from nbsdmpc.errors import InputError
+from nbsdmpc.table1 import TABLE_COLUMNS, Cell, Table1Config, load, run
+
+
+def rows_of(path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_tiny_grid_aggregates_and_resumes(tmp_path):
+    config = Table1Config(scenarios=("crossing_flows",), agents=(10,), seeds=2, variants=("nbs", "decentral"),
+                          steps=3, workers=1, out=tmp_path / "t1", progress=False)
+    table = run(config)
+    runs = rows_of(tmp_path / "t1" / "runs.csv")
+    assert len(runs) == 4 and all(r["error"] == "" for r in runs)
+    assert [(r["variant"], r["seed"]) for r in runs] == [("nbs", "0"), ("nbs", "1"), ("decentral", "0"),
+                                                         ("decentral", "1")]
+    written = rows_of(tmp_path / "t1" / "table.csv")
+    assert tuple(written[0]) == TABLE_COLUMNS and [r["planner"] for r in written] == ["nbs", "decentral"]
+    for row, out in zip(table, written):  # the mean and sample std of the runs' values
+        values = np.array([float(r["excess_energy_kj"]) for r in runs if r["variant"] == row["planner"]])
+        assert np.isclose(float(out["excess_energy_kj_mean"]), values.mean())
+        assert np.isclose(float(out["excess_energy_kj_std"]), values.std(ddof=1))
+        assert int(out["runs"]) == 2
+    report = (tmp_path / "t1" / "report.md").read_text()
+    assert "## crossing_flows, N = 10" in report and "| decentral | 142.8 | 0.32 | 2.1 | 0.3 |" in report
+    assert "NBS-DMPC collisions: none in 2 runs" in report and (tmp_path / "t1" / "table1.png").stat().st_size > 0
+    before = (tmp_path / "t1" / "runs.csv").read_text()
+    run(config)  # resume: nothing left to do
+    assert (tmp_path / "t1" / "runs.csv").read_text() == before
+    run(Table1Config(**{**config.__dict__, "seeds": 3}))  # one more seed: only its runs are flown
+    again = rows_of(tmp_path / "t1" / "runs.csv")
+    assert len(again) == 6 and [r for r in again if r["seed"] != "2"] == runs
+
+
+def test_each_seed_draws_its_own_jitter():
+    a, b = (load(Cell("line_swap", 20, "nbs", seed, 0.1)) for seed in (0, 1))
+    plain = load(Cell("line_swap", 20, "nbs", 0, 0.0))
+    moved = np.linalg.norm(a.starts - plain.starts, axis=1)
+    assert 0 < moved.max() <= 0.1 * a.d_safe + 1e-12 and not np.allclose(a.starts, b.starts)
+
+
+def test_bad_input_is_exit_2(tmp_path, capsys):
+    assert main(["table1", "--variants", "nbz", "--out", str(tmp_path / "x")]) == 2
+    assert 'unknown variant "nbz"' in capsys.readouterr().err and not (tmp_path / "x").exists()
+    with pytest.raises(InputError, match="--agents"):
+        run(Table1Config(agents=(0,), out=tmp_path / "y"))
