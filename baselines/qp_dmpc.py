@@ -22,9 +22,19 @@ around the previous predictions: with δ = p̂_i - p̂_j and ξ = ||Θ⁻¹ δ||
 ρ = r - ξ + νᵀ p̂_i (a tangent plane of the ellipsoid, so the row is conservative). Luis & Schoellig put
 all rows at the drone's single first conflict step k_c; that left conflicts with other neighbours at later
 steps unconstrained, and at N = 100 (random_transition, seed 0) 7 pairs collided, 0 with per-pair steps.
-No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; `qp-dmpc-hard` has no
-slack, and an infeasible QP is a failed solve that flies the fallback of `nbsdmpc.plans` (the previous
-plan shifted by one step, braking once it is used up).
+No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; an infeasible QP is a failed solve that
+flies the fallback of `nbsdmpc.plans` (the previous plan shifted by one step, braking once it is used up).
+
+`qp-dmpc-hard` replaces the on-demand rows by the recursively feasible construction of NBS-DMPC
+(`nbsdmpc.separation`): every drone's committed plan is its previous plan shifted one step and ended at
+rest; drone i keeps its side of the separating plane between its committed plan and that of each of its
+`max_constraints` neighbours (the nearest now, ranked by how close the committed plans come) at both ends
+of every interval, 2K - 1 rows per neighbour, with the half-gap b = r / 2 + a_bound h² / 8 (the chord
+deviation covers the motion between samples), and its plan ends at rest (the model's terminal rows, linear
+for the double integrator). The committed plan satisfies every row, so each QP is feasible: no slack.
+A solved plan that crosses the plane to a drone outside its QP (any drone it could reach) is rejected and
+the committed plan flown (counted as `unsafe_plans_rejected`). Stuck drones take the right-hand detours of
+`nbsdmpc.plans` (the deadlock rule), as BVC's drones do.
 
 Obstacle rows, on demand in the same way (seed 000: "linearized and added on-demand if a violation
 is predicted"): obstacle o is kept out of R_o = radius_o + margin d_safe (the scenario's radius already
@@ -32,7 +42,9 @@ holds seed 000's r_obs; the buffer covers the chord between samples). If drone i
 R_o, one row at the first such step k_o: the tangent plane of the obstacle's R_o sphere (vertical
 cylinder: horizontal distance, a vertical plane) at the predicted point, ν = δ / ||δ|| and
 ρ = ν ᵀ c_o(k_o) + R_o with δ = p̂_i(k_o) - c_o(k_o); c_o is the obstacle's scripted centre at that step
-(`nbsdmpc.fleet.obstacle_tracks`, as for NBS-DMPC). Soft in `qp-dmpc`, hard in `qp-dmpc-hard`.
+(`nbsdmpc.fleet.obstacle_tracks`, as for NBS-DMPC). `qp-dmpc-hard` keeps instead the separating planes
+between its committed plan and the obstacle's scripted centres (`separation.obstacle_planes`), beyond R_o plus
+the chord deviation, at every interval.
 
 Scenario features these planners do not model are refused with one line: temporal alignment
 (`[cost] temporal`) and communication loss (`[faults] comm_loss`).

@@ -40,7 +40,7 @@ SEED = {  # seed 000, comparison table: proposed on-demand method vs BVC (4 dron
     "qp-dmpc": {"length": 21.3, "speed": 0.77, "solve_ms": 3.94, "mission": 27.66},
     "bvc": {"length": 22.0, "speed": 0.72, "solve_ms": 12.91, "mission": 30.65},
 }
-LABELS = {"qp-dmpc": "on demand (`qp-dmpc`)", "bvc": "BVC (`bvc`)", "qp-dmpc-hard": "on demand, hard (`qp-dmpc-hard`)",
+LABELS = {"qp-dmpc": "on demand (`qp-dmpc`)", "bvc": "BVC (`bvc`)", "qp-dmpc-hard": "hard planes (`qp-dmpc-hard`)",
           "nbs": "NBS-DMPC (`nbs`)"}
 
 
