@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from nbsdmpc.assignment import METHODS, assign, swap_fixed_point, total_distance
+from nbsdmpc.assignment import METHODS, assign, swap, swap_fixed_point, total_distance
 from nbsdmpc.errors import InputError
 
 
@@ -66,9 +66,21 @@ def test_every_method_returns_a_permutation() -> None:
 
 
 def test_total_distance() -> None:
-    starts = np.zeros((2, 3))
-    targets = np.array([[3.0, 4.0, 0.0], [0.0, 0.0, 2.0]])
-    assert total_distance(starts, targets, np.array([0, 1])) == pytest.approx(7.0)
+    starts = np.array([[1.0, 1.0, 0.0], [0.0, 0.0, 5.0]])
+    targets = np.array([[4.0, 5.0, 0.0], [0.0, 0.0, 2.0]])
+    assert total_distance(starts, targets, np.array([0, 1])) == pytest.approx(8.0)
+    assert total_distance(starts, targets, np.array([1, 0])) == pytest.approx(
+        np.sqrt(1 + 1 + 4) + np.sqrt(16 + 25 + 25))
+
+
+def test_swap_sweeps_until_no_pair_crosses() -> None:
+    """On this instance one sweep leaves crossing pairs (found by search): the sweeps go on until none is
+    left; `max_sweeps` caps them (0: the identity)."""
+    rng = np.random.default_rng(78)
+    starts, targets = rng.uniform(-10, 10, (9, 2)), rng.uniform(-10, 10, (9, 2))
+    assert not swap_fixed_point(starts, targets, swap(starts, targets, max_sweeps=1))
+    assert swap_fixed_point(starts, targets, swap(starts, targets))
+    assert swap(starts, targets, max_sweeps=0).tolist() == list(range(9))
 
 
 def test_unknown_method() -> None:
@@ -76,10 +88,13 @@ def test_unknown_method() -> None:
     with pytest.raises(InputError) as info:
         assign("hungarain", starts, targets)
     message = str(info.value)
-    assert message.startswith("method: ")
-    assert 'did you mean "hungarian"' in message and "hungarian, swap, fixed" in message
+    assert message.startswith('method: unknown assignment "hungarain" (did you mean "hungarian"?); ')
+    assert message.endswith("expected one of hungarian, swap, fixed")
+    with pytest.raises(InputError) as info:
+        assign(3, starts, targets)
+    assert str(info.value) == "method: unknown assignment 3; expected one of hungarian, swap, fixed"
 
 
 def test_shape_mismatch() -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"must both be \(N, d\) arrays of one shape, got \(3, 3\) and \(4, 3\)"):
         assign("hungarian", np.zeros((3, 3)), np.zeros((4, 3)))
