@@ -171,6 +171,19 @@ def test_hard_rejects_a_plan_across_the_plane_to_a_drone_outside_its_qp(tmp_path
     assert rejected == 1 and not checked[0].success and checked[0].status == "missed a plane" and checked[1].success
 
 
+def test_bvc_right_hand_detours_resolve_an_exact_head_on_swap(tmp_path, monkeypatch):
+    """Exactly head-on, both BVC drones stop at their cell faces (1.41 m short, a symmetric deadlock);
+    with the deadlock rule's right-hand detours (on for bvc) they pass and arrive."""
+    text = SWAP.replace("[1.2, 0.1, 1.5]]", "[1.2, 0.0, 1.5]]").replace("[-1.2, 0.1, 1.5]]", "[-1.2, 0.0, 1.5]]")
+    assert text != SWAP
+    sc, result = run(tmp_path, text, "bvc")
+    assert sum(i.detours for i in result.infos) > 0
+    assert np.all(np.linalg.norm(result.positions[-1] - result.references[-1], axis=1) < sc.goal_tolerance)
+    monkeypatch.setattr(BVC, "detour", False)
+    _, stuck = run(tmp_path, text, "bvc")
+    assert np.all(np.linalg.norm(stuck.positions[-1] - stuck.references[-1], axis=1) > 1.0)
+
+
 def test_bvc_keeps_two_drones_in_their_cells(tmp_path):
     text = CROSSING.replace("count = 4", "count = 2").replace(
         ", [1.1, 1.2, 1.5], [-1.2, 1.1, 1.5]]", "]").replace(", [-1.1, -1.2, 1.5], [1.2, -1.1, 1.5]]", "]")
