@@ -458,6 +458,10 @@ class QPDMPC:
         """The solutions to adopt and how many were rejected (none; the hard variant rejects unsafe ones)."""
         return solutions, 0
 
+    def shortfall(self) -> tuple[int, float]:
+        """Drones whose rows were relaxed this step and the largest separation given up (m): none here."""
+        return 0, 0.0
+
     # ---- Planner protocol
     @staticmethod
     def read_settings(table: dict, where: str) -> QPSettings:
@@ -517,8 +521,10 @@ class QPDMPC:
         self.active_obstacle_rows = np.array([len(r.steps) for r in obstacle])
         elapsed = time.perf_counter() - start
         solve_s = np.array([s.solve_time_s for s in solutions])
+        infeasible, slack = self.shortfall()
         return inputs, StepInfo(elapsed, solve_s, failures, self.plans.positions.copy(), failed_solves=failures - rejected,
-                                detours=self.detours.count(k) if self.detour else 0, rejected=rejected)
+                                detours=self.detours.count(k) if self.detour else 0, rejected=rejected,
+                                infeasible=infeasible, slack_m=slack)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
@@ -564,6 +570,9 @@ class QPDMPCHard(QPDMPC):
         lower = plane.lower(self.required + self.buffer).reshape(self.n, count, self.K, 2)
         normal = (plane.normal * self.scale).reshape(self.n, count, self.K, 3)
         collision = [plane_rows(normal[i], lower[i]) for i in range(self.n)]
+        self.miss = np.zeros(self.n)  # by how much each drone's committed plan misses r (m): its planes relaxed
+        if len(owners):
+            np.maximum.at(self.miss, owners, 2 * np.max(self.required - plane.half_gap, axis=1))
         if not self.scenario.obstacles:
             return collision, [Rows.none()] * self.n
         times = (k + np.arange(self.K + 1)) * self.scenario.dt
@@ -574,7 +583,13 @@ class QPDMPCHard(QPDMPC):
         for i in range(self.n):
             plane = obstacle_planes(np.repeat(predictions[i][None], O, axis=0), tracks, metric)
             obstacle.append(plane_rows(plane.normal * metric, plane.lower(self.obstacle_keep + self.buffer)))
+            self.miss[i] = max(self.miss[i], float(np.max(self.obstacle_keep[:, None] - plane.half_gap)))
         return collision, obstacle
+
+    def shortfall(self) -> tuple[int, float]:
+        """Drones whose committed plans missed r or an obstacle's R_o (a moving obstacle can reach a drone at
+        rest): their planes were relaxed to the gap they had; the largest miss (m)."""
+        return int(np.sum(self.miss > TOLERANCE_M)), float(self.miss.max(initial=0.0))
 
     def neighbours(self, q: np.ndarray, count: int) -> np.ndarray:
         """(N, count) each drone's neighbours with plane rows: of its 3 count nearest now, those whose committed
