@@ -329,11 +329,7 @@ def cmd_sweep(args) -> int:
     config = SweepConfig(args.scenario, planners, agents, args.trials, args.executor, args.address, out,
                          args.seed, density=args.density, assignment=args.assignment, workers=args.workers,
                          keep_runs=args.keep_runs)
-    try:
-        with _stoppable(signal.SIGTERM):
-            sweep(config)
-    except KeyboardInterrupt:
-        print(f"interrupted; {out}/sweep.csv holds the finished trials (run again to resume)", file=sys.stderr)
+    if not _resumable(lambda: sweep(config), f"{out}/sweep.csv holds the finished trials"):
         return EXIT_FAILED
     print(f"wrote {out}/sweep.md, sweep.csv, sweep.png")
     print((out / "sweep.md").read_text())
@@ -345,14 +341,21 @@ def cmd_table1(args) -> int:
 
     config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
                           args.central_max_agents, args.jitter, args.steps, args.workers, args.out)
-    try:
-        with _stoppable(signal.SIGTERM):
-            run(config)
-    except KeyboardInterrupt:
-        print(f"interrupted; {args.out}/runs.csv holds the finished runs (run again to resume)", file=sys.stderr)
+    if not _resumable(lambda: run(config), f"{args.out}/runs.csv holds the finished runs"):
         return EXIT_FAILED
     print(f"wrote {args.out}/report.md, table.csv, runs.csv, table1.png")
     return EXIT_OK
+
+
+def _resumable(study, holds: str) -> bool:
+    """Run a resumable study; on Ctrl-C or SIGTERM say what was kept and return False."""
+    try:
+        with _stoppable(signal.SIGTERM):
+            study()
+    except KeyboardInterrupt:
+        print(f"interrupted; {holds} (run again to resume)", file=sys.stderr)
+        return False
+    return True
 
 
 def cmd_check(args) -> int:
