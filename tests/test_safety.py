@@ -140,6 +140,15 @@ def test_clean_pass_reports_the_closest_approach():
     assert json.loads(json.dumps(report.to_dict()))["min_separation_pair"] == [0, 1]
 
 
+def test_a_pair_within_the_tolerance_of_d_safe_is_no_collision():
+    """The checker forgives solver round-off of `tolerance` below d_safe, and no more."""
+    for gap, collides in ((1.0 - 0.5e-6, False), (1.0 - 2e-6, True)):
+        traj = di_traj([[0, 0, 5], [gap, 0, 5]], np.zeros((2, 3)), np.zeros((2, 2, 3)), dt=1.0)
+        report = check(traj, spec("double_integrator"))
+        assert report.ok is not collides and report.n_collision_pairs == int(collides)
+        assert report.min_separation_m == pytest.approx(gap, abs=1e-12)
+
+
 def test_single_agent_has_infinite_separation():
     traj = di_traj([[0, 0, 0]], [[1, 0, 0]], np.zeros((3, 1, 3)), dt=0.5)
     report = check(traj, spec("double_integrator", dt=0.5))
@@ -217,12 +226,27 @@ def test_unicycle_interpolation_matches_rk4():
                                traj.positions[1], atol=1e-9)
 
 
-def test_generic_model_uses_hermite_through_samples():
-    traj = di_traj([[0, 0, 0]], [[1, 0, 0]], [[[2, 0, 0]]], dt=1.0)
+@pytest.mark.parametrize("dt", [1.0, 2.5])
+def test_generic_model_uses_hermite_through_samples(dt):
+    traj = di_traj([[0, 0, 0]], [[1, 0, 0]], [[[2, 0, 0]]], dt=dt)
     generic = Trajectory(traj.t, traj.positions, traj.velocities, np.zeros((2, 1, 0)), ())
-    s = np.array([0.0, 0.3, 1.0])
-    got = interval_positions(generic, "point_mass", 1.0, 0, s)
+    s = np.array([0.0, 0.3, 0.7, 1.0]) * dt
+    got = interval_positions(generic, "point_mass", dt, 0, s)
     np.testing.assert_allclose(got[:, 0, 0], s + s**2, atol=1e-12)  # a cubic Hermite reproduces a quadratic
+
+
+def test_unicycle_in_wind_adds_the_drift_to_the_arc():
+    """The logged ground velocity is airspeed plus a constant wind w: the motion is the arc plus w s."""
+    dt, w = 1.5, np.array([1.2, -0.7])
+    calm = uni_traj([[0.0, 0.0], [10.0, 3.0]], 50.0, [0.3, -2.0], [[[6.0, 0.5], [4.0, -0.8]]], dt)
+    positions, velocities = calm.positions.copy(), calm.velocities.copy()
+    positions[1, :, :2] += w * dt
+    velocities[..., :2] += w
+    windy = Trajectory(calm.t, positions, velocities, calm.extra, calm.extra_columns)
+    s = np.array([0.2, 0.8, dt])
+    expected = interval_positions(calm, "unicycle", dt, 0, s)
+    expected[..., :2] += w * s[:, None, None]
+    np.testing.assert_allclose(interval_positions(windy, "unicycle", dt, 0, s), expected, atol=1e-12)
 
 
 # ---------- obstacles, workspace, limits ----------
