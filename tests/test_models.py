@@ -26,7 +26,7 @@ def double_integrator_ode(x, u):
     return np.concatenate([x[3:], u])
 
 
-@pytest.mark.parametrize("omega", [0.0, 1e-7, 0.3, -1.0])
+@pytest.mark.parametrize("omega", [0.0, 1e-7, 1e-3, 0.3, -1.0])
 def test_unicycle_step_matches_integration(omega):
     model = make_model("unicycle", 0.1, {})
     rng = np.random.default_rng(1)
@@ -34,8 +34,8 @@ def test_unicycle_step_matches_integration(omega):
         x = rng.uniform([-10, -10, -np.pi], [10, 10, np.pi])
         u = np.array([rng.uniform(0, 10), omega])
         exact = rk4(unicycle_ode, x, u, model.dt)
-        np.testing.assert_allclose(model.step(x, u)[0], exact, atol=1e-9)
-        np.testing.assert_allclose(np.asarray(model.f(x, u)).ravel(), exact, atol=1e-9)
+        np.testing.assert_allclose(model.step(x, u)[0], exact, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(np.asarray(model.f(x, u)).ravel(), exact, rtol=0, atol=1e-9)
 
 
 def test_double_integrator_step_matches_integration():
@@ -45,8 +45,8 @@ def test_double_integrator_step_matches_integration():
         x = rng.normal(size=6)
         u = rng.uniform(-1, 1, size=3)
         exact = rk4(double_integrator_ode, x, u, model.dt, steps=50)
-        np.testing.assert_allclose(model.step(x, u)[0], exact, atol=1e-12)
-        np.testing.assert_allclose(np.asarray(model.f(x, u)).ravel(), exact, atol=1e-12)
+        np.testing.assert_allclose(model.step(x, u)[0], exact, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(model.f(x, u)).ravel(), exact, rtol=0, atol=1e-12)
 
 
 def test_unicycle_sinc_branch_has_finite_derivatives_at_zero_turn():
@@ -67,6 +67,24 @@ def test_unicycle_limits_and_turn_radius():
     assert r_min == pytest.approx(100 / (9.81 * np.sqrt(1.2**2 - 1)))
     (expr, low, high), = model.sym_path_constraints(ca.SX.sym("x", 3), ca.SX.sym("u", 2))
     assert high == pytest.approx(model.lateral_accel_max) and low == -high
+
+
+def test_unicycle_lateral_acceleration_row_is_speed_times_turn_rate():
+    model = make_model("unicycle", 0.1, {"n_max": 1.2})
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    (expr, _, _), = model.sym_path_constraints(x, u)
+    value = ca.Function("g", [x, u], [expr])([0, 0, 0], [4.0, 0.5])
+    assert float(value) == pytest.approx(2.0)
+
+
+def test_brake_saturates_at_the_limits():
+    """The double integrator brakes by -v / dt clipped to +-a_max per axis; the unicycle slows by dv_max
+    within [v_min, v_max]."""
+    di = make_model("double_integrator", 0.1, {})
+    a = di.limits["a_max"]
+    assert di.brake(np.array([[0, 0, 0, 10.0, -10.0, 0.05]]), np.zeros((1, 3)))[0].tolist() == [-a, a, -0.5]
+    uni = make_model("unicycle", 0.1, {"v_min": 1.0, "v_max": 10.0})
+    assert uni.brake(np.zeros((2, 3)), np.array([[1.5, 0.0], [30.0, 0.0]]))[:, 0].tolist() == [1.0, 10.0]
 
 
 def test_brake_slows_down_within_limits():
