@@ -173,10 +173,25 @@ def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | N
         raise InputError(f"{path}: cannot read: {exc}") from None
     source = str(path)
     if scaled and n_agents is not None:
-        raw, source = scaled_table(raw, n_agents), f"{path} (scaled to N = {n_agents})"
+        raw, source = scaled_legs(raw, n_agents, source, seed), f"{path} (scaled to N = {n_agents})"
     if jitter is not None and isinstance(raw.get("agents"), dict) and isinstance(raw["agents"].get("start"), dict):
         raw = {**raw, "agents": {**raw["agents"], "start": {**raw["agents"]["start"], "jitter": jitter}}}
     return from_dict(raw, source=source, n_agents=n_agents, seed=seed, density=density, assignment=assignment)
+
+
+def scaled_legs(raw: dict, n: int, source: str, seed: int | None) -> dict:
+    """`scaled_table`, with the duration lengthened where the grown legs arrive later than the keyframes say
+    (the reference slows legs that would be faster than its speed, `reference.py`): the run keeps, after the
+    reference's last arrival, the time the file leaves after its own."""
+    from .reference import build
+
+    file_end = build(from_dict(raw, source=source, seed=seed)).final_arrival
+    grown = scaled_table(raw, n)
+    end = build(from_dict(grown, source=source, n_agents=n, seed=seed)).final_arrival
+    needed = end + max(raw["duration"] - file_end, 0.0)
+    if needed > grown["duration"]:  # in whole control steps
+        grown["duration"] = math.ceil(needed / raw["dt"] - 1e-9) * raw["dt"]
+    return grown
 
 
 SCALED_LENGTHS = ("radius", "spacing", "length", "offset", "gap")  # formation keys that grow with the fleet

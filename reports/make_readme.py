@@ -2,9 +2,9 @@
 
     python reports/make_readme.py
 
-Reads reports/safety/results.csv, reports/sweep_safety_random_transition/sweep.csv, reports/bench/bench.json and
-the summary.json of reports/convergence_antipodal_circle and reports/convergence_crossing_flows, and rewrites the
-block between the README's markers; prints the block.
+Reads reports/safety/results.csv, reports/sweep_safety_random_transition/sweep.csv, reports/bench/bench.json,
+the summary.json of reports/convergence_antipodal_circle and reports/convergence_crossing_flows and, once it
+exists, reports/table1/table.csv, and rewrites the block between the README's markers; prints the block.
 """
 
 from __future__ import annotations
@@ -98,13 +98,36 @@ def _gap(value) -> str:
     return "gap ∞" if value is None or not np.isfinite(value) else f"gap {value:.3f}"
 
 
+def table1_lines() -> list[str]:
+    """Seed 003's Table 1 as far as reports/table1/table.csv has measured it (none: no lines)."""
+    path = ROOT / "reports/table1/table.csv"
+    if not path.exists():
+        return []
+    lines = ["- **Seed 003's Table 1** (`reports/table1/`, `nbsdmpc table1`; mean ± std over the runs of a cell, "
+             "start jitter 0.1 d_safe per seed): excess energy above hover, ∫‖a‖² dt per drone, tracking error, "
+             "collision rate, s per step", "",
+             "| scenario, N | planner | runs | excess energy (kJ) | ∫‖a‖² dt | tracking error (m) | collisions (%) | s per step |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in rows(path):
+        lines.append(f"| `{r['scenario']}`, {r['n_agents']} | {r['planner']} | {r['runs']} | "
+                     f"{float(r['excess_energy_kj_mean']):.2f} ± {_std(r['excess_energy_kj_std'])} | "
+                     f"{float(r['accel_sq_mean']):.1f} | {float(r['tracking_error_m_mean']):.3f} ± "
+                     f"{_std(r['tracking_error_m_std'], 3)} | {float(r['collision_rate_pct_mean']):.1f} | "
+                     f"{float(r['compute_time_per_step_s_mean']):.3f} |")
+    return ["", *lines]
+
+
+def _std(value: str, digits: int = 2) -> str:
+    return "–" if value in ("", None) else f"{float(value):.{digits}f}"
+
+
 def block() -> str:
     lines = [safety_line(), "- **Success rate** (`reports/sweep_safety_random_transition/`, 20 seeded trials a cell; "
              "safe and arrived, unsafe trials, mean planner compute per transition):", "", *sweep_table(), "",
              *bench_lines(), "",
              "- **Bargaining** (`reports/convergence_*/`, `nbsdmpc convergence`): Nash log-product gap to the "
              "centralized NBS (median over sampled conflict steps; 0.1 = 90 % of the NBS's product) and the share "
-             "of players no worse off than their disagreement point", "", *convergence_table()]
+             "of players no worse off than their disagreement point", "", *convergence_table(), *table1_lines()]
     return "\n".join(lines)
 
 

@@ -177,3 +177,17 @@ def test_start_jitter_is_drawn_from_the_seed_and_keeps_starts_apart(tmp_path):
     assert all(np.array_equal(f.slots, g.slots) for f, g in zip(a.show, plain.show))
     with pytest.raises(InputError, match="agents.start.jitter: expected"):
         scenario.load(write(tmp_path, text.replace("jitter = 1.5", "jitter = -1")))
+
+
+def test_a_scaled_show_keeps_its_settling_time_after_the_grown_legs_arrive():
+    """crossing_flows' leg arrives at 28.1 s, not at its keyframe's 20 s (the reference's speed), so the
+    file leaves 11.9 s after it; grown to N = 50 the leg arrives at 70.3 s and the run still leaves that."""
+    from nbsdmpc.reference import build
+
+    file = scenario.load("crossing_flows")
+    tail = file.duration - build(file).final_arrival
+    grown = scenario.load("crossing_flows", n_agents=50, scaled=True)
+    arrival = build(grown).final_arrival
+    assert arrival > 2 * build(file).final_arrival
+    assert arrival + tail <= grown.duration < arrival + tail + grown.dt + 1e-9
+    assert round(grown.duration / grown.dt, 6).is_integer()
