@@ -173,17 +173,19 @@ def _serial(specs: list[TrialSpec], workers: int, address: str | None):
         yield run_trial(spec)
 
 
-def _process(specs: list[TrialSpec], workers: int, address: str | None):
-    """Worker processes (fork where available, like nbsdmpc.parallel); a worker that dies is a row."""
+def _process(specs: list, workers: int, address: str | None, run=None, crashed=None):
+    """Worker processes (fork where available, like nbsdmpc.parallel) running `run` (default run_trial) on
+    each spec; a worker that dies is the row `crashed(spec, exc)`. Also serves `nbsdmpc table1`."""
+    run, crashed = run or run_trial, crashed or _crashed
     ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_worker_init)
     try:
-        futures = {pool.submit(run_trial, spec): spec for spec in specs}
+        futures = {pool.submit(run, spec): spec for spec in specs}
         for future in as_completed(futures):
             try:
                 row = future.result()
             except Exception as exc:  # BrokenProcessPool: the worker crashed (e.g. a solver segfault)
-                row = _crashed(futures[future], exc)
+                row = crashed(futures[future], exc)
             yield row
     finally:  # also on Ctrl-C in the parent: drop the queued trials, stop the running ones
         processes = list(getattr(pool, "_processes", {}).values())

@@ -19,7 +19,6 @@ import os
 import platform
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -182,21 +181,18 @@ def run(config: Table1Config) -> list[dict]:
 
 
 def _runs(todo: list[Cell], workers: int):
-    """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt)."""
+    """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt),
+    stopped at once on Ctrl-C or SIGTERM (the sweep's pool)."""
     if workers <= 1:
         yield from map(run_cell, todo)
         return
-    import multiprocessing as mp
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = {pool.submit(run_cell, c): c for c in todo}
-        for future in as_completed(futures):
-            try:
-                yield future.result()
-            except Exception as exc:  # the worker died
-                c = futures[future]
-                yield {**dict.fromkeys(RUN_COLUMNS, ""), "scenario": c.scenario, "n_agents": c.n_agents,
-                       "variant": c.variant, "seed": c.seed, "error": f"worker died: {exc}"}
+    from .sweep import _process
+    yield from _process(todo, workers, None, run=run_cell, crashed=_crashed)
+
+
+def _crashed(cell: Cell, exc: BaseException) -> dict:
+    return {**dict.fromkeys(RUN_COLUMNS, ""), "scenario": cell.scenario, "n_agents": cell.n_agents,
+            "variant": cell.variant, "seed": cell.seed, "error": f"worker died: {exc}"}
 
 
 # ---------------------------------------------------------------- aggregation and report
