@@ -250,10 +250,11 @@ def report(table: list[dict], config: Table1Config, load_start: float | None, lo
              "checker; ± is the 95 % t-interval of the mean over the runs of the cell.", "",
              f"- grid: scenarios {', '.join(config.scenarios)}; N = {', '.join(map(str, config.agents))} (each grown at "
              f"constant slot spacing and speed); seeds 0–{config.seeds - 1} with start jitter {config.jitter:g} d_safe; "
-             f"variants {', '.join(config.variants)} (centralized MPC up to N = {config.central_max_agents})",
+             f"variants {', '.join(config.variants)}"
+             + (f" (centralized MPC up to N = {config.central_max_agents})" if "central" in config.variants else ""),
              f"- machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; Python "
-             f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at start, "
-             f"{_load(load_end)} at end",
+             f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at the start of the "
+             f"last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv)",
              "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in config.variants), "",
              "## Seed 003's Table 1 (N = 50–200, 10 runs; its own set-up, not re-run here)", "",
              "| planner | total energy (kJ) | tracking error (m) | collision rate (%) | s per step |",

@@ -111,8 +111,8 @@ def table1_lines() -> list[str]:
     for r in rows(path):
         lines.append(f"| `{r['scenario']}`, {r['n_agents']} | {r['planner']} | {r['runs']} | "
                      f"{float(r['excess_energy_kj_mean']):.2f} ± {_std(r['excess_energy_kj_std'])} | "
-                     f"{float(r['accel_sq_mean']):.1f} | {float(r['tracking_error_m_mean']):.3f} ± "
-                     f"{_std(r['tracking_error_m_std'], 3)} | {float(r['collision_rate_pct_mean']):.1f} | "
+                     f"{float(r['accel_sq_mean']):.1f} | {float(r['tracking_error_m_mean']):.4f} ± "
+                     f"{_std(r['tracking_error_m_std'], 4)} | {float(r['collision_rate_pct_mean']):.1f} | "
                      f"{float(r['compute_time_per_step_s_mean']):.3f} |")
     return ["", *lines]
 
