@@ -187,7 +187,7 @@ def scaled_legs(raw: dict, n: int, source: str, seed: int | None) -> dict:
 
     file_end = build(from_dict(raw, source=source, seed=seed)).final_arrival
     grown = scaled_table(raw, n)
-    end = build(from_dict(grown, source=source, n_agents=n, seed=seed)).final_arrival
+    end = build(from_dict(grown, source=f"{source} (scaled to N = {n})", n_agents=n, seed=seed)).final_arrival
     needed = end + max(raw["duration"] - file_end, 0.0)
     if needed > grown["duration"]:  # in whole control steps
         grown["duration"] = math.ceil(needed / raw["dt"] - 1e-9) * raw["dt"]
