@@ -1,0 +1,157 @@
+"""Mutation testing of the core modules with mutmut, each module against its own tests (issue #23).
+
+    pip install -e ".[test,mutation]"
+    python reports/mutation/make_report.py [MODULE ...]    # default: every module of MODULES
+
+Each module is mutated in a fresh copy of the project (under /tmp) whose pyproject.toml gets a [tool.mutmut]
+table that mutates only that module and runs only the test files listed for it; mutmut runs, per mutant, the
+tests that cover the mutated function. Counts per module go to summary.csv (merged with the modules not re-run)
+and report.md, the surviving mutants with their changed line to survivors.csv. A habit, not a CI gate: slow
+(minutes per module on 2 cores) and on demand.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import json
+import os
+import platform
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+
+# module (or package directory) -> its own test files (unit level; closed-loop tests are left out, so a score
+# is what the module's own tests kill: tests elsewhere may kill more)
+MODULES: dict[str, list[str]] = {
+    "nbsdmpc/safety.py": ["tests/test_safety.py"],
+    "nbsdmpc/metrics.py": ["tests/test_metrics.py"],
+    "nbsdmpc/assignment.py": ["tests/test_assignment.py"],
+    "nbsdmpc/models": ["tests/test_models.py"],
+    "nbsdmpc/ocp.py": ["tests/test_gn_sqp.py", "tests/test_hard_constraints.py"],
+    "nbsdmpc/bargaining.py": ["tests/test_bargaining.py", "tests/test_nash_bargaining.py"],
+}
+# mutmut's string mutations (case changes, XX..XX wrapping) rewrite mostly error-message wording, which the bad-input
+# tests check only in part (the file, key and expectation); they are left out and the report says so
+DISABLED = ("string.lower", "string.upper", "string.wrap")
+COPIED = ["baselines/", "reports/", "docs/", "examples/", "benchmarks/", "README.md"]  # into mutmut's mutants/
+STATUSES = ("killed", "survived", "no tests", "timeout", "suspicious", "skipped", "segfault", "caught by type check",
+            "not checked")
+FIELDS = ["module", "mutants", *[s.replace(" ", "_") for s in STATUSES], "killed_pct", "tests", "run_at", "minutes"]
+
+
+def mutmut_table(module: str, tests: list[str]) -> str:
+    """The [tool.mutmut] table that mutates `module` only and runs `tests` only (TOML lists written as JSON)."""
+    pattern = module if module.endswith(".py") else module + "/*"
+    keys = {"source_paths": ["nbsdmpc/"], "only_mutate": [pattern], "also_copy": COPIED,
+            "disable_mutation_types": list(DISABLED), "pytest_add_cli_args_test_selection": tests,
+            "pytest_add_cli_args": ["-q", "-p", "no:cacheprovider"]}
+    return "\n[tool.mutmut]\n" + "".join(f"{k} = {json.dumps(v)}\n" for k, v in keys.items())
+
+
+def copy_project(module: str, tests: list[str]) -> Path:
+    """A copy of the committed project files with the module's [tool.mutmut] table."""
+    work = Path(tempfile.mkdtemp(prefix="nbsdmpc-mutation-"))
+    files = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    for name in files:  # every tracked file: some tests read committed reports and docs
+        (work / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(ROOT / name, work / name)
+    with open(work / "pyproject.toml", "a") as f:
+        f.write(mutmut_table(module, tests))
+    return work
+
+
+def results(work: Path) -> list[tuple[str, str]]:
+    """(mutant, status) of every mutant mutmut made."""
+    out = subprocess.run(["mutmut", "results", "--all", "true"], cwd=work, capture_output=True, text=True).stdout
+    return [(m.group(1), m.group(2).strip()) for m in re.finditer(r"^\s*(\S+):\s*(.+)$", out, re.M)]
+
+
+def changed_line(work: Path, mutant: str) -> str:
+    """The first added line of `mutmut show`: what the surviving mutant changed."""
+    diff = subprocess.run(["mutmut", "show", mutant], cwd=work, capture_output=True, text=True).stdout
+    added = [line[1:].strip() for line in diff.splitlines() if line.startswith("+") and not line.startswith("+++")]
+    return added[0] if added else ""
+
+
+def run_module(module: str) -> tuple[dict, list[dict]]:
+    tests = MODULES[module]
+    work = copy_project(module, tests)
+    start = dt.datetime.now(dt.timezone.utc)
+    subprocess.run(["mutmut", "run", "--max-children", "1"], cwd=work, stdout=subprocess.DEVNULL,
+                   stderr=subprocess.DEVNULL)
+    found = results(work)
+    counts = {s: sum(1 for _, st in found if st == s) for s in STATUSES}
+    if found and counts["not checked"] == len(found):
+        raise SystemExit(f"{module}: mutmut checked no mutant (its clean test run failed?); run `mutmut run` in {work}")
+    total = len(found)
+    row = {"module": module, "mutants": total, **{s.replace(" ", "_"): counts[s] for s in STATUSES},
+           "killed_pct": f"{100 * counts['killed'] / max(total - counts['no tests'], 1):.1f}",
+           "tests": " ".join(tests), "run_at": start.strftime("%Y-%m-%d %H:%M UTC"),
+           "minutes": f"{(dt.datetime.now(dt.timezone.utc) - start).total_seconds() / 60:.1f}"}
+    survivors = [{"module": module, "mutant": m, "changed_line": changed_line(work, m)}
+                 for m, st in found if st == "survived"]
+    shutil.rmtree(work, ignore_errors=True)
+    return row, survivors
+
+
+def merged(path: Path, new: list[dict], done: set[str], key) -> list[dict]:
+    """Rows of the CSV at `path` whose module is not in `done` (re-run), and the new rows."""
+    old = list(csv.DictReader(open(path))) if path.exists() else []
+    return sorted([r for r in old if r["module"] not in done] + new, key=key)
+
+
+def write_report(summary: list[dict], survivors: list[dict]) -> None:
+    lines = ["# Mutation testing (mutmut)", "",
+             "Regenerate: `python reports/mutation/make_report.py [MODULE ...]` (needs `pip install -e \".[test,mutation]\"`).",
+             "Each module is mutated alone and tested by the files in the table (mutmut runs, per mutant, the tests that",
+             "cover the mutated function). Killed % = killed / (mutants with tests). Survivors with their changed line:",
+             f"`survivors.csv`. String mutations ({', '.join(DISABLED)}) are off: they rewrite error-message wording.",
+             "",
+             f"Machine: {platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}.", "",
+             "| module | mutants | killed | survived | timeout | no tests | killed % (of tested) | killed % (of all) | tests "
+             "| run | minutes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in summary:
+        share = 100 * int(r["killed"]) / max(int(r["mutants"]), 1)
+        lines.append(f"| `{r['module']}` | {r['mutants']} | {r['killed']} | {r['survived']} | {r['timeout']} | "
+                     f"{r['no_tests']} | {r['killed_pct']} | {share:.1f} | {r['tests']} | {r['run_at']} | {r['minutes']} |")
+    (HERE / "report.md").write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str]) -> int:
+    modules = argv or list(MODULES)
+    unknown = [m for m in modules if m not in MODULES]
+    if unknown:
+        print(f"unknown module {unknown[0]}: expected one of {', '.join(MODULES)}", file=sys.stderr)
+        return 2
+    if shutil.which("mutmut") is None:
+        print('mutmut not found: pip install -e ".[test,mutation]"', file=sys.stderr)
+        return 2
+    rows, survivors = [], []
+    for module in modules:
+        row, surv = run_module(module)
+        rows.append(row)
+        survivors.extend(surv)
+        done = {r["module"] for r in rows}
+        summary = merged(HERE / "summary.csv", rows, done, key=lambda r: r["module"])
+        kept = merged(HERE / "survivors.csv", survivors, done, key=lambda r: (r["module"], r["mutant"]))
+        for path, data, fields in ((HERE / "summary.csv", summary, FIELDS),
+                                   (HERE / "survivors.csv", kept, ["module", "mutant", "changed_line"])):
+            with open(path, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields)
+                writer.writeheader()
+                writer.writerows(data)
+        write_report(summary, kept)
+        print(f"{module}: {row['killed']} of {row['mutants']} killed ({row['killed_pct']} %), {row['minutes']} min")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
