@@ -79,10 +79,15 @@ class Table1Config:
 
 def load(cell: Cell):
     """The cell's scenario: grown to N, with the start jitter of its seed."""
+    from dataclasses import replace
+
     from . import scenario
-    base = scenario.load(cell.scenario, n_agents=cell.n_agents, seed=cell.seed, scaled=True)
-    return scenario.load(cell.scenario, n_agents=cell.n_agents, seed=cell.seed, scaled=True,
-                         jitter=cell.jitter * base.d_safe)
+    sc = scenario.load(cell.scenario, n_agents=cell.n_agents, seed=cell.seed, scaled=True)
+    if cell.jitter <= 0:
+        return sc
+    rng = np.random.default_rng((sc.seed, scenario.JITTER_STREAM))  # as agents.start.jitter draws it
+    return replace(sc, starts=scenario.jittered(sc.starts, cell.jitter * sc.d_safe, rng, sc.make_model().planar,
+                                                sc.d_safe, sc.downwash, sc.workspace_min, sc.workspace_max))
 
 
 def run_cell(cell: Cell) -> dict:
