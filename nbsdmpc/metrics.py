@@ -81,20 +81,20 @@ def compute(result: Result, safety: SafetyReport) -> dict:
     """The metrics.json object of a run."""
     s = result.scenario
     infos = result.infos
-    step_times = np.array([i.compute_time_s for i in infos]) if infos else np.zeros(0)
-    agent_ms = np.concatenate([i.agent_solve_s for i in infos]) * 1e3 if infos else np.zeros(0)
+    step_times = np.array([i.compute_time_s for i in infos])
+    agent_ms = np.concatenate([np.zeros(0), *(i.agent_solve_s for i in infos)]) * 1e3
     errors = tracking_errors(result)
     t_mission = mission_time(result)
     energy = energy_per_drone_j(result)
     failures = int(sum(i.solver_failures for i in infos)) + result.invalid_inputs
     r = np.array(s.r)
-    effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt if len(result.inputs) else np.zeros(s.n_agents)
+    effort = (result.inputs**2 * r).sum(axis=2).sum(axis=0) * s.dt
     accel = np.linalg.norm(accelerations(result), axis=2)  # (K, N)
     hover_kj = s.energy.hover_power * s.dt * accel.size / 1e3  # every drone hovering for every interval
     metrics = {
         "energy_kj": float(energy.sum() / 1e3),
         "excess_energy_kj": float(energy.sum() / 1e3 - hover_kj),
-        "accel_sq_per_drone": float((accel**2).sum(axis=0).mean() * s.dt) if accel.size else 0.0,
+        "accel_sq_per_drone": float((accel**2).sum(axis=0).mean() * s.dt),
         "accel_mean": _mean(accel),
         "tracking_error_m": float(errors[in_show(result)].mean()),
         "collision_rate_pct": float(safety.collision_rate_pct),
@@ -113,7 +113,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
         "collision_pairs": int(safety.n_collision_pairs),
         "min_obstacle_clearance_m": _finite(safety.min_obstacle_clearance_m),
         "safety_violations": len(safety.violations),
-        "final_tracking_error_max_m": float(errors[-1][in_show(result)[-1]].max()),
+        "final_tracking_error_max_m": float(errors[-1][in_show(result)[-1]].max(initial=0.0)),  # 0: all dropped out
         "energy_per_drone_kj_mean": float(energy.mean() / 1e3),
         "control_effort_mean": float(effort.mean()),
         "compute_time_per_step_p95_s": _pct(step_times, 95),

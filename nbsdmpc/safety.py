@@ -182,7 +182,8 @@ class _Obstacle:
         center = np.asarray(d.get("center"), dtype=float)
         velocity = np.asarray(d.get("velocity", (0.0, 0.0, 0.0)), dtype=float)
         radius = float(d.get("radius", np.nan))
-        if center.shape != (3,) or velocity.shape != (3,) or not math.isfinite(radius) or radius < 0:
+        if (center.shape != (3,) or velocity.shape != (3,) or not np.all(np.isfinite(center))
+                or not np.all(np.isfinite(velocity)) or not math.isfinite(radius) or radius < 0):
             raise ValueError(f"{where} needs center [x, y, z], velocity [vx, vy, vz] and radius >= 0, got {d}")
         path = None if d.get("path") is None else np.asarray(d["path"], dtype=float)
         if path is not None and (path.ndim != 2 or path.shape[1] != 4 or len(path) == 0
@@ -242,7 +243,7 @@ class _PairTracker:
             self.best = (float(dist[i]), (int(pairs[i, 0]), int(pairs[i, 1])), float(when[i]))
         hit = dist < self.d_safe - self.tolerance
         if hit.any():
-            keys = pairs[hit, 0].astype(np.int64) * self.n + pairs[hit, 1]
+            keys = pairs[hit, 0] * self.n + pairs[hit, 1]  # query_pairs gives intp
             self.hits.append((keys, dist[hit], when[hit]))
 
     def violations(self) -> list[Violation]:
@@ -254,7 +255,7 @@ class _PairTracker:
         keys, dist, when = keys[order], dist[order], when[order]
         first = np.concatenate([[True], keys[1:] != keys[:-1]])
         found = [
-            Violation("collision", (int(k // self.n), int(k % self.n)), float(t), float(d), self.d_safe)
+            Violation("collision", divmod(int(k), self.n), float(t), float(d), self.d_safe)
             for k, d, t in zip(keys[first], dist[first], when[first])
         ]
         return sorted(found, key=lambda v: v.value)
@@ -262,10 +263,10 @@ class _PairTracker:
 
 def interval_positions(traj: Trajectory, model: str, dt: float, k: int, s: np.ndarray) -> np.ndarray:
     """(len(s), N, 3) positions at times t_k + s, s in [0, dt], by the model's exact motion."""
-    s = np.asarray(s, dtype=float)[:, None, None]
+    s = np.asarray(s)[:, None, None]
     p, v = traj.positions[k][None], traj.velocities[k][None]
     if model == "double_integrator":
-        a = np.stack([traj.column(c)[k] for c in MODEL_COLUMNS[model]], axis=-1)[None]
+        a = np.column_stack([traj.column(c)[k] for c in MODEL_COLUMNS[model]])[None]
         return p + v * s + 0.5 * a * s**2
     if model == "unicycle":
         heading, speed, turn = (traj.column(c)[k][None, :, None] for c in MODEL_COLUMNS[model])
@@ -275,7 +276,7 @@ def interval_positions(traj: Trajectory, model: str, dt: float, k: int, s: np.nd
         # wind: the logged (ground) velocity minus the airspeed vector is a drift, constant over the step
         drift = v[..., :2] - speed * np.concatenate([np.cos(heading), np.sin(heading)], axis=-1)
         return np.concatenate([p[..., :1] + arc * np.cos(mid) + drift[..., :1] * s,
-                               p[..., 1:2] + arc * np.sin(mid) + drift[..., 1:2] * s,
+                               p[..., 1:2] + arc * np.sin(mid) + drift[..., 1:] * s,
                                np.broadcast_to(p[..., 2:], arc.shape)], axis=-1)
     return _hermite(p, v, traj.positions[k + 1][None], traj.velocities[k + 1][None], s / dt, dt)
 
@@ -295,7 +296,7 @@ def _closest_approach(rel: np.ndarray, times: np.ndarray) -> tuple[np.ndarray, n
     start, step = rel[:-1], rel[1:] - rel[:-1]
     step2 = np.einsum("smi,smi->sm", step, step)
     along = -np.einsum("smi,smi->sm", start, step)
-    u = np.clip(np.divide(along, step2, out=np.zeros_like(along), where=step2 > 0), 0.0, 1.0)
+    u = np.clip(along / np.maximum(step2, 1e-300), 0.0, 1.0)  # a zero step has along = 0: u = 0
     closest = start + u[..., None] * step
     dist = np.sqrt(np.einsum("smi,smi->sm", closest, closest))
     seg = np.argmin(dist, axis=0)
@@ -328,7 +329,7 @@ def _update_obstacles(worst: _WorstPerAgent, obstacles: list[_Obstacle], pos: np
 
 def _update_workspace(worst: _WorstPerAgent, spec: CheckSpec, pos: np.ndarray, times: np.ndarray) -> None:
     """Largest excursion of every agent outside the workspace box over one piece (polyline: vertices suffice)."""
-    lo, hi = np.asarray(spec.workspace_min, dtype=float), np.asarray(spec.workspace_max, dtype=float)
+    lo, hi = np.asarray(spec.workspace_min), np.asarray(spec.workspace_max)
     excess = np.maximum(lo - pos, pos - hi).transpose(1, 0, 2).reshape(pos.shape[1], -1)  # (N, S*3)
     flat = np.argmax(excess, axis=1)
     sub, axis = np.divmod(flat, 3)
@@ -416,7 +417,7 @@ def check(traj: Trajectory, spec: CheckSpec) -> SafetyReport:
         agents_in_collision=tuple(colliders),
         collision_rate_pct=100.0 * len(colliders) / n,
         n_collision_pairs=sum(v.kind == "collision" for v in violations),
-        min_obstacle_clearance_m=float(near_obstacle.score.min()) if obstacles else math.inf,
+        min_obstacle_clearance_m=float(near_obstacle.score.min()),  # inf without obstacles
         violations=tuple(violations),
     )
 
@@ -466,9 +467,9 @@ def run_spec(data: dict, path: Path) -> tuple[CheckSpec, int]:
         raise InputError(f'{path}: key "workspace": min {list(lo)} exceeds max {list(hi)}; expected min <= max')
     spec = CheckSpec(
         model=model,
-        dt=_positive(path, data, "dt", "dt"),
-        d_safe=_positive(path, data, "d_safe", "d_safe"),
-        downwash=_positive(path, data, "downwash", "downwash"),
+        dt=_positive(path, data, "dt"),
+        d_safe=_positive(path, data, "d_safe"),
+        downwash=_positive(path, data, "downwash"),
         workspace_min=lo,
         workspace_max=hi,
         obstacles=_obstacles(path, data),
@@ -505,7 +506,7 @@ def _is_number(value: object) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
-def _positive(path: Path, table: dict, key: str, name: str, optional: bool = False) -> float | None:
+def _positive(path: Path, table: dict, key: str, name: str | None = None, optional: bool = False) -> float | None:
     """table[key] as a positive float; None when optional and absent or null."""
     if optional and table.get(key) is None:
         return None
@@ -519,7 +520,7 @@ def _dict(path: Path, table: dict, key: str) -> dict:
     """table[key], required to be a JSON object."""
     value = table.get(key)
     if not isinstance(value, dict):
-        raise InputError(_key_message(path, key, table, "a JSON object", key))
+        raise InputError(_key_message(path, key, table, "a JSON object"))
     return value
 
 

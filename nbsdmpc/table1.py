@@ -250,18 +250,21 @@ def _pm(row: dict, key: str, column: str) -> str:
 def report(table: list[dict], config: Table1Config, load_start: float | None, load_end: float | None) -> str:
     """report.md: what ran, seed 003's Table 1, ours per scenario and N, and what the numbers say."""
     from . import __version__
+    scenarios = list(dict.fromkeys(r["scenario"] for r in table))  # every cell runs.csv holds, not only this grid's
+    agents = sorted({r["n_agents"] for r in table})
+    variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
     lines = ["# Seed 003's Table 1, measured where drones interact", "",
              "Regenerate: `nbsdmpc table1` (resumable: runs.csv holds the finished runs; the full grid takes days",
              "on 2 cores, so it spans sessions). Every cell is one closed-loop run judged by the continuous-time",
              "checker; ± is the 95 % t-interval of the mean over the runs of the cell.", "",
-             f"- grid: scenarios {', '.join(config.scenarios)}; N = {', '.join(map(str, config.agents))} (each grown at "
-             f"constant slot spacing and speed); seeds 0–{config.seeds - 1} with start jitter {config.jitter:g} d_safe; "
-             f"variants {', '.join(config.variants)}"
-             + (f" (centralized MPC up to N = {config.central_max_agents})" if "central" in config.variants else ""),
+             f"- runs held (runs.csv, from every invocation so far): scenarios {', '.join(scenarios)}; "
+             f"N = {', '.join(map(str, agents))} (each grown at constant slot spacing and speed); variants "
+             f"{', '.join(variants)}; seeds 0, 1, … per cell (the runs column counts them) with start jitter "
+             f"{config.jitter:g} d_safe",
              f"- machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; Python "
              f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at the start of the "
              f"last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv)",
-             "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in config.variants), "",
+             "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in variants), "",
              "## Seed 003's Table 1 (N = 50–200, 10 runs; its own set-up, not re-run here)", "",
              "| planner | total energy (kJ) | tracking error (m) | collision rate (%) | s per step |",
              "|---|---|---|---|---|"]
@@ -270,8 +273,8 @@ def report(table: list[dict], config: Table1Config, load_start: float | None, lo
     lines += ["", "Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
               "per drone and mean ‖a‖ (docs/usage.md, Metrics).", ""]
-    for s in config.scenarios:
-        for n in config.agents:
+    for s in scenarios:
+        for n in agents:
             cell = [r for r in table if r["scenario"] == s and r["n_agents"] == n]
             if not cell:
                 continue

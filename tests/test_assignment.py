@@ -7,7 +7,7 @@ import itertools
 import numpy as np
 import pytest
 
-from nbsdmpc.assignment import METHODS, assign, swap, swap_fixed_point, total_distance
+from nbsdmpc.assignment import METHODS, _check_shapes, assign, swap, swap_fixed_point, total_distance
 from nbsdmpc.errors import InputError
 
 
@@ -98,3 +98,17 @@ def test_unknown_method() -> None:
 def test_shape_mismatch() -> None:
     with pytest.raises(ValueError, match=r"must both be \(N, d\) arrays of one shape, got \(3, 3\) and \(4, 3\)"):
         assign("hungarian", np.zeros((3, 3)), np.zeros((4, 3)))
+
+
+def test_swap_keeps_sweeping_until_no_pair_crosses():
+    """In this 4-drone instance (seed 818) the first sweep's swaps make a new crossing pair (checked by hand with
+    one sweep): only a second sweep reaches the fixed point."""
+    rng = np.random.default_rng(818)
+    starts, targets = rng.uniform(0, 10, (4, 2)), rng.uniform(0, 10, (4, 2))
+    perm = swap(starts, targets)
+    assert sorted(perm.tolist()) == [0, 1, 2, 3] and swap_fixed_point(starts, targets, perm)
+
+
+def test_shapes_are_checked_and_returned_as_floats():
+    s, g = _check_shapes([[1, 2]], [[3, 4]])
+    assert s.dtype == float and g.dtype == float

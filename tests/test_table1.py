@@ -39,6 +39,9 @@ def test_tiny_grid_aggregates_and_resumes(tmp_path):
     run(Table1Config(**{**config.__dict__, "seeds": 3}))  # one more seed: only its runs are flown
     again = rows_of(tmp_path / "t1" / "runs.csv")
     assert len(again) == 6 and [r for r in again if r["seed"] != "2"] == runs
+    run(Table1Config(**{**config.__dict__, "variants": ("nbs",), "seeds": 1}))  # a smaller grid, all done already
+    report = (tmp_path / "t1" / "report.md").read_text()  # still reports every cell runs.csv holds
+    assert "| decentral | 3 |" in report and "variants nbs, decentral;" in report
 
 
 def test_each_seed_draws_its_own_jitter():

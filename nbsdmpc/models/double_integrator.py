@@ -51,8 +51,8 @@ class DoubleIntegrator(Model):
         ball around the coasting path with radius |a|max (t dt)^2 / 2 (the velocity bound is not used: the
         solver's iterates meet it only when linearized)."""
         t = self.dt * np.arange(1, steps + 1)
-        x0 = np.asarray(x0, float)
-        return x0[:3] + t[:, None] * x0[3:6], self.accel_bound * t**2 / 2
+        x0 = np.asarray(x0)
+        return x0[:3] + t[:, None] * x0[3:], self.accel_bound * t**2 / 2
 
     @property
     def u_bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -68,26 +68,26 @@ class DoubleIntegrator(Model):
     def step(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         states, inputs = np.atleast_2d(states), np.atleast_2d(inputs)
         h = self.dt
-        p, v = states[:, 0:3], states[:, 3:6]
+        p, v = states[:, :3], states[:, 3:]
         return np.hstack([p + h * v + 0.5 * h**2 * inputs, v + h * inputs])
 
     def positions(self, states: np.ndarray, altitude: np.ndarray) -> np.ndarray:
         return np.atleast_2d(states)[:, 0:3].copy()
 
     def velocities(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
-        return np.atleast_2d(states)[:, 3:6].copy()
+        return np.atleast_2d(states)[:, 3:].copy()
 
     def extra(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         return np.atleast_2d(inputs).copy()
 
     def brake(self, states: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
         a = self.limits["a_max"]
-        return np.clip(-np.atleast_2d(states)[:, 3:6] / self.dt, -a, a)
+        return np.clip(-np.atleast_2d(states)[:, 3:] / self.dt, -a, a)
 
     def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
         """A saturated PD law toward the reference: critically damped over about a second."""
         a_max, v_max = self.limits["a_max"], self.limits["v_max"]
-        x = np.array(x0, float)
+        x = np.array(x0)
         inputs = np.zeros((len(p_ref), 3))
         for h, target in enumerate(p_ref):
             a = 4.0 * (target - x[:3]) - 4.0 * x[3:]

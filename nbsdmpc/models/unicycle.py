@@ -82,7 +82,7 @@ class Unicycle(Model):
     def reach(self, x0: np.ndarray, altitude: float, steps: int) -> tuple[np.ndarray, np.ndarray]:
         """Each interval moves the drone along an arc no longer than |V| dt."""
         speed = max(abs(self.limits["v_min"]), abs(self.limits["v_max"]))
-        centre = np.array([x0[0], x0[1], altitude], float)
+        centre = np.array([x0[0], x0[1], altitude])
         return np.tile(centre, (steps, 1)), speed * self.dt * np.arange(1, steps + 1)
 
     @property
@@ -125,7 +125,7 @@ class Unicycle(Model):
     def pursuit(self, x0: np.ndarray, u_prev: np.ndarray, p_ref: np.ndarray) -> np.ndarray:
         """Turn toward the reference point and speed up when it lies ahead, within every limit."""
         lim, dt = self.limits, self.dt
-        x, v = np.array(x0, float), float(u_prev[0])
+        x, v = np.array(x0), float(u_prev[0])
         inputs = np.zeros((len(p_ref), 2))
         for h, target in enumerate(p_ref):
             d = target[:2] - x[:2]
