@@ -216,6 +216,8 @@ def test_unicycle_pursuit_off_the_origin_and_at_its_limits():
     uni = make_model("unicycle", 0.1, {})
     north = np.array([10.0, 5.0, np.pi / 2])
     np.testing.assert_allclose(uni.pursuit(north, np.array([5.0, 0.0]), np.array([[-40.0, 55.0, 5.0]])), [[7, 1]])
+    nearly_ahead = np.array([[5.0, 105.0, 5.0]])  # 0.04996 rad left: turns at error / dt, unsaturated
+    np.testing.assert_allclose(uni.pursuit(north, np.array([5.0, 0.0]), nearly_ahead), [[7, np.arctan2(5, 100) / 0.1]])
     np.testing.assert_allclose(uni.pursuit(np.zeros(3), np.array([5.0, 0.0]), np.array([[0.0, 100.0, 5.0]])), [[3, 1]])
     floor = make_model("unicycle", 0.1, {"v_min": 2.0})
     np.testing.assert_allclose(floor.pursuit(np.zeros(3), np.array([2.0, 0.0]), np.array([[0.1, 0.0, 5.0]])), [[2, 0]])

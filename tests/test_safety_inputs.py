@@ -140,6 +140,14 @@ def test_trajectory_csv_must_match_run_json(tmp_path: Path):
     assert check_run(_run_dir(tmp_path, generic, model="point_mass")).ok  # no model columns to ask for
 
 
+@pytest.mark.parametrize("t1", [1.0 + 5e-6, 1e-3 + 5e-9])
+def test_run_json_time_step_must_match_to_a_millionth(tmp_path: Path, t1):
+    traj = di_traj([[0, 0, 0], [5, 0, 0]], np.zeros((2, 3)), np.zeros((1, 2, 3)), dt=1.0)
+    traj = Trajectory(np.array([0.0, t1]), traj.positions, traj.velocities, traj.extra, traj.extra_columns)
+    with pytest.raises(InputError, match=f'column "t": time step {t1:g} s; expected {round(t1, 3):g} s'):
+        check_run(_run_dir(tmp_path, traj, dt=round(t1, 3)))
+
+
 @pytest.mark.parametrize("t1, dt, ok", [(1.0, 1.0, True), (1.0 + 5e-6, 1.0, False), (1e-3 + 5e-9, 1e-3, False),
                                         (1e-3 + 5e-10, 1e-3, True)])
 def test_the_time_step_must_match_to_a_millionth(tmp_path: Path, t1, dt, ok):
@@ -186,7 +194,7 @@ BAD_SPECS = [
     (dict(obstacles=(obstacle(shape="cube"),)), "CheckSpec.obstacles[0].shape must be one of ('sphere', 'cylinder'), got 'cube'"),
     *[(dict(obstacles=(bad,)), f"CheckSpec.obstacles[0] needs center [x, y, z], velocity [vx, vy, vz] and radius >= 0, got {bad}")
       for bad in (obstacle(center=DROP), obstacle(center=[0, 0]), obstacle(velocity=[0, 0]), obstacle(radius=DROP),
-                  obstacle(center=[0, 0, None]), obstacle(velocity=[0, math.inf, 0]),
+                  obstacle(center=[0, 0, None]), obstacle(velocity=[0, math.inf, 0]), obstacle(velocity=[0, None, 0]),
                   obstacle(radius=math.nan), obstacle(radius=-0.1))],
     *[(dict(obstacles=(obstacle(path=rows),)), f"CheckSpec.obstacles[0].path must be rows [t, x, y, z] with increasing t, got {rows}")
       for rows in ([0, 1, 2, 3], [[0, 1, 2]], np.zeros((0, 4)), [[0, 1, 2, math.nan]], [[0, 1, 2, None]],
