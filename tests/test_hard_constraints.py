@@ -526,6 +526,8 @@ def test_penalty_shape_has_no_plane_terminal_or_box_rows(name, M, terminal, axes
     planes = hard.params.vector[-5 * H * Mp - 6:-6]
     assert ca.depends_on(hard.g, planes) and not ca.depends_on(soft.g, soft.params.vector[-6:])
     assert ca.jacobian(hard.g, planes).nnz() == Mp * (2 * H - 1) * 4
+    on_planes = [i for i in range(hard.g.shape[0]) if ca.depends_on(hard.g[i], planes)]
+    assert hard.plane_rows.tolist() == on_planes  # the rows GN-SQP sets apart are exactly the plane rows
     assert ca.jacobian(hard.g, hard.params.vector[-6:]).nnz() == 2 * axes * H
     assert list(hard.params.sizes)[-4:] == ["plane_n", "plane_lo", "box_lo", "box_hi"]
 

@@ -137,3 +137,36 @@ def test_seed_rule_is_unchanged(tmp_path):
     assert len(log) == 453
     assert log[:, 4].sum() == pytest.approx(221414.14356664277, rel=1e-9)  # sum of Jhat over every row
     assert log[:, 6].sum() == pytest.approx(3.7243364972985242, rel=1e-9)  # sum of sigma
+
+
+def test_summarize_counts_iterations_monotone_steps_and_rationality_from_a_log():
+    """A hand-made log (columns bargaining.COLUMNS): step 0 with iterations 0..2 and G 10, 9, 9 (monotone), step 1
+    with iterations 0..1 and G 5, 6 (not); the final Jhat of drone 1 in step 1 lies 1e-3 above its d = 2e6, within
+    the relative tolerance (1e-9 x 2e6 = 2e-3), so no loss; 1 above it is a loss."""
+    from nbsdmpc.bargaining import COLUMNS, summarize
+
+    def row(step, iteration, agent, jhat, d, g):
+        r = dict.fromkeys(COLUMNS, 0.0) | {"step": step, "iteration": iteration, "agent": agent, "Jhat": jhat, "d": d,
+                                           "G": g}
+        return [r[c] for c in COLUMNS]
+
+    log = np.array([row(0, p, a, 1.0, 1.0, g) for p, g in enumerate((10.0, 9.0, 9.0)) for a in (0, 1)]
+                   + [row(1, p, 0, 2.0, 2.0, g) for p, g in enumerate((5.0, 6.0))]
+                   + [row(1, 0, 1, 0.0, 2e6, 0.0), row(1, 1, 1, 2e6 + 1e-3, 2e6, 0.0)])
+    got = summarize(log)
+    assert got == {"bargaining_iterations_mean": 1.5, "bargaining_iterations_max": 2, "g_monotone_share": 0.5,
+                   "individual_rationality_share": 1.0}
+    log[-1, COLUMNS.index("Jhat")] = 2e6 + 1.0
+    assert summarize(log)["individual_rationality_share"] == 0.75
+
+
+def test_only_connectivity_formation_or_links_make_the_neighbours_matter_beyond_the_penalty():
+    from types import SimpleNamespace
+
+    def matters(keep_connected, q_formation, links):
+        fleet = SimpleNamespace(settings=SimpleNamespace(keep_connected=keep_connected),
+                                scenario=SimpleNamespace(q_formation=q_formation), links=links)
+        return NBSDMPC._neighbors_matter(SimpleNamespace(fleet=fleet))
+
+    assert not matters(False, 0.0, None)
+    assert matters(True, 0.0, None) and matters(False, 0.5, None) and matters(False, 0.0, object())

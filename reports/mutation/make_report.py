@@ -51,7 +51,7 @@ FIELDS = ["module", "mutants", *[s.replace(" ", "_") for s in STATUSES], "killed
           "minutes"]
 # modules whose tests are closed-loop runs (tens of seconds each): a seeded sample of this many mutants is tested,
 # and the killed share is reported with its 95 % (Wilson) interval
-SAMPLE = {"nbsdmpc/ocp.py": 40, "nbsdmpc/bargaining.py": 40}
+SAMPLE = {"nbsdmpc/ocp.py": 120, "nbsdmpc/bargaining.py": 80}
 
 
 def mutmut_table(module: str, tests: list[str]) -> str:
