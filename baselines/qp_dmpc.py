@@ -49,9 +49,12 @@ the chord deviation, at every interval.
 Scenario features these planners do not model are refused with one line: temporal alignment
 (`[cost] temporal`) and communication loss (`[faults] comm_loss`).
 
-Each worker builds the conic solver once: the collision rows are a fixed maximum number, unused rows
-get infinite bounds and zero coefficients, unused slacks are fixed to 0. Solves are warm-started from
-the shifted previous solution.
+Each worker builds the solver once: the collision rows are a fixed maximum number, unused rows get
+infinite bounds and zero coefficients, unused slacks are fixed to 0. DAQP (the default) is called through
+its own interface on the dense QP: through CasADi's conic plugin the same solve costs about 1 ms more per
+call, 4 times DAQP's own time (measured on the N = 50 random transition, same solutions to 2e-10); it starts
+cold, as the plugin does. qpOASES and OSQP go through `casadi.conic`, warm-started from the shifted previous
+solution.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ import time
 from dataclasses import dataclass, fields, replace
 
 import casadi as ca
+import daqp
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -77,6 +81,8 @@ from nbsdmpc.separation import (TOLERANCE_M, chord_deviation, clearance, near_pa
 
 WORKSPACE_MARGIN = 0.01  # m: the position box is imposed at the samples; a_max h² / 8 = 5 mm overshoot between
 SOLVERS = ("daqp", "qpoases", "osqp")
+DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
+               -4: "iteration limit", -5: "nonconvex", -6: "initial working set overdetermined"}
 
 
 @dataclass(frozen=True)
@@ -91,7 +97,7 @@ class QPSettings:
     lam: float = 1e5  # linear slack weight λ (cost - λ ε with ε <= 0)
     margin: float = 0.2  # constraints and conflict detection use r = d_safe (1 + margin)
     max_constraints: int = 8  # collision rows per QP (closest conflicts first)
-    solver: str = "daqp"  # conic plugin: daqp | qpoases | osqp
+    solver: str = "daqp"  # daqp (its own interface) | qpoases | osqp (CasADi conic plugins)
     workers: int = 1  # worker processes (Ray actors); 1 = serial in this process, 0 = one per core
     executor: str = "local"  # local | ray (nbsdmpc.parallel)
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
@@ -208,8 +214,20 @@ def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(rows, int), np.asarray(cols, int)
 
 
+@dataclass(frozen=True)
+class QPData:
+    """One assembled QP (LocalQP.assemble): linear term, rows and their bounds, variable bounds."""
+
+    g: np.ndarray
+    A: np.ndarray
+    lba: np.ndarray
+    uba: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+
+
 class LocalQP:
-    """The conic solver of one QP shape, built once, warm-started per agent."""
+    """The QP of one shape and its solver, built once (DAQP direct, or a CasADi conic plugin warm-started per agent)."""
 
     def __init__(self, shape: QPShape):
         self.shape = shape
@@ -265,7 +283,7 @@ class LocalQP:
         elif st.solver == "osqp":
             opts.update(osqp={"verbose": False, "eps_abs": 1e-7, "eps_rel": 1e-7, "polish": True,
                               "max_iter": 20000}, warm_start_primal=True, warm_start_dual=True)
-        self.solver = ca.conic("qp", st.solver, {"h": self.H_sp, "a": self.A_sp}, opts)
+        self.solver = None if st.solver == "daqp" else ca.conic("qp", st.solver, {"h": self.H_sp, "a": self.A_sp}, opts)
         u_lo, u_hi = model.u_bounds
         self.lbx = np.concatenate([np.tile(u_lo, K), np.full(self.nS, -np.inf)])
         self.ubx = np.concatenate([np.tile(u_hi, K), np.zeros(self.nS)])
@@ -288,10 +306,9 @@ class LocalQP:
         z = np.concatenate([np.ravel(U), np.zeros(self.nS)])
         return float(0.5 * z @ self.H @ z + self.linear_term(p) @ z)
 
-    def solve(self, p: QPProblem) -> LocalSolution:
-        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
-        K, nU, S = self.K, self.nU, self.S
-        pred = self.pred
+    def assemble(self, p: QPProblem) -> QPData:
+        """The QP of one drone: min ½ zᵀ H z + gᵀ z s.t. lba <= A z <= uba, lbx <= z <= ubx (H is self.H)."""
+        nU, S = self.nU, self.S
         g = self.linear_term(p)
         A = np.zeros((S + self.R, nU + self.nS))
         A[:S, :nU] = self.static_A
@@ -310,25 +327,42 @@ class LocalQP:
                 slack = np.asarray(self.shape.slack_of_row[:n]) + nU
                 A[S + np.arange(n), slack] = -p.scale
                 lbx[slack] = -np.inf
-        x0, lam_x0, lam_a0 = self._warm_start(p)
+        return QPData(g, A, lba, uba, lbx, ubx)
+
+    def solve(self, p: QPProblem) -> LocalSolution:
+        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
+        K, nU, pred = self.K, self.nU, self.pred
+        q = self.assemble(p)
         start = time.perf_counter()
-        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=g, a=ca.DM(self.A_sp, A[self.A_rows, self.A_cols]),
-                          lba=lba, uba=uba, lbx=lbx, ubx=ubx, x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
-        elapsed = time.perf_counter() - start
+        if self.solver is None:
+            z, _, flag, info = daqp.solve(self.H, q.g, q.A, np.concatenate([q.ubx, q.uba]), np.concatenate([q.lbx, q.lba]))
+            elapsed = time.perf_counter() - start
+            success, status, iterations = flag > 0, DAQP_STATUS.get(flag, f"exit flag {flag}"), info["iterations"]
+        else:
+            z, status, iterations, success = self._conic(p, q)
+            elapsed = time.perf_counter() - start
+        success = bool(success) and bool(np.all(np.isfinite(z)))
+        U = z[:nU].reshape(K, self.nu)
+        X = (pred.Ax @ p.x0 + pred.Bx @ z[:nU]).reshape(K, self.nx)
+        positions = np.vstack([p.x0[None, :3], (pred.A0 @ p.x0 + pred.Lam @ z[:nU]).reshape(K, 3)])
+        J = float(0.5 * z @ self.H @ z + q.g @ z) if success else float("inf")
+        slack = float(np.sum(np.abs(z[nU:]))) if success else 0.0
+        return LocalSolution(p.agent, success, status, np.vstack([p.x0[None], X]), U, positions, J, slack, J, elapsed,
+                             int(iterations))
+
+    def _conic(self, p: QPProblem, q: QPData) -> tuple[np.ndarray, str, int, bool]:
+        """One solve through CasADi's conic plugin, warm-started from the shifted previous solution."""
+        x0, lam_x0, lam_a0 = self._warm_start(p)
+        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=q.g, a=ca.DM(self.A_sp, q.A[self.A_rows, self.A_cols]),
+                          lba=q.lba, uba=q.uba, lbx=q.lbx, ubx=q.ubx, x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
         stats = self.solver.stats()
         z = np.array(out["x"]).ravel()
-        success = bool(stats.get("success", False)) and np.all(np.isfinite(z))
-        U = z[:nU].reshape(K, self.nu)
+        success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(z)))
         if success:
             self.warm[p.agent] = (z, np.array(out["lam_x"]).ravel(), np.array(out["lam_a"]).ravel())
         else:
             self.warm.pop(p.agent, None)
-        X = (pred.Ax @ p.x0 + pred.Bx @ z[:nU]).reshape(K, self.nx)
-        positions = np.vstack([p.x0[None, :3], (pred.A0 @ p.x0 + pred.Lam @ z[:nU]).reshape(K, 3)])
-        J = float(0.5 * z @ self.H @ z + g @ z) if success else float("inf")
-        slack = float(np.sum(np.abs(z[nU:]))) if success else 0.0
-        return LocalSolution(p.agent, success, str(stats.get("return_status", "")), np.vstack([p.x0[None], X]),
-                             U, positions, J, slack, J, elapsed, int(stats.get("iter_count", 0) or 0))
+        return z, str(stats.get("return_status", "")), int(stats.get("iter_count", 0) or 0), success
 
     def _warm_start(self, p: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The previous solution shifted by one step (inputs; slacks and multipliers of rows reset)."""

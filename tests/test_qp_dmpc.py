@@ -217,3 +217,30 @@ def test_bad_settings_and_nonlinear_model_are_input_errors(tmp_path):
         run(tmp_path, CROSSING + "[faults]\ncomm_loss = 0.1\n", "qp-dmpc", steps=1)
     with pytest.raises(InputError, match="cost.temporal"):
         run(tmp_path, CROSSING + "[cost]\ntemporal = 1.0\n", "bvc", steps=1)
+
+
+@pytest.mark.parametrize("planner", ["qp-dmpc", "qp-dmpc-hard"])
+def test_daqp_direct_solves_what_casadis_daqp_plugin_solves(tmp_path, planner, monkeypatch):
+    """Every QP of 30 steps of the 4-drone crossing, solved by DAQP through its own interface (the default) and
+    through CasADi's conic plugin for DAQP: the same solution to 1e-8."""
+    import casadi as ca
+
+    from baselines import qp_dmpc
+
+    seen, solve = [], qp_dmpc.LocalQP.solve
+
+    def both(self, p):
+        out = solve(self, p)
+        q = self.assemble(p)
+        plugin = ca.conic("qp", "daqp", {"h": self.H_sp, "a": self.A_sp}, {"error_on_fail": False})
+        z = plugin(h=ca.DM(self.H_sp, self.H_vals), g=q.g, a=ca.DM(self.A_sp, q.A[self.A_rows, self.A_cols]),
+                   lba=q.lba, uba=q.uba, lbx=q.lbx, ubx=q.ubx)["x"]
+        seen.append((out.inputs.ravel(), np.array(z).ravel()[: self.nU], plugin.stats()["success"], out.success))
+        return out
+
+    monkeypatch.setattr(qp_dmpc.LocalQP, "solve", both)
+    run(tmp_path, CROSSING, planner, steps=30)
+    assert len(seen) == 4 * 30
+    for direct, plugin, ok_plugin, ok_direct in seen:
+        assert ok_plugin == ok_direct
+        np.testing.assert_allclose(direct, plugin, atol=1e-8)
