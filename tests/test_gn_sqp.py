@@ -102,6 +102,7 @@ def test_gn_sqp_matches_ipopt_on_constructed_problems(name):
         a, b = ipopt.solve(prob), gn.solve(prob)
         assert a.success and b.success, (a.status, b.status)
         assert b.status == "converged" and b.iterations >= 1
+        assert a.status == "Solve_Succeeded" and a.iterations >= 1  # Ipopt's own word, passed through
         assert abs(b.Jhat - a.Jhat) <= 1e-4 * max(1.0, abs(a.Jhat)), (a.Jhat, b.Jhat)
         assert constraint_violation(model, prob, b) <= 1e-6
         np.testing.assert_allclose(b.states[0], prob.x0)
@@ -277,3 +278,60 @@ def test_temporal_term_is_the_squared_time_gap_to_the_reference():
     lead = (np.linalg.norm(pos - waypoint, axis=1) - np.linalg.norm(ref - waypoint, axis=1)) / v_ref
     assert np.all(lead < 0)  # ahead: closer to the waypoint than the reference
     assert np.isclose(with_term - without, beta * np.sum(lead**2), rtol=1e-6)
+
+
+def test_stall_rule_measures_the_plans_own_motion_against_the_gap():
+    """A plan is stalled when its drone is farther than d_safe / 2 from the last reference point and moves by its
+    own inputs less than 5 % of that gap over the horizon (the wind's carry H dt drift is not its own)."""
+    from types import SimpleNamespace
+
+    from nbsdmpc.ocp import WarmStartedOCP
+
+    solver = SimpleNamespace(shape=SimpleNamespace(d_safe=5.0, horizon=20), model=SimpleNamespace(dt=0.1))
+    ref = np.zeros((20, 3))
+    ref[-1] = [10.0, 0.0, 0.0]
+
+    def stalled(positions, drift=None):
+        sol = SimpleNamespace(positions=np.array(positions, float))
+        return WarmStartedOCP._stalled(solver, SimpleNamespace(p_ref=ref, drift=drift), sol)
+
+    assert stalled([[0, 0, 0], [0.49, 0, 0], [0.49, 0, 0]])  # all of its 0.49 m in the first step: below 0.5
+    assert not stalled([[0, 0, 0], [0.3, 0, 0], [0.51, 0, 0]])
+    assert stalled([[0, 0, 0], [1.0, 0, 0], [2.3, 0, 0]], drift=np.array([1.0, 0.0, 0.0]))  # 2 m of it is wind
+    assert not stalled([[7.6, 0, 0], [7.6, 0, 0], [7.6, 0, 0]])  # within d_safe / 2 of the reference
+
+
+def test_initial_guess_starts_from_the_committed_plan_with_zero_or_shifted_multipliers():
+    """A new step starts from the committed plan when there is one; the multipliers are zero without a last
+    solution (or for a solver that keeps none), else the last ones shifted (bounds) and reused (rows)."""
+    from types import SimpleNamespace
+
+    from nbsdmpc.ocp import WarmStartedOCP, _shift_duals
+
+    model = make_model("double_integrator", 0.2, {})
+    H, nw, ng = 3, 4 * 6 + 3 * 3, 5
+    committed = (np.arange(4 * 6, dtype=float).reshape(4, 6), -np.arange(9, dtype=float).reshape(3, 3))
+    prob = SimpleNamespace(agent=0, new_step=True, committed=committed, x0=committed[0][0])
+    solver = SimpleNamespace(shape=SimpleNamespace(horizon=H), model=model, lbg=np.zeros(ng), nw=nw, duals=True, _warm={})
+    guess = WarmStartedOCP._initial_guess(solver, prob)
+    np.testing.assert_array_equal(guess["x"], np.concatenate([committed[0].ravel(), committed[1].ravel()]))
+    assert guess["lam_x"].tolist() == [0.0] * nw and guess["lam_g"].tolist() == [0.0] * ng
+    last = {"x": np.ones(nw), "lam_x": np.arange(nw, dtype=float), "lam_g": np.full(ng, 2.0)}
+    solver._warm = {0: last}
+    guess = WarmStartedOCP._initial_guess(solver, prob)
+    np.testing.assert_array_equal(guess["lam_x"], _shift_duals(last["lam_x"], model.nx, model.nu, H))
+    assert guess["lam_g"].tolist() == [2.0] * ng
+    solver.duals = False  # GN-SQP keeps no multipliers
+    assert WarmStartedOCP._initial_guess(solver, prob)["lam_x"].tolist() == [0.0] * nw
+
+
+def test_ipopt_resolves_its_own_solution_in_a_few_iterations():
+    """The same problem again (not a new step) starts from the last primal and dual solution
+    (warm_start_init_point): 3 Ipopt iterations instead of 24 cold, the same optimum."""
+    model = make_model("unicycle", 0.1, {})
+    ipopt = LocalOCP(model, unicycle_shape())
+    prob = unicycle_problems(model)[0]
+    cold = ipopt.solve(prob)
+    warm = ipopt.solve(replace(prob, new_step=False))
+    assert warm.success and warm.iterations <= 5 < cold.iterations
+    assert abs(warm.Jhat - cold.Jhat) <= 1e-5 * abs(cold.Jhat)

@@ -768,7 +768,7 @@ def test_the_workspace_holds_between_samples_and_a_drone_at_its_edge_keeps_a_fea
         'start = { pattern = "random", separation = 0.75 }',
         'start = { pattern = "points", positions = [[-1.5, 0.0, 1.0], [1.999, 1.5, 1.0]] }').replace(
         'formation = { pattern = "random", separation = 0.75 }',
-        'formation = { pattern = "points", positions = [[2.0, 0.0, 1.0], [-1.5, 1.5, 1.0]] }')
+        'formation = { pattern = "points", positions = [[2.0, 0.0, 1.0], [-2.0, 1.5, 1.0]] }')  # both x faces
     sc = scenario.load(write(tmp_path, text))
     outside = {}
     for collision in ("hard", "penalty"):
@@ -777,7 +777,8 @@ def test_the_workspace_holds_between_samples_and_a_drone_at_its_edge_keeps_a_fea
         outside[collision] = [v for v in report.violations if v.kind == "workspace"]
         if collision == "hard":
             assert metrics["solver_failures"] == 0 and metrics["failed_local_solves"] == 0
-            assert result.states[-1, :, 0].max() > 1.99  # the slot on the face is reached to within delta
+            x_end = result.states[-1, :, 0]
+            assert x_end.max() > 1.99 and x_end.min() < -1.99  # both faces are reached to within delta
     assert outside["penalty"] and not outside["hard"]
 
 
