@@ -335,3 +335,36 @@ def test_ipopt_resolves_its_own_solution_in_a_few_iterations():
     warm = ipopt.solve(replace(prob, new_step=False))
     assert warm.success and warm.iterations <= 5 < cold.iterations
     assert abs(warm.Jhat - cold.Jhat) <= 1e-5 * abs(cold.Jhat)
+
+
+def test_connectivity_term_is_the_squared_excess_over_d_com():
+    """keep_connected: a drone held at the origin with a neighbour 70 m away (d_com 60 m) pays
+    sum_h (70 - 60)^2 in P, and nothing for a neighbour it need not stay near (connect_mask 0)."""
+    from nbsdmpc.ocp import LocalCosts
+
+    model = make_model("unicycle", 0.1, {})
+    shape = unicycle_shape(keep_connected=True)
+    assert shape.d_com == 60.0
+    far = np.tile([70.0, 0.0, 100.0], (H, 1))
+    prob = problem(model, shape, [0.0, 0.0, 0.0], np.tile([0.0, 0.0, 100.0], (H, 1)), [far])
+    states, inputs = np.zeros((H + 1, 3)), np.zeros((H, 2))
+    costs = LocalCosts(model, shape)
+    assert costs(prob, states, inputs)[1] == pytest.approx(0.0, abs=1e-9)
+    linked = replace(prob, connect_mask=np.array([1.0, 0.0]))
+    assert costs(linked, states, inputs)[1] == pytest.approx(H * 10.0**2, rel=1e-9)
+
+
+def test_temporal_term_is_finite_where_the_reference_reaches_its_waypoint():
+    """At the last step the reference sits on its waypoint (distance 0): the term stays finite and equals
+    beta (|p - waypoint| / v_ref)^2 there (the 1e-9 under the root keeps it and its gradient defined)."""
+    from nbsdmpc.ocp import LocalCosts
+
+    model = make_model("unicycle", 0.1, {})
+    ref = line([0.0, 0.0, 100.0], [10.0, 0.0, 100.0], H)
+    prob = replace(problem(model, unicycle_shape(), [0.0, 0.0, 0.0], ref, []), waypoint=np.tile(ref[-1], (H, 1)))
+    states, inputs = np.zeros((H + 1, 3)), np.zeros((H, 2))  # the drone stays at the start
+    beta, v_ref = 2.0, 5.0
+    with_term = LocalCosts(model, unicycle_shape(beta=beta, v_ref=v_ref))(prob, states, inputs)[0]
+    without = LocalCosts(model, unicycle_shape())(prob, states, inputs)[0]
+    lag = (10.0 - np.linalg.norm(ref - ref[-1], axis=1)) / v_ref
+    assert np.isfinite(with_term) and with_term - without == pytest.approx(beta * np.sum(lag**2), rel=1e-6)
