@@ -52,9 +52,9 @@ Scenario features these planners do not model are refused with one line: tempora
 Each worker builds the solver once: the collision rows are a fixed maximum number, unused rows get
 infinite bounds and zero coefficients, unused slacks are fixed to 0. DAQP (the default) is called through
 its own interface on the dense QP: through CasADi's conic plugin the same solve costs about 1 ms more per
-call, 4 times DAQP's own time (measured on the N = 50 random transition, same solutions to 2e-10); it starts
-cold, as the plugin does. qpOASES and OSQP go through `casadi.conic`, warm-started from the shifted previous
-solution.
+call, 4 times DAQP's own time (measured on the N = 50 random transition, same solutions to 2e-10). It starts
+cold (no working set carried over between steps). qpOASES and OSQP go through `casadi.conic`, warm-started from
+the shifted previous solution.
 """
 
 from __future__ import annotations
