@@ -57,6 +57,7 @@ def test_nbs_four_drones_crossing_is_safe_and_logged(tmp_path, mode):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["g_monotone_share"] >= 0.7, metrics
     assert metrics["individual_rationality_share"] >= 0.7, metrics
+    assert metrics["failed_local_solves"] == 0, metrics
 
 
 def test_nbs_serial_equals_processes(tmp_path):
@@ -93,6 +94,15 @@ def test_optional_cost_terms_run_and_stay_safe(tmp_path, terms):
     assert sc.q_formation > 0 or sc.beta > 0
     out = tmp_path / "run"
     assert main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)]) == 0
+
+
+def test_inexact_best_responses_stay_safe_and_within_their_iteration_budget(tmp_path):
+    """solve_iterations = 2: each bargaining solve is cut after two GN-SQP iterations (the disagreement solve
+    converges); the run arrives and is safe by the checker."""
+    text = CROSSING + "\n[planner.nbs]\nworkers = 1\nsolve_iterations = 2\n"
+    out = tmp_path / "run"
+    assert main(["run", str(write(tmp_path, text)), "--planner", "nbs", "--out", str(out)]) == 0
+    assert main(["check", str(out)]) == 0
 
 
 def test_formation_term_pulls_toward_the_reference_offset():

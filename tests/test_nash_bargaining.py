@@ -153,11 +153,11 @@ def test_summarize_counts_iterations_monotone_steps_and_rationality_from_a_log()
     log = np.array([row(0, p, a, 1.0, 1.0, g) for p, g in enumerate((10.0, 9.0, 9.0)) for a in (0, 1)]
                    + [row(1, p, 0, 2.0, 2.0, g) for p, g in enumerate((5.0, 6.0))]
                    + [row(1, 0, 1, 0.0, 2e6, 0.0), row(1, 1, 1, 2e6 + 1e-3, 2e6, 0.0)])
-    got = summarize(log)
+    got = summarize(log[::-1])  # the row order does not matter: the last iteration is the largest number
     assert got == {"bargaining_iterations_mean": 1.5, "bargaining_iterations_max": 2, "g_monotone_share": 0.5,
                    "individual_rationality_share": 1.0}
     log[-1, COLUMNS.index("Jhat")] = 2e6 + 1.0
-    assert summarize(log)["individual_rationality_share"] == 0.75
+    assert summarize(log[::-1])["individual_rationality_share"] == 0.75
 
 
 def test_only_connectivity_formation_or_links_make_the_neighbours_matter_beyond_the_penalty():
