@@ -6,9 +6,10 @@
 
 Each module is mutated in a fresh copy of the project (under /tmp) whose pyproject.toml gets a [tool.mutmut]
 table that mutates only that module and runs only the test files listed for it; mutmut runs, per mutant, the
-tests that cover the mutated function. Counts per module go to summary.csv (merged with the modules not re-run)
-and report.md, the surviving mutants with their changed line to survivors.csv. A habit, not a CI gate: slow
-(minutes per module on 2 cores) and on demand.
+tests that cover the mutated function. Counts per module go to summary.csv (merged with the modules not re-run),
+every mutant not killed (survived, timeout, no tests) with its changed line to survivors.csv, and report.md lists
+them with the reason kept by hand in reasons.csv. Modules in SAMPLE are measured on a seeded sample of their
+mutants. A habit, not a CI gate: slow (minutes per module on 2 cores) and on demand.
 """
 
 from __future__ import annotations
