@@ -91,14 +91,19 @@ def load(cell: Cell):
 
 
 def run_cell(cell: Cell) -> dict:
-    """Fly one cell; any exception becomes a row carrying the error (the study goes on)."""
+    """Fly one cell; any exception becomes a row carrying the error (the study goes on). A run cut short by
+    Ctrl-C or SIGTERM (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and
+    a restart flies the cell again."""
     from . import simulate
 
     start = time.perf_counter()
     row = {"scenario": cell.scenario, "n_agents": cell.n_agents, "variant": cell.variant, "seed": cell.seed}
     try:
         planner, overrides, _ = VARIANTS[cell.variant]
-        metrics = simulate(load(cell), planner, steps=cell.steps, workers=1, **overrides).metrics
+        result = simulate(load(cell), planner, steps=cell.steps, workers=1, **overrides)
+        if not result.complete:
+            raise KeyboardInterrupt
+        metrics = result.metrics
         row.update({k: metrics.get(k, "") for k in METRICS}, error="")
     except Exception as exc:  # recorded, never lost
         row.update(error=f"{type(exc).__name__}: {exc}".replace("\n", " "))

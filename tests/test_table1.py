@@ -56,3 +56,23 @@ def test_bad_input_is_exit_2(tmp_path, capsys):
     assert 'unknown variant "nbz"' in capsys.readouterr().err and not (tmp_path / "x").exists()
     with pytest.raises(InputError, match="--agents"):
         run(Table1Config(agents=(0,), out=tmp_path / "y"))
+
+
+def test_an_interrupted_run_is_no_result(monkeypatch):
+    """Ctrl-C arriving during the third control step: the closed loop ends the run cleanly, and run_cell
+    refuses to record the partial run as the cell's result (the study stops; a restart flies it again)."""
+    from nbsdmpc.fleet import Fleet
+    from nbsdmpc.table1 import run_cell
+
+    accept, calls = Fleet.accept, []
+
+    def interrupted(self, *args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return accept(self, *args)
+
+    monkeypatch.setattr(Fleet, "accept", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(Cell("crossing_flows", 10, "decentral", 0, 0.1, steps=5))
+    assert len(calls) == 3
