@@ -132,6 +132,8 @@ def run_case(case: str, source, planner: str, overrides: dict) -> dict:
               else scenario.from_dict(copy.deepcopy(source), source=f"<{case}>"))
         start = time.perf_counter()
         result = simulate(sc, make_planner(planner, workers=1, **overrides), progress=False)
+        if not result.complete:  # cut short by Ctrl-C / SIGTERM: no result, the case stays to do
+            raise KeyboardInterrupt
         metrics, _ = rundir.write(result, out)
         metrics = {**metrics, "wall_s": time.perf_counter() - start, "commit": commit()}
         (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
