@@ -337,11 +337,11 @@ class LocalQP:
         if self.solver is None:
             z, _, flag, info = daqp.solve(self.H, q.g, q.A, np.concatenate([q.ubx, q.uba]), np.concatenate([q.lbx, q.lba]))
             elapsed = time.perf_counter() - start
-            success, status, iterations = flag > 0, DAQP_STATUS.get(flag, f"exit flag {flag}"), info["iterations"]
+            success = flag > 0 and bool(np.all(np.isfinite(z)))
+            status, iterations = DAQP_STATUS.get(flag, f"exit flag {flag}"), info["iterations"]
         else:
             z, status, iterations, success = self._conic(p, q)
             elapsed = time.perf_counter() - start
-        success = bool(success) and bool(np.all(np.isfinite(z)))
         U = z[:nU].reshape(K, self.nu)
         X = (pred.Ax @ p.x0 + pred.Bx @ z[:nU]).reshape(K, self.nx)
         positions = np.vstack([p.x0[None, :3], (pred.A0 @ p.x0 + pred.Lam @ z[:nU]).reshape(K, 3)])

@@ -104,12 +104,13 @@ def run_mutmut(work: Path, *names: str) -> None:
                    stderr=subprocess.DEVNULL)
 
 
-def sampled(work: Path, module: str, size: int) -> list[str]:
-    """A seeded sample of the module's mutants: mutmut first generates them all and records which tests cover
-    what (a run for a name that matches nothing stops there), then only the sample is tested."""
+def sampled(work: Path, module: str, size: int) -> tuple[list[str], int]:
+    """A seeded sample of the module's mutants and how many there are: mutmut first generates them all and
+    records which tests cover what (a run for a name that matches nothing stops there), then only the sample
+    is tested."""
     run_mutmut(work, module.removesuffix(".py").replace("/", ".") + ".x__no_such_mutant__")
     names = generated_mutants(work, module)
-    return sorted(random.Random(0).sample(names, min(size, len(names))))
+    return sorted(random.Random(0).sample(names, min(size, len(names)))), len(names)
 
 
 def wilson(killed: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -125,7 +126,7 @@ def run_module(module: str) -> tuple[dict, list[dict]]:
     tests = MODULES[module]
     work = copy_project(module, tests)
     start = dt.datetime.now(dt.timezone.utc)
-    chosen = sampled(work, module, SAMPLE[module]) if module in SAMPLE else []
+    chosen, generated = sampled(work, module, SAMPLE[module]) if module in SAMPLE else ([], 0)
     run_mutmut(work, *chosen)
     found = [(m, st) for m, st in results(work) if not chosen or m in chosen]
     counts = {s: sum(1 for _, st in found if st == s) for s in STATUSES}
@@ -134,7 +135,7 @@ def run_module(module: str) -> tuple[dict, list[dict]]:
     total = len(found)
     row = {"module": module, "mutants": total, **{s.replace(" ", "_"): counts[s] for s in STATUSES},
            "killed_pct": f"{100 * counts['killed'] / max(total - counts['no tests'], 1):.1f}",
-           "sample": f"{len(chosen)} of {len(generated_mutants(work, module))}" if chosen else "all",
+           "sample": f"{len(chosen)} of {generated}" if chosen else "all",
            "ci95": "{:.0f}-{:.0f}".format(*wilson(counts["killed"], total - counts["no tests"])) if chosen else "",
            "tests": " ".join(tests), "run_at": start.strftime("%Y-%m-%d %H:%M UTC"),
            "minutes": f"{(dt.datetime.now(dt.timezone.utc) - start).total_seconds() / 60:.1f}"}
