@@ -81,6 +81,7 @@ from nbsdmpc.separation import (TOLERANCE_M, chord_deviation, clearance, near_pa
 
 WORKSPACE_MARGIN = 0.01  # m: the position box is imposed at the samples; a_max h² / 8 = 5 mm overshoot between
 SOLVERS = ("daqp", "qpoases", "osqp")
+BATCH = 64  # drones assembled at once: bounds the batch's memory (A is BATCH x rows x variables)
 DAQP_STATUS = {1: "optimal", 2: "soft optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
                -4: "iteration limit", -5: "nonconvex", -6: "initial working set overdetermined"}
 
@@ -216,14 +217,15 @@ def _triplets(sp: ca.Sparsity) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class QPData:
-    """One assembled QP (LocalQP.assemble): linear term, rows and their bounds, variable bounds."""
+    """The assembled QPs of a batch of drones (LocalQP.assemble), one row per drone: min ½ zᵀ H z + gᵀ z
+    s.t. lba <= A z <= uba, lbx <= z <= ubx (H is the shape's, shared)."""
 
-    g: np.ndarray
-    A: np.ndarray
-    lba: np.ndarray
-    uba: np.ndarray
-    lbx: np.ndarray
-    ubx: np.ndarray
+    g: np.ndarray  # (P, nz)
+    A: np.ndarray  # (P, m, nz)
+    lba: np.ndarray  # (P, m)
+    uba: np.ndarray  # (P, m)
+    lbx: np.ndarray  # (P, nz)
+    ubx: np.ndarray  # (P, nz)
 
 
 class LocalQP:
@@ -267,7 +269,7 @@ class LocalQP:
             self.static_A = np.vstack([self.static_A, G @ end_A])
             self.static_b = np.vstack([self.static_b, G @ end_b])
             self.bounds_lo, self.bounds_hi = np.concatenate([self.bounds_lo, lo]), np.concatenate([self.bounds_hi, hi])
-        self.Lam_steps, self.A0_steps = pred.Lam.reshape(K, 3, self.nU), pred.A0.reshape(K, 3, nx)
+        self.Lam_steps = pred.Lam.reshape(K, 3, self.nU)  # Λ's rows of the position at each step
         self.S = len(self.static_A)
         pattern = np.zeros((self.S + self.R, self.nU + self.nS))
         pattern[: self.S, : self.nU] = self.static_A != 0
@@ -288,73 +290,112 @@ class LocalQP:
         self.lbx = np.concatenate([np.tile(u_lo, K), np.full(self.nS, -np.inf)])
         self.ubx = np.concatenate([np.tile(u_hi, K), np.zeros(self.nS)])
         self.warm: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.QtLam = self.Qt @ pred.Lam
+        self.daqp: daqp.Model | None = None  # DAQP's workspace, set up at the first solve
 
-    def linear_term(self, p: QPProblem) -> np.ndarray:
-        """g of the cost ½ zᵀ H z + gᵀ z for this drone's problem (the constant is left out)."""
-        st, nU, pred = self.shape.settings, self.nU, self.pred
-        U_star = np.zeros(nU)
-        U_star[: self.nu] = p.u_prev
-        g = np.zeros(nU + self.nS)
-        g[:nU] = 2 * pred.Lam.T @ self.Qt @ (pred.A0 @ p.x0 - p.p_goal.reshape(-1)) - 2 * st.s * U_star
+    def linear_terms(self, problems: list[QPProblem]) -> np.ndarray:
+        """(P, nz) g of the cost ½ zᵀ H z + gᵀ z of each drone's problem (the constant is left out)."""
+        st, nU = self.shape.settings, self.nU
+        x0 = np.stack([p.x0 for p in problems])
+        free = x0 @ self.pred.A0.T  # (P, 3K) positions without input
+        goals = np.stack([p.p_goal.reshape(-1) for p in problems])
+        g = np.full((len(problems), nU + self.nS), -st.lam)
+        g[:, :nU] = 2 * (free - goals) @ self.QtLam
+        g[:, : self.nu] -= 2 * st.s * np.stack([p.u_prev for p in problems])  # u(-1) in the first input change
         if self.qf > 0:
-            g[:nU] += 2 * pred.Lam.T @ (self.qf * (pred.A0 @ p.x0) - self.shape.q_formation * p.formation.reshape(-1))
-        g[nU:] = -st.lam
+            targets = np.stack([p.formation.reshape(-1) for p in problems])
+            g[:, :nU] += 2 * (self.qf * free - self.shape.q_formation * targets) @ self.pred.Lam
         return g
 
     def cost(self, p: QPProblem, U: np.ndarray) -> float:
         """The QP's cost of the input sequence U (no slack), up to a constant."""
         z = np.concatenate([np.ravel(U), np.zeros(self.nS)])
-        return float(0.5 * z @ self.H @ z + self.linear_term(p) @ z)
+        return float(0.5 * z @ self.H @ z + self.linear_terms([p])[0] @ z)
 
-    def assemble(self, p: QPProblem) -> QPData:
-        """The QP of one drone: min ½ zᵀ H z + gᵀ z s.t. lba <= A z <= uba, lbx <= z <= ubx (H is self.H)."""
-        nU, S = self.nU, self.S
-        g = self.linear_term(p)
-        A = np.zeros((S + self.R, nU + self.nS))
-        A[:S, :nU] = self.static_A
-        lba = np.full(S + self.R, -np.inf)
-        uba = np.full(S + self.R, np.inf)
-        free = self.static_b @ p.x0
-        lba[:S], uba[:S] = self.bounds_lo - free, self.bounds_hi - free
-        lbx, ubx = self.lbx.copy(), self.ubx.copy()
-        lbx[nU:] = 0.0  # unused slacks fixed to 0
-        n = len(p.steps)
-        if n:  # row m: ν_mᵀ (A0 x0 + Λ U) at step steps[m]
-            at = p.steps - 1
-            A[S: S + n, :nU] = np.einsum("mk,mku->mu", p.normals, self.Lam_steps[at])
-            lba[S: S + n] = p.rho - np.einsum("mk,mk->m", p.normals, self.A0_steps[at] @ p.x0)
-            if self.nS:
-                slack = np.asarray(self.shape.slack_of_row[:n]) + nU
-                A[S + np.arange(n), slack] = -p.scale
-                lbx[slack] = -np.inf
-        return QPData(g, A, lba, uba, lbx, ubx)
+    def assemble(self, problems: list[QPProblem]) -> QPData:
+        """The QPs of a batch of drones, built at once: static rows, then each drone's collision and obstacle
+        rows ν_mᵀ (A0 x0 + Λ U)(steps[m]) - scale[m] ε >= rho[m], unused rows free and their slacks fixed to 0."""
+        P, S, R, nU = len(problems), self.S, self.R, self.nU
+        x0 = np.stack([p.x0 for p in problems])
+        at, normals, rho, scale, used = self._padded_rows(problems)
+        A = np.zeros((P, S + R, nU + self.nS))
+        A[:, :S, :nU] = self.static_A
+        A[:, S:, :nU] = (normals.reshape(-1, 1, 3) @ self.Lam_steps[at.ravel()]).reshape(P, R, nU)
+        free = (x0 @ self.pred.A0.T).reshape(P, self.K, 3)[np.arange(P)[:, None], at]  # (P, R, 3) at each row's step
+        lba = np.concatenate([self.bounds_lo - x0 @ self.static_b.T,
+                              np.where(used, rho - np.sum(normals * free, axis=2), -np.inf)], axis=1)
+        uba = np.full((P, S + R), np.inf)
+        uba[:, :S] = self.bounds_hi - x0 @ self.static_b.T
+        lbx, ubx = np.tile(self.lbx, (P, 1)), np.tile(self.ubx, (P, 1))
+        if self.nS:
+            slack = nU + np.asarray(self.shape.slack_of_row)
+            A[:, S + np.arange(R), slack] = -scale
+            lbx[:, nU:] = 0.0  # unused slacks fixed to 0
+            lbx[:, slack] = np.where(used, -np.inf, 0.0)
+        return QPData(self.linear_terms(problems), A, lba, uba, lbx, ubx)
+
+    def _padded_rows(self, problems: list[QPProblem]) -> tuple[np.ndarray, ...]:
+        """Every drone's rows padded to R: step index (0-based), normals, rho, scale and which are used."""
+        P, R = len(problems), self.R
+        at, rho, scale = np.zeros((P, R), int), np.zeros((P, R)), np.zeros((P, R))
+        normals = np.zeros((P, R, 3))
+        counts = np.array([len(p.steps) for p in problems])
+        for i, p in enumerate(problems):
+            n = counts[i]
+            at[i, :n], normals[i, :n], rho[i, :n], scale[i, :n] = p.steps - 1, p.normals, p.rho, p.scale
+        return at, normals, rho, scale, np.arange(R) < counts[:, None]
 
     def solve(self, p: QPProblem) -> LocalSolution:
-        """Assemble and solve the QP of one drone; success False when the solver fails (infeasible)."""
-        K, nU, pred = self.K, self.nU, self.pred
-        q = self.assemble(p)
-        start = time.perf_counter()
-        if self.solver is None:
-            z, _, flag, info = daqp.solve(self.H, q.g, q.A, np.concatenate([q.ubx, q.uba]), np.concatenate([q.lbx, q.lba]))
-            elapsed = time.perf_counter() - start
-            success = flag > 0 and bool(np.all(np.isfinite(z)))
-            status, iterations = DAQP_STATUS.get(flag, f"exit flag {flag}"), info["iterations"]
-        else:
-            z, status, iterations, success = self._conic(p, q)
-            elapsed = time.perf_counter() - start
-        U = z[:nU].reshape(K, self.nu)
-        X = (pred.Ax @ p.x0 + pred.Bx @ z[:nU]).reshape(K, self.nx)
-        positions = np.vstack([p.x0[None, :3], (pred.A0 @ p.x0 + pred.Lam @ z[:nU]).reshape(K, 3)])
-        J = float(0.5 * z @ self.H @ z + q.g @ z) if success else float("inf")
-        slack = float(np.sum(np.abs(z[nU:]))) if success else 0.0
-        return LocalSolution(p.agent, success, status, np.vstack([p.x0[None], X]), U, positions, J, slack, J, elapsed,
-                             int(iterations))
+        """Assemble and solve the QP of one drone (solve_batch of one)."""
+        return self.solve_batch([p])[0]
 
-    def _conic(self, p: QPProblem, q: QPData) -> tuple[np.ndarray, str, int, bool]:
-        """One solve through CasADi's conic plugin, warm-started from the shifted previous solution."""
+    def solve_batch(self, problems: list[QPProblem]) -> list[LocalSolution]:
+        """Solve the QPs of a batch of drones, in chunks of BATCH: data assembled and plans read out for the whole
+        chunk at once, one solver call per drone; success False when the solver fails (infeasible)."""
+        return [s for c in range(0, len(problems), BATCH) for s in self._solve_chunk(problems[c: c + BATCH])]
+
+    def _solve_chunk(self, problems: list[QPProblem]) -> list[LocalSolution]:
+        if not problems:
+            return []
+        K, nU, pred = self.K, self.nU, self.pred
+        q = self.assemble(problems)
+        Z = np.zeros_like(q.g)
+        out = [self._daqp(q, i) if self.solver is None else self._conic(p, q, i) for i, p in enumerate(problems)]
+        for i, (z, *_) in enumerate(out):
+            Z[i] = z
+        x0 = np.stack([p.x0 for p in problems])
+        X = (x0 @ pred.Ax.T + Z[:, :nU] @ pred.Bx.T).reshape(len(problems), K, self.nx)
+        positions = (x0 @ pred.A0.T + Z[:, :nU] @ pred.Lam.T).reshape(len(problems), K, 3)
+        J = 0.5 * np.einsum("pz,pz->p", Z @ self.H, Z) + np.einsum("pz,pz->p", q.g, Z)
+        slack = np.abs(Z[:, nU:]).sum(axis=1)
+        solutions = []
+        for i, (p, (_, status, iterations, success, elapsed)) in enumerate(zip(problems, out)):
+            cost = float(J[i]) if success else float("inf")
+            solutions.append(LocalSolution(p.agent, success, status, np.vstack([p.x0[None], X[i]]),
+                                           Z[i, :nU].reshape(K, self.nu), np.vstack([p.x0[None, :3], positions[i]]),
+                                           cost, float(slack[i]) if success else 0.0, cost, elapsed, iterations))
+        return solutions
+
+    def _daqp(self, q: QPData, i: int) -> tuple[np.ndarray, str, int, bool, float]:
+        """Problem i of the batch through DAQP's own interface: one workspace, updated and solved from scratch."""
+        upper, lower = np.concatenate([q.ubx[i], q.uba[i]]), np.concatenate([q.lbx[i], q.lba[i]])
+        start = time.perf_counter()
+        if self.daqp is None:
+            self.daqp = daqp.Model()
+            self.daqp.setup(self.H, q.g[i], q.A[i], upper, lower)
+            self.cold = np.zeros(len(upper), np.int32)
+        self.daqp.update(f=q.g[i], A=q.A[i], bupper=upper, blower=lower, sense=self.cold)
+        z, _, flag, info = self.daqp.solve()
+        elapsed = time.perf_counter() - start
+        return z, DAQP_STATUS.get(flag, f"exit flag {flag}"), int(info["iterations"]), flag > 0, elapsed
+
+    def _conic(self, p: QPProblem, q: QPData, i: int) -> tuple[np.ndarray, str, int, bool, float]:
+        """Problem i of the batch through CasADi's conic plugin, warm-started from the shifted previous solution."""
         x0, lam_x0, lam_a0 = self._warm_start(p)
-        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=q.g, a=ca.DM(self.A_sp, q.A[self.A_rows, self.A_cols]),
-                          lba=q.lba, uba=q.uba, lbx=q.lbx, ubx=q.ubx, x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
+        start = time.perf_counter()
+        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=q.g[i], a=ca.DM(self.A_sp, q.A[i][self.A_rows, self.A_cols]),
+                          lba=q.lba[i], uba=q.uba[i], lbx=q.lbx[i], ubx=q.ubx[i], x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
+        elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         z = np.array(out["x"]).ravel()
         success = bool(stats.get("success", False)) and bool(np.all(np.isfinite(z)))
@@ -362,7 +403,7 @@ class LocalQP:
             self.warm[p.agent] = (z, np.array(out["lam_x"]).ravel(), np.array(out["lam_a"]).ravel())
         else:
             self.warm.pop(p.agent, None)
-        return z, str(stats.get("return_status", "")), int(stats.get("iter_count", 0) or 0), success
+        return z, str(stats.get("return_status", "")), int(stats.get("iter_count", 0) or 0), success, elapsed
 
     def _warm_start(self, p: QPProblem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The previous solution shifted by one step (inputs; slacks and multipliers of rows reset)."""
@@ -392,6 +433,8 @@ class Rows:
 
     def __add__(self, other: Rows) -> Rows:
         """These rows, then `other`'s."""
+        if not len(other.steps):
+            return self
         return Rows(*(np.concatenate([a, b]) for a, b in
                       zip((self.steps, self.normals, self.rho, self.scale),
                           (other.steps, other.normals, other.rho, other.scale))))
@@ -402,6 +445,22 @@ def clearance_offsets(positions: np.ndarray, centers: np.ndarray, cylinder: np.n
     delta = positions[None] - centers
     delta[cylinder, ..., 2] = 0.0
     return delta
+
+
+def conflicts(q: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every ordered pair (i, j) of plans q (N, K, 3) (scaled: Θ⁻¹ p) closer than r at some step: i, j, the pair's
+    first such step (index into the K) and the distance there. Candidates from a k-d tree of the first points:
+    two plans that each stay within ρ of their first point are never closer than their gap there minus 2 ρ."""
+    rho = np.max(np.linalg.norm(q - q[:, :1], axis=2), axis=1)
+    pairs = cKDTree(q[:, 0]).query_pairs(r + 2 * float(rho.max(initial=0.0)), output_type="ndarray")
+    a, b = pairs.T if len(pairs) else (np.zeros(0, int), np.zeros(0, int))
+    xi = np.linalg.norm(q[a] - q[b], axis=2)  # (M, K), symmetric in the pair
+    hit = xi < r
+    near = hit.any(axis=1)
+    a, b, xi, hit = a[near], b[near], xi[near], hit[near]
+    kc = np.argmax(hit, axis=1)
+    x = xi[np.arange(len(kc)), kc]
+    return np.concatenate([a, b]), np.concatenate([b, a]), np.concatenate([kc, kc]), np.concatenate([x, x])
 
 
 class QPDMPC:
@@ -425,6 +484,8 @@ class QPDMPC:
 
     def obstacle_rows(self, predictions: np.ndarray, tracks: np.ndarray) -> list[Rows]:
         """On demand: one tangent-plane row per obstacle that drone i's plan enters, at the first such step."""
+        if not len(tracks):
+            return [Rows.none()] * len(predictions)
         out = []
         for i in range(len(predictions)):
             delta = clearance_offsets(predictions[i, 1:], tracks, self.cylinder)  # (O, K, 3)
@@ -458,31 +519,21 @@ class QPDMPC:
 
     def collision_rows(self, predictions: np.ndarray) -> list[Rows]:
         """On demand: one linearized row per neighbour in conflict, at that pair's first conflict step."""
-        n, r = len(predictions), self.radius
-        inv = 1.0 / self.theta
-        out = []
-        for i in range(n):
-            delta = predictions[i, 1:] - predictions[:, 1:]  # (N, K, 3) p̂_i - p̂_j
-            xi = np.linalg.norm(delta * inv, axis=2)
-            xi[i] = np.inf
-            conflict = xi < r
-            js = np.flatnonzero(conflict.any(axis=1))
-            if not len(js):
-                out.append(Rows.none())
-                continue
-            kc = np.argmax(conflict[js], axis=1)  # each pair's first conflict step (index into 1..K)
-            order = np.lexsort((xi[js, kc], kc))[: self.max_rows]  # earliest conflicts first, then closest
-            js, kc = js[order], kc[order]
-            d = delta[js, kc]
-            x = np.maximum(xi[js, kc], 1e-9)[:, None]
-            tiny = x[:, 0] < 1e-6  # same predicted point: push apart along the current offset
-            if tiny.any():
-                d[tiny] = predictions[i, 0] - predictions[js[tiny], 0] + np.array([1e-3, 0.0, 0.0])
-                x[tiny] = np.linalg.norm(d[tiny] * inv, axis=1, keepdims=True)
-            nu = d * inv**2 / x
-            rho = r - x[:, 0] + np.einsum("mk,mk->m", nu, predictions[i, kc + 1])
-            out.append(Rows(kc + 1, nu, rho, x[:, 0]))
-        return out
+        r, inv = self.radius, 1.0 / self.theta
+        i, j, kc, xi = conflicts(predictions[:, 1:] * inv, r)
+        order = np.lexsort((j, xi, kc, i))  # per drone: earliest conflicts first, then closest, then by index
+        i, j, kc, xi = i[order], j[order], kc[order], xi[order]
+        first = np.searchsorted(i, i)  # each drone's first row in the sorted list
+        keep = np.arange(len(i)) - first < self.max_rows
+        i, j, kc, x = i[keep], j[keep], kc[keep], np.maximum(xi[keep], 1e-9)
+        d = predictions[i, kc + 1] - predictions[j, kc + 1]
+        tiny = x < 1e-6  # same predicted point: push apart along the current offset
+        d[tiny] = predictions[i[tiny], 0] - predictions[j[tiny], 0] + np.array([1e-3, 0.0, 0.0])
+        x[tiny] = np.linalg.norm(d[tiny] * inv, axis=1)
+        nu = d * inv**2 / x[:, None]
+        rho = r - x + np.einsum("mk,mk->m", nu, predictions[i, kc + 1])
+        bounds = np.searchsorted(i, np.arange(len(predictions) + 1))
+        return [Rows(kc[a:b] + 1, nu[a:b], rho[a:b], x[a:b]) for a, b in zip(bounds[:-1], bounds[1:])]
 
     def rows(self, k: int, predictions: np.ndarray) -> tuple[list[Rows], list[Rows]]:
         """Every drone's collision rows and obstacle rows in step k."""

@@ -295,6 +295,10 @@ class WarmStartedOCP:
         self._warm: dict[int, dict[str, np.ndarray]] = {}
 
     # ---- solving ----
+    def solve_batch(self, problems: list[LocalProblem]) -> list[LocalSolution]:
+        """Each problem in turn (the executors' entry point; the QP planners batch theirs)."""
+        return [self.solve(p) for p in problems]
+
     def solve(self, prob: LocalProblem) -> LocalSolution:
         """Solve one agent's NLP, warm-started from its last solution (shifted when `new_step`).
 

@@ -49,7 +49,7 @@ class SerialExecutor:
         self.ocp = spec.build()
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
-        return [self.ocp.solve(p) for p in problems]
+        return self.ocp.solve_batch(problems)
 
     def close(self) -> None:
         pass

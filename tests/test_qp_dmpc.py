@@ -102,6 +102,80 @@ def test_on_demand_rows_only_for_predicted_conflicts(tmp_path):
     assert nu @ away >= rho - 1e-9
 
 
+def _rows_one_by_one(planner, predictions):
+    """Drone i's on-demand rows computed plainly: every other drone, first conflict step, the nearest conflicts."""
+    out = []
+    for i in range(len(predictions)):
+        found = []
+        for j in range(len(predictions)):
+            xi = np.linalg.norm((predictions[i, 1:] - predictions[j, 1:]) / planner.theta, axis=1)
+            if j != i and np.any(xi < planner.radius):
+                h = int(np.argmax(xi < planner.radius))
+                found.append((h, xi[h], j))
+        found.sort()
+        rows = []
+        for h, x, j in found[: planner.max_rows]:
+            nu = (predictions[i, h + 1] - predictions[j, h + 1]) / planner.theta**2 / max(x, 1e-9)
+            rows.append((h + 1, nu, planner.radius - x + nu @ predictions[i, h + 1], x))
+        out.append(rows)
+    return out
+
+
+def test_fleet_rows_equal_the_rows_found_drone_by_drone(tmp_path):
+    """30 drones with random straight plans in a 2 m box (many conflicts, more than max_constraints for some): the
+    vectorized search over the fleet finds each drone's rows exactly as a drone-by-drone search does."""
+    planner = _planner_for(tmp_path, CROSSING)
+    planner.max_rows = 3
+    rng = np.random.default_rng(4)
+    t = np.linspace(0.0, 1.0, planner.K + 1)[None, :, None]
+    predictions = rng.uniform(-1.0, 1.0, (30, 1, 3)) + t * rng.uniform(-1.0, 1.0, (30, 1, 3))
+    predictions[7] = predictions[3]  # two identical plans: the push-apart rule
+    expected = _rows_one_by_one(planner, predictions)
+    rows = planner.collision_rows(predictions)
+    assert max(len(r) for r in expected) == 3 and min(len(r) for r in expected) < 3
+    for got, want in zip(rows, expected):
+        assert len(got.steps) == len(want)
+        for m, (step, nu, rho, x) in enumerate(want):
+            if x < 1e-6:
+                assert got.steps[m] == step and got.scale[m] > 0
+                continue
+            assert got.steps[m] == step and got.scale[m] == pytest.approx(x, abs=1e-12)
+            np.testing.assert_allclose(got.normals[m], nu, atol=1e-12)
+            assert got.rho[m] == pytest.approx(rho, abs=1e-12)
+
+
+def test_a_batch_of_qps_is_solved_as_each_alone(tmp_path, monkeypatch):
+    """The batched path (assembly, DAQP, read-out) over more drones than one chunk gives what one QP at a time
+    gives, with any mix of row counts."""
+    from baselines import qp_dmpc
+
+    monkeypatch.setattr(qp_dmpc, "BATCH", 3)
+    planner = _planner_for(tmp_path, CROSSING)
+    qp = planner.shape.build()
+    rng = np.random.default_rng(1)
+    problems = []
+    for i in range(7):
+        x0 = np.concatenate([rng.uniform(-1.0, 1.0, 2), [1.5], rng.uniform(-0.5, 0.5, 3)])
+        n = i % 4  # 0..3 rows
+        normals = rng.normal(size=(n, 3))
+        problems.append(qp_dmpc.QPProblem(i, x0, rng.uniform(-0.5, 0.5, 3), np.tile(rng.uniform(-1.0, 1.0, 3), (planner.K, 1)),
+                                          rng.integers(1, planner.K + 1, n), normals, rng.uniform(-1.0, 0.0, n),
+                                          np.ones(n)))
+    together = qp.solve_batch(problems)
+    alone = [qp.solve(p) for p in problems]
+    q = qp.assemble(problems)
+    for i, p in enumerate(problems):
+        one = qp.assemble([p])
+        for name in ("g", "A", "lba", "uba", "lbx", "ubx"):
+            np.testing.assert_allclose(getattr(q, name)[i], getattr(one, name)[0], rtol=1e-14)  # BLAS round-off
+        assert together[i].success and alone[i].success
+        np.testing.assert_allclose(together[i].inputs, alone[i].inputs, atol=1e-10)
+        np.testing.assert_allclose(together[i].positions, alone[i].positions, atol=1e-10)
+        assert together[i].J == pytest.approx(alone[i].J, rel=1e-12)
+        assert together[i].P == pytest.approx(alone[i].P, abs=1e-9)  # slack
+    assert any(s.P > 0 for s in together)  # some rows needed their slack
+
+
 def test_rows_appear_in_the_run_only_when_drones_meet(tmp_path):
     planner = make_planner("qp-dmpc")
     sc = scenario.load(write(tmp_path, CROSSING))
@@ -227,18 +301,20 @@ def test_daqp_direct_solves_what_casadis_daqp_plugin_solves(tmp_path, planner, m
 
     from baselines import qp_dmpc
 
-    seen, solve = [], qp_dmpc.LocalQP.solve
+    seen, solve_batch = [], qp_dmpc.LocalQP.solve_batch
 
-    def both(self, p):
-        out = solve(self, p)
-        q = self.assemble(p)
+    def both(self, problems):
+        out = solve_batch(self, problems)
+        q = self.assemble(problems)
         plugin = ca.conic("qp", "daqp", {"h": self.H_sp, "a": self.A_sp}, {"error_on_fail": False})
-        z = plugin(h=ca.DM(self.H_sp, self.H_vals), g=q.g, a=ca.DM(self.A_sp, q.A[self.A_rows, self.A_cols]),
-                   lba=q.lba, uba=q.uba, lbx=q.lbx, ubx=q.ubx)["x"]
-        seen.append((out.inputs.ravel(), np.array(z).ravel()[: self.nU], plugin.stats()["success"], out.success))
+        for i, solution in enumerate(out):
+            z = plugin(h=ca.DM(self.H_sp, self.H_vals), g=q.g[i], a=ca.DM(self.A_sp, q.A[i][self.A_rows, self.A_cols]),
+                       lba=q.lba[i], uba=q.uba[i], lbx=q.lbx[i], ubx=q.ubx[i])["x"]
+            seen.append((solution.inputs.ravel(), np.array(z).ravel()[: self.nU], plugin.stats()["success"],
+                         solution.success))
         return out
 
-    monkeypatch.setattr(qp_dmpc.LocalQP, "solve", both)
+    monkeypatch.setattr(qp_dmpc.LocalQP, "solve_batch", both)
     run(tmp_path, CROSSING, planner, steps=30)
     assert len(seen) == 4 * 30
     for direct, plugin, ok_plugin, ok_direct in seen:
