@@ -5,7 +5,9 @@ and the duration of the formation change grow with N / 100 (the spin shrinks by 
 as far apart (the star and the spiral are curves) and drones fly as fast as at N = 100; the neighbours per drone, and so the local
 problems, stay alike as N grows. Each planner flies the first `steps` control steps of it in
 closed loop, one planner at a time with its own worker processes; every run is kept as a checked run
-directory under runs/. The dense case is a full antipodal swap (`antipodal_swap`): N drones on a circle
+directory under runs/, with the peak memory of the process tree (`nbsdmpc.memory`). The largest shows fly again
+on Ray actors (a local Ray with `ray_workers` CPUs) to measure the cluster path: its overhead per step against
+the local process pool, and that it flies the same trajectories. The dense case is a full antipodal swap (`antipodal_swap`): N drones on a circle
 fly to the opposite point, all meeting in the middle. The QP planners of seeds 002/004 are timed on full
 `random_transition` transitions when they are installed.
 """
@@ -26,6 +28,7 @@ import numpy as np  # noqa: E402
 
 from . import rundir  # noqa: E402
 from .errors import InputError  # noqa: E402
+from .memory import PeakMemory  # noqa: E402
 from .gn_sqp import compiler  # noqa: E402
 from .planning import make_planner, planner_names  # noqa: E402
 from .scenario import Scenario, from_dict, load, resolve  # noqa: E402
@@ -47,7 +50,7 @@ ABLATIONS = (  # NBS-DMPC with one setting changed: what each choice costs or sa
 
 @dataclass(frozen=True)
 class BenchSettings:
-    agents: tuple[int, ...] = (25, 50, 100, 200, 400)  # NBS-DMPC and decentralized MPC
+    agents: tuple[int, ...] = (25, 50, 100, 200, 400, 1000)  # NBS-DMPC and decentralized MPC
     central_agents: tuple[int, ...] = (10,)  # centralized MPC (one NLP over all drones; N = 25 takes > 15 min)
     qp_agents: tuple[int, ...] = (50, 100, 200)  # QP DMPC planners, full transitions
     swap_agents: tuple[int, ...] = (100,)  # NBS-DMPC and decentralized MPC, antipodal swaps
@@ -55,6 +58,8 @@ class BenchSettings:
     steps: int = 200  # closed-loop steps per run (star_to_spiral: drones meet from about step 100)
     ablation_agents: int = 100  # N of the ABLATIONS runs (only when it is one of `agents`)
     workers: int | None = None  # worker processes per planner (None: each planner's default)
+    ray_agents: tuple[int, ...] = (1000,)  # shows flown again on Ray actors (each must be one of `agents`)
+    ray_workers: int = 2  # Ray actors (= CPUs of the local Ray)
     ablations: tuple = ABLATIONS  # (label, planner options) of the ablation runs
 
 
@@ -82,13 +87,15 @@ def antipodal_swap(n: int) -> Scenario:
     return from_dict(antipodal_table(n), source=f"{resolve(SWAP_SCENARIO)} (antipodal swap of N = {n})")
 
 
-def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, options: dict) -> dict:
-    """Fly one planner, write its checked run directory, and summarize its compute times and results."""
-    result = simulate(scenario, make_planner(planner, **options), n_steps=steps)
+def timed_run(planner: str, scenario: Scenario, steps: int | None, out: Path, options: dict) -> tuple[dict, np.ndarray]:
+    """Fly one planner, write its checked run directory; its compute times, peak memory and results, and the
+    flown positions (K+1, N, 3)."""
+    with PeakMemory() as memory:
+        result = simulate(scenario, make_planner(planner, **options), n_steps=steps)
     metrics, _ = rundir.write(result, out)
     kept = ("collision_pairs", "min_separation_m", "solver_failures", "energy_kj", "tracking_error_m", "complete")
     return {"planner": planner, "n_agents": scenario.n_agents, "steps": metrics["steps"], **_times(result),
-            **{k: metrics[k] for k in kept}, "run_dir": str(out)}
+            "peak_memory_mb": memory.peak_mb, **{k: metrics[k] for k in kept}, "run_dir": str(out)}, result.positions
 
 
 def _times(result: Result) -> dict:
@@ -137,6 +144,9 @@ def cases(settings: BenchSettings) -> list[tuple]:
         planners = (["nbs", "decentral"] if n in settings.agents else ["nbs"])
         planners += ["central"] if n in settings.central_agents else []
         out += [("show", "", planner, lambda n=n: scaled_show(n), settings.steps, {}) for planner in planners]
+    for n in settings.ray_agents if ray_installed() else ():
+        options = {"executor": "ray", "workers": settings.ray_workers}
+        out += [("ray", "", planner, lambda n=n: scaled_show(n), settings.steps, options) for planner in ("nbs", "decentral")]
     for n in settings.swap_agents:
         out += [("swap", "", planner, lambda n=n: antipodal_swap(n), settings.swap_steps, {}) for planner in ("nbs", "decentral")]
     if settings.ablation_agents in settings.agents:
@@ -148,6 +158,15 @@ def cases(settings: BenchSettings) -> list[tuple]:
     return out
 
 
+def ray_installed() -> bool:
+    """True when Ray can be imported (the `ray` extra)."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def _available(options: dict) -> bool:
     """False for a compiled ablation on a machine without a C compiler."""
     return options.get("codegen") != "on" or compiler() is not None
@@ -157,15 +176,25 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
     """Run every timing of the module docstring; bench.json, bench.md and the figures are rewritten after
     each run, so an interrupted bench keeps what it finished (and says so)."""
     out = Path(out)
+    if not set(settings.ray_agents) <= set(settings.agents):
+        raise InputError(f"--ray-agents: expected fleet sizes among --agents ({', '.join(map(str, settings.agents))}), "
+                         f"got {', '.join(map(str, settings.ray_agents))}")
     todo = cases(settings)
     scenarios = [make_scenario() for _, _, _, make_scenario, _, _ in todo]  # bad sizes fail before anything runs
     (out / "runs").mkdir(parents=True, exist_ok=True)
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     rows: list[dict] = []
+    flown: dict[tuple[str, int], np.ndarray] = {}  # the local shows' positions, for the Ray runs to compare
     for index, ((label, variant, planner, _, steps, options), scenario) in enumerate(zip(todo, scenarios)):
         progress(f"bench {index + 1}/{len(todo)}: {planner} N={scenario.n_agents} ({label}{' ' + variant if variant else ''})")
         options = {**({} if settings.workers is None else {"workers": settings.workers}), **options}
-        row = timed_run(planner, scenario, steps, out / "runs" / f"{label}{index}-{planner}-{scenario.n_agents}", options)
+        row, positions = timed_run(planner, scenario, steps, out / "runs" / f"{label}{index}-{planner}-{scenario.n_agents}",
+                                   options)
+        key = (planner, scenario.n_agents)
+        if label == "show":
+            flown[key] = positions
+        elif label == "ray" and key in flown and flown[key].shape == positions.shape:
+            row["max_position_difference_m"] = float(np.max(np.abs(positions - flown[key])))
         rows.append({"case": label, "variant": variant, **row})
         complete = row["complete"] and index == len(todo) - 1
         result = _write(out, settings, rows, started + f" ({rundir.load_note(load_start, rundir.load_average())})",
@@ -242,8 +271,8 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
         "## Time per control step",
         "",
         "| planner | N | median (s) | p95 (s) | steps ≤ τ | bargaining steps | median of those (s) | iterations mean / max "
-        "| local solve median / p95 (ms) | collisions | min sep (m) | solver failures |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| local solve median / p95 (ms) | collisions | min sep (m) | solver failures | peak memory (MB) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted((r for r in rows if r["case"] == "show"), key=lambda r: (r["planner"], r["n_agents"])):
         lines.append(
@@ -251,10 +280,13 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
             f"{100 * r['realtime_share']:.0f} % | {r['bargaining_steps']} | {_f(r['bargaining_step_median_s'])} | "
             f"{r['iterations_mean']:.2f} / {r['iterations_max']} | {r['agent_solve_median_ms']:.2f} / "
             f"{r['agent_solve_p95_ms']:.2f} | {r['collision_pairs']} | {_f(r['min_separation_m'], '{:.2f}')} | "
-            f"{r['solver_failures']} |")
+            f"{r['solver_failures']} | {_f(r.get('peak_memory_mb'), '{:.0f}')} |")
     exponent = result["nbs_scaling_exponent"]
     lines += ["", f"NBS-DMPC scaling exponent (slope of log median step time vs log N, N = "
-              f"{', '.join(str(n) for n in settings.agents)}): **{_f(exponent, '{:.2f}')}** (goal ≤ 1.2).", ""]
+              f"{', '.join(str(n) for n in settings.agents)}): **{_f(exponent, '{:.2f}')}** (goal ≤ 1.1). Peak memory: "
+              "the summed proportional set size of the bench process and its workers, sampled every 0.25 s "
+              "(`nbsdmpc.memory`; it includes what the bench process kept from earlier runs).", ""]
+    lines += _ray_section(rows, settings)
     ratios = []
     for c in _select(rows, "show", "central"):
         nbs = [r for r in _select(rows, "show", "nbs") if r["n_agents"] == c["n_agents"]]
@@ -303,6 +335,31 @@ def _markdown(result: dict, settings: BenchSettings, figures: dict) -> str:
     lines += ["## Figures", "", f"![time per step vs N]({figures['step_median_s']})", "",
               f"![local solve time vs N]({figures['agent_solve_median_ms']})", ""]
     return "\n".join(lines)
+
+
+def _ray_section(rows: list[dict], settings: BenchSettings) -> list[str]:
+    """The shows flown again on Ray actors: time per step against the local process pool of the same N, overhead,
+    memory, and the largest position difference between the two runs."""
+    if not settings.ray_agents:
+        return []
+    head = [f"## The cluster path: the same shows on {settings.ray_workers} Ray actors (a local Ray)", ""]
+    ray_rows = sorted((r for r in rows if r["case"] == "ray"), key=lambda r: (r["planner"], r["n_agents"]))
+    if not ray_rows:
+        return head + ["Not measured: Ray is not installed (`pip install -e \".[ray]\"`).", ""]
+    lines = head + ["| planner | N | Ray median / p95 (s) | local median (s) | overhead per step (s) | local solve median (ms) "
+                    "| collisions | peak memory (MB) | largest position difference to the local run (m) |",
+                    "|---|---|---|---|---|---|---|---|---|"]
+    for r in ray_rows:
+        local = [s for s in _select(rows, "show", r["planner"]) if s["n_agents"] == r["n_agents"]]
+        base = local[0]["step_median_s"] if local else None
+        lines.append(f"| {r['planner']} | {r['n_agents']} | {r['step_median_s']:.3f} / {r['step_p95_s']:.3f} | {_f(base)} | "
+                     f"{_f(None if base is None else r['step_median_s'] - base, '{:+.3f}')} | "
+                     f"{r['agent_solve_median_ms']:.2f} | {r['collision_pairs']} | {_f(r.get('peak_memory_mb'), '{:.0f}')} | "
+                     f"{_f(r.get('max_position_difference_m'), '{:.1e}')} |")
+    return lines + ["", "The local pool solves one rank in the bench process and the others in forked workers; on Ray "
+                    "every rank is an actor, and each step ships the problems and solutions through Ray's object store. "
+                    "On a cluster: `ray start --head` on one machine, `ray start --address HEAD:6379` on the others, then "
+                    "`nbsdmpc run ... --executor ray --address HEAD:6379 --workers W` (docs/performance.md).", ""]
 
 
 def parse_agents(text: str, option: str) -> tuple[int, ...]:

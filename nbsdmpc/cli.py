@@ -198,10 +198,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="measure the planners' compute times in one run and write bench.md")
     bench.add_argument("--out", type=Path, default=Path("reports/bench"), help="report directory (default reports/bench)")
-    bench.add_argument("--agents", default="25,50,100,200,400", help="fleet sizes for NBS-DMPC and decentralized MPC")
+    bench.add_argument("--agents", default="25,50,100,200,400,1000", help="fleet sizes for NBS-DMPC and decentralized MPC")
     bench.add_argument("--central-agents", default="10", help="fleet sizes for centralized MPC (default 10)")
     bench.add_argument("--qp-agents", default="50,100,200", help="fleet sizes for the QP DMPC planners")
     bench.add_argument("--swap-agents", default="100", help="fleet sizes of the full antipodal swaps (default 100)")
+    bench.add_argument("--ray-agents", default="", help="shows flown again on Ray actors, to compare with the local "
+                       "runs (default: the largest of --agents; 'none': skip)")
+    bench.add_argument("--ray-workers", type=_integer(1), default=2, help="Ray actors (CPUs of the local Ray; default 2)")
     bench.add_argument("--steps", type=_integer(1), default=200, help="closed-loop steps per run (default 200)")
     bench.add_argument("--workers", type=_integer(0), help="worker processes per planner")
     sweep = sub.add_parser("sweep", help="success rate, computation time and length over fleet sizes and trials")
@@ -379,10 +382,13 @@ def cmd_check(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import BenchSettings, bench, parse_agents
 
+    agents = parse_agents(args.agents, "--agents")
+    ray_agents = () if args.ray_agents == "none" else (parse_agents(args.ray_agents, "--ray-agents") if args.ray_agents
+                                                        else (max(agents),))
     settings = BenchSettings(
-        agents=parse_agents(args.agents, "--agents"), central_agents=parse_agents(args.central_agents, "--central-agents"),
+        agents=agents, central_agents=parse_agents(args.central_agents, "--central-agents"),
         qp_agents=parse_agents(args.qp_agents, "--qp-agents"), swap_agents=parse_agents(args.swap_agents, "--swap-agents"),
-        steps=args.steps, workers=args.workers)
+        steps=args.steps, workers=args.workers, ray_agents=ray_agents, ray_workers=args.ray_workers)
     _require_dir(args.out)
     try:
         with _stoppable(signal.SIGTERM):

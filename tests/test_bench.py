@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from nbsdmpc.bench import ABLATIONS, BenchSettings, bench, parse_agents, scaled_show, scaling_exponent
+from nbsdmpc.bench import ABLATIONS, BenchSettings, bench, parse_agents, ray_installed, scaled_show, scaling_exponent
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
 
@@ -20,7 +20,7 @@ def test_scaled_show_keeps_slot_spacing_and_speed():
 def test_bench_writes_report_with_measured_rows(tmp_path):
     ablations = tuple(a for a in ABLATIONS if a[1].get("codegen") != "on")  # a compile takes seconds
     settings = BenchSettings(agents=(10, 20), central_agents=(10,), qp_agents=(10,), swap_agents=(6,), swap_steps=3,
-                             steps=3, workers=1, ablation_agents=10, ablations=ablations)
+                             steps=3, workers=1, ablation_agents=10, ablations=ablations, ray_agents=(20,))
     result = bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())
     assert saved["rows"] == json.loads(json.dumps(result["rows"]))
@@ -38,6 +38,14 @@ def test_bench_writes_report_with_measured_rows(tmp_path):
     assert "scaling exponent" in text and "Centralized MPC against NBS-DMPC" in text and "What each choice buys" in text
     assert "Full antipodal swaps" in text
     assert (tmp_path / "time_vs_n.png").stat().st_size > 1000
+    assert all(r["peak_memory_mb"] > 50 for r in result["rows"])  # Python, NumPy and CasADi at least
+    ray_rows = [r for r in result["rows"] if r["case"] == "ray"]
+    if ray_installed():  # the same show on Ray actors flies the same trajectories
+        assert {(r["planner"], r["n_agents"]) for r in ray_rows} == {("nbs", 20), ("decentral", 20)}
+        assert all(r["max_position_difference_m"] <= 1e-9 for r in ray_rows)
+        assert "The cluster path" in text and "Not measured" not in text
+    else:
+        assert not ray_rows and "Not measured: Ray is not installed" in text
 
 
 def test_antipodal_swap_starts_two_safety_distances_apart():
@@ -54,11 +62,15 @@ def test_scaling_exponent_of_a_power_law():
     assert scaling_exponent(rows) == pytest.approx(1.1)
 
 
-def test_bad_agent_lists_are_input_errors(capsys):
+def test_bad_agent_lists_are_input_errors(capsys, tmp_path):
     with pytest.raises(InputError, match="--agents"):
         parse_agents("25,x", "--agents")
     assert main(["bench", "--central-agents", "1"]) == 2
     assert "--central-agents" in capsys.readouterr().err
+    out = tmp_path / "bench"
+    assert main(["bench", "--agents", "10,20", "--ray-agents", "30", "--out", str(out)]) == 2
+    assert "--ray-agents: expected fleet sizes among --agents (10, 20), got 30" in capsys.readouterr().err
+    assert not out.exists()
 
 
 def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
@@ -74,7 +86,8 @@ def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
         return dataclasses.replace(result, complete=len(calls) < 2)
 
     monkeypatch.setattr(bench_mod, "simulate", interrupted_second)
-    settings = BenchSettings(agents=(10, 20), central_agents=(), qp_agents=(10,), swap_agents=(), steps=2, workers=1)
+    settings = BenchSettings(agents=(10, 20), central_agents=(), qp_agents=(10,), swap_agents=(), steps=2, workers=1,
+                             ray_agents=())
     with pytest.raises(KeyboardInterrupt):
         bench(tmp_path, settings, progress=lambda _: None)
     saved = json.loads((tmp_path / "bench.json").read_text())
@@ -90,7 +103,8 @@ def test_bench_command_end_to_end(tmp_path, capsys):
     assert main(args) == 0
     assert "NBS-DMPC scaling exponent" in capsys.readouterr().out
     saved = json.loads((out / "bench.json").read_text())
-    assert saved["complete"] and {r["case"] for r in saved["rows"]} == {"show", "swap", "transition"}
+    assert saved["complete"]
+    assert {r["case"] for r in saved["rows"]} == {"show", "swap", "transition"} | ({"ray"} if ray_installed() else set())
     text = (out / "bench.md").read_text()
     for heading in ("## Time per control step", "## Full antipodal swaps", "## QP DMPC planners"):
         assert heading in text
