@@ -3,7 +3,7 @@
 The same tracking and effort costs, limits and workspace penalty as the local MPC; collisions are hard
 constraints for every pair that can meet within the horizon (start distance <= 2 v_max H dt + d_safe
 (1 + margin)), under the same rule as the local MPC by default (`collision = "hard"`): the separating
-planes of the pair's committed plans (nbsdmpc/separation.py), joint here, n . (q_i - q_j) >= 2 b at both
+planes of the pair's committed plans (nbsdmpc/ocp/separation.py), joint here, n . (q_i - q_j) >= 2 b at both
 ends of every interval, and every plan ends at rest, so the pair is d_safe apart in continuous time and
 the committed plans are a feasible point of the next NLP. `collision = "distance"` is the earlier rule,
 ||Theta^-1 (p_i - p_j)||^2 >= (d_safe (1 + margin))^2 at the samples only. Obstacles are hard
@@ -11,7 +11,7 @@ constraints at the samples. The NLP is rebuilt only when a pair within reach is 
 the current pair set, which holds every pair within `pair_slack` times the reach; otherwise it is
 reused with new parameters and warm-started from the shifted previous solution.
 A failed solve flies every drone's previous plan, and a symmetric standoff (drones stopped in front of
-each other, a local minimum of the joint NLP) is broken by the deadlock rule; both from `nbsdmpc.plans`.
+each other, a local minimum of the joint NLP) is broken by the deadlock rule; both from `nbsdmpc.planners.plans`.
 """
 
 from __future__ import annotations
@@ -24,15 +24,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.faults import braking
-from nbsdmpc.fleet import read_settings
-from nbsdmpc.ocp import SUCCESS_STATUSES, LocalSolution
-from nbsdmpc.parallel import EXECUTOR_KEYS
-from nbsdmpc.planning import StepInfo
-from nbsdmpc.plans import Detours, Plans
-from nbsdmpc.reference import Reference
-from nbsdmpc.scenario import Scenario
-from nbsdmpc.separation import TOLERANCE_M, chord_deviation, planes, scaling
+from nbsdmpc.ocp.local import SUCCESS_STATUSES, LocalSolution
+from nbsdmpc.ocp.parallel import EXECUTOR_KEYS
+from nbsdmpc.ocp.separation import TOLERANCE_M, chord_deviation, planes, scaling
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.planners.fleet import read_settings
+from nbsdmpc.planners.plans import Detours, Plans
+from nbsdmpc.problem.faults import braking
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ import time
 
 import numpy as np
 
-from nbsdmpc.fleet import Fleet, LocalSettings
-from nbsdmpc.planning import StepInfo
-from nbsdmpc.reference import Reference
-from nbsdmpc.scenario import Scenario
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.planners.fleet import Fleet, LocalSettings
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
 
 
 class DecentralizedMPC:

@@ -12,7 +12,7 @@ P = A0 X0 + Λ U derived from the model's exact step (CasADi jacobians; the mode
 with u(-1) the input applied in the previous step and p_d the reference (the assigned goal). The
 formation term is on when the scenario's `[cost] formation` (q_f) is > 0: F_i are the
 `max_constraints` nearest drones, p̂_j their previous plans shifted by one step and d_ij = p_d,i - p_d,j
-the references' offset (as in `nbsdmpc.ocp`); q_f is used as given, against this QP's own weights.
+the references' offset (as in `nbsdmpc.ocp.local`); q_f is used as given, against this QP's own weights.
 
 Collision rows, on demand: from everyone's previous plans shifted by one step, drone i finds every
 neighbour j predicted closer than r = d_safe (1 + margin) (ellipsoidal, Θ = diag(1, 1, c)) at some step,
@@ -23,10 +23,10 @@ around the previous predictions: with δ = p̂_i - p̂_j and ξ = ||Θ⁻¹ δ||
 all rows at the drone's single first conflict step k_c; that left conflicts with other neighbours at later
 steps unconstrained, and at N = 100 (random_transition, seed 0) 7 pairs collided, 0 with per-pair steps.
 No conflict, no row. `qp-dmpc` softens the rows with ε_ij <= 0; an infeasible QP is a failed solve that
-flies the fallback of `nbsdmpc.plans` (the previous plan shifted by one step, braking once it is used up).
+flies the fallback of `nbsdmpc.planners.plans` (the previous plan shifted by one step, braking once it is used up).
 
 `qp-dmpc-hard` replaces the on-demand rows by the recursively feasible construction of NBS-DMPC
-(`nbsdmpc.separation`): every drone's committed plan is its previous plan shifted one step and ended at
+(`nbsdmpc.ocp.separation`): every drone's committed plan is its previous plan shifted one step and ended at
 rest; drone i keeps its side of the separating plane between its committed plan and that of each of its
 `max_constraints` neighbours (the nearest now, ranked by how close the committed plans come) at both ends
 of every interval, 2K - 1 rows per neighbour, with the half-gap b = r / 2 + a_bound h² / 8 (the chord
@@ -34,7 +34,7 @@ deviation covers the motion between samples), and its plan ends at rest (the mod
 for the double integrator). The committed plan satisfies every row, so each QP is feasible: no slack.
 A solved plan that crosses the plane to a drone outside its QP (any drone it could reach) is rejected and
 the committed plan flown (counted as `unsafe_plans_rejected`). Stuck drones take the right-hand detours of
-`nbsdmpc.plans` (the deadlock rule), as BVC's drones do.
+`nbsdmpc.planners.plans` (the deadlock rule), as BVC's drones do.
 
 Obstacle rows, on demand in the same way (seed 000: "linearized and added on-demand if a violation
 is predicted"): obstacle o is kept out of R_o = radius_o + margin d_safe (the scenario's radius already
@@ -42,7 +42,7 @@ holds seed 000's r_obs; the buffer covers the chord between samples). If drone i
 R_o, one row at the first such step k_o: the tangent plane of the obstacle's R_o sphere (vertical
 cylinder: horizontal distance, a vertical plane) at the predicted point, ν = δ / ||δ|| and
 ρ = ν ᵀ c_o(k_o) + R_o with δ = p̂_i(k_o) - c_o(k_o); c_o is the obstacle's scripted centre at that step
-(`nbsdmpc.fleet.obstacle_tracks`, as for NBS-DMPC). `qp-dmpc-hard` keeps instead the separating planes
+(`nbsdmpc.planners.fleet.obstacle_tracks`, as for NBS-DMPC). `qp-dmpc-hard` keeps instead the separating planes
 between its committed plan and the obstacle's scripted centres (`separation.obstacle_planes`), beyond R_o plus
 the chord deviation, at every interval.
 
@@ -68,15 +68,15 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.fleet import obstacle_tracks, read_table
 from nbsdmpc.models import Model, make_model
-from nbsdmpc.ocp import LocalSolution
-from nbsdmpc.parallel import check_executor, make_executor
-from nbsdmpc.planning import StepInfo
-from nbsdmpc.plans import Detours, Plans
-from nbsdmpc.reference import Reference
-from nbsdmpc.scenario import Scenario
-from nbsdmpc.separation import (TOLERANCE_M, chord_deviation, clearance, near_pairs, obstacle_planes, planes,
+from nbsdmpc.ocp.local import LocalSolution
+from nbsdmpc.ocp.parallel import check_executor, make_executor
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.planners.fleet import obstacle_tracks, read_table
+from nbsdmpc.planners.plans import Detours, Plans
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
+from nbsdmpc.ocp.separation import (TOLERANCE_M, chord_deviation, clearance, near_pairs, obstacle_planes, planes,
                                 scaling)
 
 WORKSPACE_MARGIN = 0.01  # m: the position box is imposed at the samples; a_max h² / 8 = 5 mm overshoot between
@@ -100,7 +100,7 @@ class QPSettings:
     max_constraints: int = 8  # collision rows per QP (closest conflicts first)
     solver: str = "daqp"  # daqp (its own interface) | qpoases | osqp (CasADi conic plugins)
     workers: int = 1  # worker processes (Ray actors); 1 = serial in this process, 0 = one per core
-    executor: str = "local"  # local | ray (nbsdmpc.parallel)
+    executor: str = "local"  # local | ray (nbsdmpc.ocp.parallel)
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
 
     @classmethod
@@ -468,7 +468,7 @@ class QPDMPC:
 
     name = "qp-dmpc"
     soft = True
-    detour = False  # the deadlock rule of `nbsdmpc.plans` (right-hand detours of stuck drones)
+    detour = False  # the deadlock rule of `nbsdmpc.planners.plans` (right-hand detours of stuck drones)
 
     def __init__(self, **overrides):
         self.overrides = overrides

@@ -44,11 +44,11 @@ import numpy as np
 import scipy.sparse as sp
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.fleet import read_settings
-from nbsdmpc.parallel import EXECUTOR_KEYS
-from nbsdmpc.planning import StepInfo
-from nbsdmpc.reference import Reference
-from nbsdmpc.scenario import Scenario
+from nbsdmpc.ocp.parallel import EXECUTOR_KEYS
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.planners.fleet import read_settings
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
 
 QP_SOLVERS = ("osqp", "piqp", "qpoases")
 

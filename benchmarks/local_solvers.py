@@ -13,21 +13,19 @@ Writes solvers.md and solvers.json; the load average before and after goes into 
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, os.getcwd())
-from nbsdmpc import rundir, scenario  # noqa: E402
-from nbsdmpc.gn_sqp import GaussNewtonSQP  # noqa: E402
-from nbsdmpc.models import make_model  # noqa: E402
-from nbsdmpc.ocp import LocalOCP  # noqa: E402
-from nbsdmpc.planning import make_planner  # noqa: E402
-from nbsdmpc.closed_loop import simulate  # noqa: E402
+from nbsdmpc.io import rundir
+from nbsdmpc.models import make_model
+from nbsdmpc.ocp.gn_sqp import GaussNewtonSQP
+from nbsdmpc.ocp.local import LocalOCP
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 
 def record(n: int, steps: int):

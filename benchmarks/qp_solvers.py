@@ -10,16 +10,12 @@ failed solves. Times depend on the machine's load: run it on an otherwise idle m
 from __future__ import annotations
 
 import argparse
-import sys
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nbsdmpc import scenario
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 
 def measure(planner: str, agents: int, steps: int, **options) -> str:

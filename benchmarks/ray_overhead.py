@@ -13,17 +13,14 @@ printed too.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from nbsdmpc import rundir, scenario
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.io import rundir
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 
 def measure(sc, steps: int, **options):
@@ -35,8 +32,8 @@ def measure(sc, steps: int, **options):
 
 def round_trip_ms(sc, calls: int = 200, **options) -> float:
     """Median wall time of executor.solve([]): one message to every worker and back, no solve."""
-    from nbsdmpc.fleet import Fleet, LocalSettings
-    from nbsdmpc.reference import build
+    from nbsdmpc.planners.fleet import Fleet, LocalSettings
+    from nbsdmpc.problem.reference import build
 
     fleet = Fleet(sc, build(sc), LocalSettings(**options))
     try:

@@ -3,8 +3,8 @@
     python examples/env_loop.py
 """
 
-from nbsdmpc.env import parallel_env
-from nbsdmpc.policies import NBSPolicy
+from nbsdmpc.sim.env import parallel_env
+from nbsdmpc.sim.policies import NBSPolicy
 
 
 def main() -> None:

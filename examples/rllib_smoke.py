@@ -9,7 +9,7 @@ from ray.rllib.algorithms.ppo import PPOConfig
 from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 from ray.tune.registry import register_env
 
-from nbsdmpc.env import parallel_env
+from nbsdmpc.sim.env import parallel_env
 
 register_env("nbsdmpc_formation", lambda config: ParallelPettingZooEnv(parallel_env(n_agents=3, max_cycles=50)))
 config = (

@@ -19,9 +19,9 @@ from typing import TYPE_CHECKING
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:
-    from .closed_loop import Result
-    from .planning import Planner
-    from .scenario import Scenario
+    from nbsdmpc.planners.base import Planner
+    from nbsdmpc.problem.scenario import Scenario
+    from nbsdmpc.sim.closed_loop import Result
 
 __all__ = ["__version__", "compare", "load_scenario", "simulate"]
 
@@ -29,7 +29,7 @@ __all__ = ["__version__", "compare", "load_scenario", "simulate"]
 def load_scenario(name_or_path: str | os.PathLike, n_agents: int | None = None, seed: int | None = None) -> Scenario:
     """A built-in scenario by name (`nbsdmpc scenarios` lists them) or a scenario file, optionally with
     another fleet size or seed; InputError naming the file and key when it is malformed."""
-    from .scenario import load
+    from nbsdmpc.problem.scenario import load
     return load(name_or_path, n_agents=n_agents, seed=seed)
 
 
@@ -38,8 +38,8 @@ def simulate(scenario: Scenario | str, planner: str | Planner = "nbs", steps: in
     """Fly `planner` (a registered name, with `settings` overriding its [planner.<name>] table, or a
     Planner object) in closed loop for the scenario's duration or `steps` control steps. The Result holds
     the trajectories, `metrics` and `safety` (the continuous-time checker) and `write(dir)`."""
-    from .closed_loop import simulate as run
-    from .planning import make_planner
+    from nbsdmpc.planners.base import make_planner
+    from nbsdmpc.sim.closed_loop import simulate as run
     if isinstance(scenario, (str, os.PathLike)):
         scenario = load_scenario(scenario)
     if isinstance(planner, str):
@@ -56,7 +56,7 @@ def compare(scenario: Scenario | str, planners: tuple[str, ...] = ("nbs", "centr
     every planner by name. `settings` go to every planner (e.g. workers=1)."""
     from pathlib import Path
 
-    from .report import compare as run
+    from nbsdmpc.studies.compare import compare as run
     if isinstance(scenario, (str, os.PathLike)):
         scenario = load_scenario(scenario)
     out = Path("reports") / scenario.name if out is None else Path(out)

@@ -10,7 +10,7 @@ import signal
 import sys
 from pathlib import Path
 
-from .errors import InputError, did_you_mean
+from nbsdmpc.errors import InputError, did_you_mean
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 DEFAULT_PLANNER = "nbs"
@@ -81,14 +81,14 @@ def _limits(text: str) -> dict[str, float]:
 
 
 def _mode(text: str) -> str:
-    from .bargaining import MODES
+    from nbsdmpc.planners.nbs import MODES
     if text not in MODES:
         raise argparse.ArgumentTypeError(f"expected one of {', '.join(MODES)}, got {text!r}")
     return text
 
 
 def _rule(text: str) -> str:
-    from .bargaining import RULES
+    from nbsdmpc.planners.nbs import RULES
     if text not in RULES:
         raise argparse.ArgumentTypeError(f"expected one of {', '.join(RULES)}, got {text!r}")
     return text
@@ -114,7 +114,7 @@ def _sizes(text: str) -> tuple[int, ...]:
 
 
 def _executor_arguments(parser: argparse.ArgumentParser) -> None:
-    """--executor and --address of run and compare: where the local solves run (nbsdmpc.parallel)."""
+    """--executor and --address of run and compare: where the local solves run (nbsdmpc.ocp.parallel)."""
     parser.add_argument("--executor", choices=("local", "ray"),
                         help="local (default: processes of this machine) or ray (--workers Ray actors, 0 = one per CPU)")
     parser.add_argument("--address", help="with --executor ray: the Ray cluster's HOST:PORT (default: start a local Ray)")
@@ -252,9 +252,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def cmd_run(args) -> int:
-    from . import rundir, scenario
-    from .planning import make_planner
-    from .closed_loop import simulate
+    from nbsdmpc.io import rundir
+    from nbsdmpc.planners.base import make_planner
+    from nbsdmpc.problem import scenario
+    from nbsdmpc.sim.closed_loop import simulate
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
     planner = make_planner(args.planner, **_executor_options(args))
@@ -272,8 +273,9 @@ def cmd_run(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from . import report, scenario
-    from .planning import planner_names
+    from nbsdmpc.planners.base import planner_names
+    from nbsdmpc.problem import scenario
+    from nbsdmpc.studies import compare as report
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
     planners = [p.strip() for p in args.planners.split(",") if p.strip()]
@@ -300,7 +302,8 @@ def cmd_compare(args) -> int:
 
 
 def cmd_convergence(args) -> int:
-    from . import convergence, scenario
+    from nbsdmpc.problem import scenario
+    from nbsdmpc.studies import convergence
 
     sc = scenario.load(args.scenario, seed=args.seed)
     agents = args.agents or (sc.n_agents,)
@@ -322,8 +325,8 @@ def cmd_convergence(args) -> int:
 
 
 def cmd_sweep(args) -> int:
-    from . import scenario
-    from .sweep import SweepConfig, sweep
+    from nbsdmpc.problem import scenario
+    from nbsdmpc.studies.sweep import SweepConfig, sweep
 
     agents = args.agents or (scenario.load(args.scenario, seed=args.seed).n_agents,)
     name = Path(args.scenario).stem
@@ -340,7 +343,7 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_table1(args) -> int:
-    from .table1 import FAMILY, VARIANTS, Table1Config, run
+    from nbsdmpc.studies.table1 import FAMILY, VARIANTS, Table1Config, run
 
     config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
                           args.central_max_agents, args.jitter, args.steps, args.workers, args.out)
@@ -362,7 +365,7 @@ def _resumable(study, holds: str) -> bool:
 
 
 def cmd_check(args) -> int:
-    from .safety import check_run
+    from nbsdmpc.check.safety import check_run
 
     if not (args.run_dir / "trajectory.csv").is_file() or not (args.run_dir / "run.json").is_file():
         raise InputError(f"{args.run_dir}: not a run directory; expected run.json and trajectory.csv in it")
@@ -380,7 +383,7 @@ def cmd_check(args) -> int:
 
 
 def cmd_bench(args) -> int:
-    from .bench import BenchSettings, bench, parse_agents
+    from nbsdmpc.studies.bench import BenchSettings, bench, parse_agents
 
     agents = parse_agents(args.agents, "--agents")
     ray_agents = () if args.ray_agents == "none" else (parse_agents(args.ray_agents, "--ray-agents") if args.ray_agents
@@ -401,7 +404,7 @@ def cmd_bench(args) -> int:
 
 
 def cmd_animate(args) -> int:
-    from .animate import animate
+    from nbsdmpc.viz.animate import animate
 
     options = {k: v for k, v in (("max_frames", args.max_frames), ("fps", args.fps)) if v is not None}
     result = animate(args.run_dir, args.out, **options)
@@ -411,7 +414,7 @@ def cmd_animate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import export
+    from nbsdmpc.io.export import export
 
     r = export(args.run_dir, args.format, args.out, area=args.area, d_safe=args.d_safe, force=args.force,
                tolerance=args.tolerance, split=args.split, limits=args.limits)
@@ -428,7 +431,7 @@ def cmd_export(args) -> int:
 
 
 def cmd_scenarios(args) -> int:
-    from .scenario import builtin_names, load
+    from nbsdmpc.problem.scenario import builtin_names, load
 
     for name in builtin_names():
         sc = load(name)
@@ -461,7 +464,7 @@ def _stoppable(*signals: int):
 
 def _interrupt(signum, frame):
     """Stop the run: the flag ends the loop even when a solver swallows the KeyboardInterrupt (CasADi does)."""
-    from .closed_loop import request_stop
+    from nbsdmpc.sim.closed_loop import request_stop
     request_stop()
     raise KeyboardInterrupt
 

@@ -11,8 +11,8 @@ import pytest
 from matplotlib import animation
 from PIL import Image
 
-from nbsdmpc.animate import animate, frame_indices, nearest_distances
 from nbsdmpc.cli import main
+from nbsdmpc.viz.animate import animate, frame_indices, nearest_distances
 
 from .conftest import TINY_UNICYCLE, write
 
@@ -93,7 +93,7 @@ def test_compare_animate_links_one_gif_per_planner(tmp_path):
 
 def test_the_flat_view_follows_the_show():
     """Top view for a show spread horizontally, front (x-z) view for one drawn in a vertical plane."""
-    from nbsdmpc.animate import flat_view
+    from nbsdmpc.viz.animate import flat_view
 
     rng = np.random.default_rng(0)
     vertical = np.zeros((5, 10, 3))

@@ -1,4 +1,4 @@
-"""Tests for nbsdmpc.assignment: optimality of Hungarian, fixed points of swap, errors."""
+"""Tests for nbsdmpc.problem.assignment: optimality of Hungarian, fixed points of swap, errors."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from nbsdmpc.assignment import METHODS, _check_shapes, assign, swap, swap_fixed_point, total_distance
 from nbsdmpc.errors import InputError
+from nbsdmpc.problem.assignment import METHODS, _check_shapes, assign, swap, swap_fixed_point, total_distance
 
 
 def cost(starts: np.ndarray, targets: np.ndarray, perm) -> float:

@@ -13,10 +13,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nbsdmpc import reference, scenario
 from nbsdmpc.cli import main
-from nbsdmpc.env import FormationEnv
 from nbsdmpc.errors import InputError
+from nbsdmpc.problem import reference, scenario
+from nbsdmpc.sim.env import FormationEnv
 
 CORPUS = sorted((Path(__file__).parent / "data" / "bad_scenarios").glob("*.toml"))
 

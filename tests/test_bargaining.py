@@ -8,12 +8,12 @@ import tomllib
 import numpy as np
 import pytest
 
-from nbsdmpc import scenario
-from nbsdmpc.bargaining import COLUMNS
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
-from nbsdmpc.planning import make_planner
-from nbsdmpc.reference import build
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.planners.nbs import COLUMNS
+from nbsdmpc.problem import scenario
+from nbsdmpc.problem.reference import build
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 
@@ -109,7 +109,7 @@ def test_formation_term_pulls_toward_the_reference_offset():
     """One local NLP: reference at the origin, a neighbour at (10, 0) that should be 5 m away: with q_f > 0
     the plan moves toward x = 5, without it the drone stays on its reference."""
     from nbsdmpc.models import make_model
-    from nbsdmpc.ocp import LocalOCP, LocalProblem, OCPShape
+    from nbsdmpc.ocp.local import LocalOCP, LocalProblem, OCPShape
 
     model = make_model("double_integrator", 0.2, {})
     H = 10
@@ -129,7 +129,7 @@ def test_formation_term_pulls_toward_the_reference_offset():
 
 
 def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp_path):
-    from nbsdmpc.safety import check_run
+    from nbsdmpc.check.safety import check_run
     results = {}
     for name, extra in (("nbs", []), ("blind", ["max_neighbors = 0", 'collision = "penalty"'])):
         text = TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n" + "\n".join(extra) + "\n"
@@ -141,8 +141,8 @@ def test_head_on_nbs_avoids_the_collision_that_ignoring_the_neighbour_causes(tmp
 
 
 def test_sigma_updates_follow_their_formulas():
-    from nbsdmpc.bargaining import BargainingSettings, NBSDMPC
-    from nbsdmpc.fleet import LocalSettings
+    from nbsdmpc.planners.fleet import LocalSettings
+    from nbsdmpc.planners.nbs import BargainingSettings, NBSDMPC
 
     planner = NBSDMPC()
     planner.settings = LocalSettings(sigma=0.01)

@@ -5,9 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from nbsdmpc.bench import ABLATIONS, BenchSettings, bench, parse_agents, ray_installed, scaled_show, scaling_exponent
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
+from nbsdmpc.studies.bench import ABLATIONS, BenchSettings, bench, parse_agents, ray_installed, scaled_show, scaling_exponent
 
 
 def test_scaled_show_keeps_slot_spacing_and_speed():
@@ -49,7 +49,7 @@ def test_bench_writes_report_with_measured_rows(tmp_path):
 
 
 def test_antipodal_swap_starts_two_safety_distances_apart():
-    from nbsdmpc.bench import antipodal_swap
+    from nbsdmpc.studies.bench import antipodal_swap
     for n in (20, 100):
         sc = antipodal_swap(n)
         gaps = np.linalg.norm(sc.starts - np.roll(sc.starts, 1, axis=0), axis=1)
@@ -76,7 +76,7 @@ def test_bad_agent_lists_are_input_errors(capsys, tmp_path):
 def test_interrupted_bench_keeps_finished_runs(tmp_path, monkeypatch):
     import dataclasses
 
-    from nbsdmpc import bench as bench_mod
+    from nbsdmpc.studies import bench as bench_mod
 
     real, calls = bench_mod.simulate, []
 

@@ -6,7 +6,7 @@ runs with their figures are in reports/safety/ (python reports/safety/make_repor
 import pytest
 
 from nbsdmpc.cli import main
-from nbsdmpc.scenario import builtin_names
+from nbsdmpc.problem.scenario import builtin_names
 
 QUICK = {"seed000_square_obstacles", "seed000_triangle_dynamic"}
 

@@ -5,10 +5,10 @@ import json
 import casadi as ca
 import numpy as np
 
-from nbsdmpc import scenario
 from nbsdmpc.cli import main
-from nbsdmpc.planning import make_planner
-from nbsdmpc.reference import build
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.problem.reference import build
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 
@@ -102,7 +102,7 @@ def test_reports_say_what_ran_and_explain_counted_failures(tmp_path):
     """A fleet size other than the file's is said beside the file's description, and a report's reading
     explains the solver failures its table counts."""
     import nbsdmpc
-    from nbsdmpc.report import _reading
+    from nbsdmpc.studies.compare import _reading
 
     sc = nbsdmpc.load_scenario("antipodal_circle", n_agents=8)
     assert sc.description.endswith("(here with N = 8 drones instead of the file's 20)")

@@ -4,10 +4,12 @@ import csv
 
 import numpy as np
 
-from nbsdmpc import convergence, nash, scenario
 from nbsdmpc.cli import main
-from nbsdmpc.convergence import RecordingNBS, pick_sensitivity_agents
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.planners import nash
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
+from nbsdmpc.studies import convergence
+from nbsdmpc.studies.convergence import RecordingNBS, pick_sensitivity_agents
 
 from .conftest import TINY_UNICYCLE, write
 
@@ -137,8 +139,8 @@ def test_iterations_per_step_are_counted_from_the_log():
     at 0..1 once, and G's rises are counted where G went up."""
     from types import SimpleNamespace
 
-    from nbsdmpc.bargaining import COLUMNS
-    from nbsdmpc.convergence import step_rows
+    from nbsdmpc.planners.nbs import COLUMNS
+    from nbsdmpc.studies.convergence import step_rows
 
     rows = []
     for k, G in ((0, [10.0, 8.0, 9.0, 7.0]), (1, [5.0, 5.0])):

@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 
 from baselines.scp import SCPSettings, transition
-from nbsdmpc import cli, reference, scenario
-from nbsdmpc.assignment import hungarian, swap
+from nbsdmpc import cli
 from nbsdmpc.errors import InputError
-from nbsdmpc.sweep import SweepConfig, read_rows, sweep
+from nbsdmpc.problem import reference, scenario
+from nbsdmpc.problem.assignment import hungarian, swap
+from nbsdmpc.studies.sweep import SweepConfig, read_rows, sweep
 from tests.conftest import TINY_DI, write
 
 STUDY = "reports/density_assignment/density_transition.toml"

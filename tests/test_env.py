@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 from pettingzoo.test import api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test
 
-import nbsdmpc.env as env_module
-from nbsdmpc import scenario
-from nbsdmpc.env import FormationEnv, env, parallel_env
+import nbsdmpc.sim.env as env_module
 from nbsdmpc.errors import InputError
-from nbsdmpc.planning import make_planner
-from nbsdmpc.policies import DecentralizedPolicy, NBSPolicy
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
+from nbsdmpc.sim.env import FormationEnv, env, parallel_env
+from nbsdmpc.sim.policies import DecentralizedPolicy, NBSPolicy
 
 from .conftest import TINY_UNICYCLE, write
 
@@ -137,7 +137,7 @@ class _Steady:
         self.n = scenario.n_agents
 
     def step(self, k, states, u_prev):
-        from nbsdmpc.planning import StepInfo
+        from nbsdmpc.planners.base import StepInfo
         return np.tile(self.u, (self.n, 1)), StepInfo(0.0, np.zeros(self.n), 0, np.zeros((self.n, 1, 3)))
 
     def close(self):

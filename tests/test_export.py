@@ -13,7 +13,7 @@ import pytest
 from numpy.polynomial import polynomial as P
 
 from nbsdmpc.cli import main
-from nbsdmpc.export import (
+from nbsdmpc.io.export import (
     CRAZYSWARM_COLUMNS,
     DEFAULT_TOLERANCE,
     FIRMWARE_PIECES,
@@ -22,8 +22,8 @@ from nbsdmpc.export import (
     fit_area,
     export,
 )
-from nbsdmpc.safety import read_run_spec
-from nbsdmpc.trajectory import read_csv
+from nbsdmpc.check.safety import read_run_spec
+from nbsdmpc.io.trajectory import read_csv
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 
@@ -284,7 +284,7 @@ def test_skybrush_limits_are_checked_before_writing(run_dir, tmp_path, capsys):
     """Skybrush Studio's default limits (3 m apart, 8 m/s horizontal, 2 m/s vertical, 4 m/s^2, 150 m): a show
     that breaks one is exit 2 naming the limit, the drones and the time, nothing written; --limits for the
     drones that fly it, or --force (warnings, recorded in the manifest)."""
-    from nbsdmpc.export import SKYBRUSH_LIMITS, limit_violations
+    from nbsdmpc.io.export import SKYBRUSH_LIMITS, limit_violations
 
     traj = read_csv(run_dir / "trajectory.csv")
     broken = limit_violations(traj.t, traj.positions, traj.velocities, SKYBRUSH_LIMITS)
@@ -307,7 +307,7 @@ def test_skybrush_limits_are_checked_before_writing(run_dir, tmp_path, capsys):
 
 
 def test_limit_violations_name_the_worst_breach():
-    from nbsdmpc.export import SKYBRUSH_LIMITS, limit_violations
+    from nbsdmpc.io.export import SKYBRUSH_LIMITS, limit_violations
 
     t = np.arange(4) * 0.5
     p = np.zeros((4, 3, 3))

@@ -11,7 +11,7 @@ import pytest
 import nbsdmpc
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
-from nbsdmpc.planning import make_planner
+from nbsdmpc.planners.base import make_planner
 
 from .conftest import TINY_UNICYCLE, write
 

@@ -1,4 +1,4 @@
-"""The Gauss-Newton SQP local solver (nbsdmpc/gn_sqp.py) against Ipopt on the same NLP, its warm start,
+"""The Gauss-Newton SQP local solver (nbsdmpc/ocp/gn_sqp.py) against Ipopt on the same NLP, its warm start,
 the sum-of-squares form of the costs it relies on, and closed-loop NBS-DMPC runs that use it."""
 
 from dataclasses import replace
@@ -7,11 +7,11 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from nbsdmpc.check.safety import check_run
 from nbsdmpc.cli import main
-from nbsdmpc.gn_sqp import GaussNewtonSQP
 from nbsdmpc.models import make_model
-from nbsdmpc.ocp import LocalOCP, LocalProblem, OCPShape, formulate
-from nbsdmpc.safety import check_run
+from nbsdmpc.ocp.gn_sqp import GaussNewtonSQP
+from nbsdmpc.ocp.local import LocalOCP, LocalProblem, OCPShape, formulate
 from tests.conftest import TINY_DI, TINY_UNICYCLE, write
 
 H = 20
@@ -213,7 +213,7 @@ def test_bad_solver_settings_are_one_line_input_errors(tmp_path, capsys):
 
 
 def test_codegen_without_a_compiler_is_an_input_error(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("nbsdmpc.fleet.compiler", lambda: None)
+    monkeypatch.setattr("nbsdmpc.planners.fleet.compiler", lambda: None)
     path = write(tmp_path, TINY_UNICYCLE + '\n[planner.nbs]\nsolver = "gn-sqp"\ncodegen = true\n')
     assert main(["run", str(path), "--out", str(tmp_path / "out"), "--steps", "1"]) == 2
     err = capsys.readouterr().err.strip()
@@ -223,19 +223,19 @@ def test_codegen_without_a_compiler_is_an_input_error(tmp_path, capsys, monkeypa
 def test_codegen_auto_compiles_long_runs_only(monkeypatch):
     """codegen = "auto" compiles from AUTO_CODEGEN_DRONE_STEPS drone-steps when a compiler exists; on / off /
     true / false choose outright; Ipopt never compiles."""
-    from nbsdmpc.bench import antipodal_swap
-    from nbsdmpc.fleet import AUTO_CODEGEN_DRONE_STEPS, LocalSettings, compiles
-    from nbsdmpc.scenario import load
+    from nbsdmpc.planners.fleet import AUTO_CODEGEN_DRONE_STEPS, LocalSettings, compiles
+    from nbsdmpc.problem.scenario import load
+    from nbsdmpc.studies.bench import antipodal_swap
 
     short, long = load("antipodal_circle", n_agents=4), antipodal_swap(100)
     assert 4 * round(short.duration / short.dt) < AUTO_CODEGEN_DRONE_STEPS <= 100 * round(long.duration / long.dt)
-    monkeypatch.setattr("nbsdmpc.gn_sqp.shutil.which", lambda name: "/usr/bin/cc")
+    monkeypatch.setattr("nbsdmpc.ocp.gn_sqp.shutil.which", lambda name: "/usr/bin/cc")
     settings = LocalSettings.from_table({}, "planner.nbs")[0]
     assert settings.codegen == "auto" and not compiles(settings, short) and compiles(settings, long)
     for table, expected in (({"codegen": True}, True), ({"codegen": "on"}, True), ({"codegen": False}, False),
                             ({"codegen": "off"}, False), ({"solver": "ipopt"}, False)):
         assert compiles(LocalSettings.from_table(table, "planner.nbs")[0], short) is expected, table
-    monkeypatch.setattr("nbsdmpc.gn_sqp.shutil.which", lambda name: None)
+    monkeypatch.setattr("nbsdmpc.ocp.gn_sqp.shutil.which", lambda name: None)
     assert not compiles(settings, long)  # no compiler: the virtual machine
 
 
@@ -260,7 +260,7 @@ def test_temporal_term_is_the_squared_time_gap_to_the_reference():
     """The temporal-alignment term (seed 003) of a plan against its hand-computed value: beta times the sum over
     the horizon of ((|p - waypoint| - |p_ref - waypoint|) / v_ref)^2, so a plan ahead of its reference pays for
     its lead as much as one behind it pays for its lag."""
-    from nbsdmpc.ocp import LocalCosts
+    from nbsdmpc.ocp.local import LocalCosts
 
     model = make_model("unicycle", 0.1, {})
     beta, v_ref = 2.0, 5.0
@@ -285,7 +285,7 @@ def test_stall_rule_measures_the_plans_own_motion_against_the_gap():
     own inputs less than 5 % of that gap over the horizon (the wind's carry H dt drift is not its own)."""
     from types import SimpleNamespace
 
-    from nbsdmpc.ocp import WarmStartedOCP
+    from nbsdmpc.ocp.local import WarmStartedOCP
 
     solver = SimpleNamespace(shape=SimpleNamespace(d_safe=5.0, horizon=20), model=SimpleNamespace(dt=0.1))
     ref = np.zeros((20, 3))
@@ -306,7 +306,7 @@ def test_initial_guess_starts_from_the_committed_plan_with_zero_or_shifted_multi
     solution (or for a solver that keeps none), else the last ones shifted (bounds) and reused (rows)."""
     from types import SimpleNamespace
 
-    from nbsdmpc.ocp import WarmStartedOCP, _shift_duals
+    from nbsdmpc.ocp.local import WarmStartedOCP, _shift_duals
 
     model = make_model("double_integrator", 0.2, {})
     H, nw, ng = 3, 4 * 6 + 3 * 3, 5
@@ -340,7 +340,7 @@ def test_ipopt_resolves_its_own_solution_in_a_few_iterations():
 def test_connectivity_term_is_the_squared_excess_over_d_com():
     """keep_connected: a drone held at the origin with a neighbour 70 m away (d_com 60 m) pays
     sum_h (70 - 60)^2 in P, and nothing for a neighbour it need not stay near (connect_mask 0)."""
-    from nbsdmpc.ocp import LocalCosts
+    from nbsdmpc.ocp.local import LocalCosts
 
     model = make_model("unicycle", 0.1, {})
     shape = unicycle_shape(keep_connected=True)
@@ -357,7 +357,7 @@ def test_connectivity_term_is_the_squared_excess_over_d_com():
 def test_temporal_term_is_finite_where_the_reference_reaches_its_waypoint():
     """At the last step the reference sits on its waypoint (distance 0): the term stays finite and equals
     beta (|p - waypoint| / v_ref)^2 there (the 1e-9 under the root keeps it and its gradient defined)."""
-    from nbsdmpc.ocp import LocalCosts
+    from nbsdmpc.ocp.local import LocalCosts
 
     model = make_model("unicycle", 0.1, {})
     ref = line([0.0, 0.0, 100.0], [10.0, 0.0, 100.0], H)

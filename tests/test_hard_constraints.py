@@ -1,4 +1,4 @@
-"""Hard, recursively feasible collision constraints (nbsdmpc/separation.py): the planes' geometric
+"""Hard, recursively feasible collision constraints (nbsdmpc/ocp/separation.py): the planes' geometric
 argument as a property test, recorded closed-loop runs in which every committed plan is feasible for the
 local problem it seeds, withheld plans, the penalty ablation, and bad input. Every solve is real."""
 
@@ -11,14 +11,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from nbsdmpc import rundir, scenario
+from nbsdmpc.check.safety import check_run
 from nbsdmpc.cli import main
+from nbsdmpc.io import rundir
 from nbsdmpc.models import make_model
-from nbsdmpc.ocp import LocalSolution, OCPShape, formulate
-from nbsdmpc.planning import make_planner
-from nbsdmpc.safety import check_run
-from nbsdmpc.separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.ocp.local import LocalSolution, OCPShape, formulate
+from nbsdmpc.ocp.separation import TOLERANCE_M, Planes, chord_deviation, clearance, obstacle_planes, planes, scaling
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 from .conftest import TINY_DI, write
 
@@ -621,8 +622,8 @@ def test_unknown_collision_rule_is_rejected(tmp_path, capsys, planner):
 # ---------------------------------------------------------------- the safety guard of Fleet.accept
 
 def test_accept_rejects_a_plan_that_crosses_a_plane_and_flies_the_committed_plan(tmp_path):
-    from nbsdmpc import reference
-    from nbsdmpc.fleet import Fleet, LocalSettings
+    from nbsdmpc.planners.fleet import Fleet, LocalSettings
+    from nbsdmpc.problem import reference
 
     sc = scenario.load(write(tmp_path, unicycle_swap(n=2, radius=6.0)))
     fleet = Fleet(sc, reference.build(sc), LocalSettings(workers=1))
@@ -685,7 +686,7 @@ def test_planes_reach_more_drones_than_the_penalty_and_the_guard_rarely_refuses(
 
 
 def test_within_reach_caps_the_pull_of_a_reference_that_ran_ahead():
-    from nbsdmpc.fleet import within_reach
+    from nbsdmpc.planners.fleet import within_reach
 
     here = np.array([[0.0, 0.0, 10.0], [5.0, 0.0, 10.0]])
     refs = np.array([[[30.0, 40.0, 10.0], [6.0, 0.0, 10.0]]] * 3)  # (H, N, 3): 50 m and 1 m ahead
@@ -746,7 +747,7 @@ def test_plans_on_their_side_of_an_obstacle_plane_keep_clear_of_it_between_sampl
 
 
 def test_central_plans_dropped_drones_as_the_braking_they_fly(tmp_path):
-    from nbsdmpc.faults import braking
+    from nbsdmpc.problem.faults import braking
 
     text = unicycle_swap(n=4, show_at=2.0) + "[faults]\ndropout = [{ agent = 1, at = 0.3 }]\n"
     sc = scenario.load(write(tmp_path, text))
@@ -787,8 +788,8 @@ def test_the_workspace_holds_between_samples_and_a_drone_at_its_edge_keeps_a_fea
 def test_ranked_neighbours_are_the_closest_predicted_paths_within_d_com(tmp_path):
     """Fleet.ranked (all pairs at once) against its definition, drone by drone: the drones within d_com,
     closest predicted path first, ties to the lower index."""
-    from nbsdmpc import reference
-    from nbsdmpc.fleet import Fleet, LocalSettings
+    from nbsdmpc.planners.fleet import Fleet, LocalSettings
+    from nbsdmpc.problem import reference
 
     sc = scenario.load(write(tmp_path, unicycle_swap(n=12, radius=20.0)))
     fleet = Fleet(sc, reference.build(sc), LocalSettings(workers=1))
@@ -814,7 +815,7 @@ def test_plane_rows_are_reused_only_for_the_same_planes_and_start():
     its arrays in place afterwards."""
     from dataclasses import replace
 
-    from nbsdmpc.gn_sqp import PlaneRows
+    from nbsdmpc.ocp.gn_sqp import PlaneRows
     from tests.test_gn_sqp import problem, unicycle_shape
 
     model = make_model("unicycle", 0.1, {})

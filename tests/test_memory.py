@@ -1,4 +1,4 @@
-"""Peak memory of a process tree (nbsdmpc.memory): children are found and counted, shared pages once."""
+"""Peak memory of a process tree (nbsdmpc.studies.memory): children are found and counted, shared pages once."""
 
 import os
 import subprocess
@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from nbsdmpc.memory import PROC, PeakMemory, descendants, tree_pss_mb
+from nbsdmpc.studies.memory import PROC, PeakMemory, descendants, tree_pss_mb
 
 pytestmark = pytest.mark.skipif(not (PROC / "self" / "smaps_rollup").exists(), reason="needs Linux /proc PSS")
 

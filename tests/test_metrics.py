@@ -7,9 +7,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from nbsdmpc import bargaining, metrics, scenario
-from nbsdmpc.closed_loop import Result
-from nbsdmpc.planning import StepInfo
+from nbsdmpc.check import metrics
+from nbsdmpc.planners import nbs as bargaining
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import Result
 
 from .conftest import TINY_UNICYCLE, write
 

@@ -1,4 +1,4 @@
-"""Tests for nbsdmpc.patterns: slot counts, spacing, transforms and the InputError messages."""
+"""Tests for nbsdmpc.problem.patterns: slot counts, spacing, transforms and the InputError messages."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from nbsdmpc.errors import InputError
-from nbsdmpc.patterns import PATTERNS, formation_radius, glyph_contours, min_spacing, resample_polyline, slots
+from nbsdmpc.problem.patterns import PATTERNS, formation_radius, glyph_contours, min_spacing, resample_polyline, slots
 
 CENTER = (0.0, 0.0, 20.0)
 D_SAFE = 1.0
@@ -233,7 +233,7 @@ def test_random_that_cannot_fit() -> None:
 
 def test_random_downwash_makes_the_separation_ellipsoidal():
     import numpy as np
-    from nbsdmpc.patterns import slots
+    from nbsdmpc.problem.patterns import slots
     pts = slots("random", 40, {"separation": 0.75, "downwash": 2.0}, rng=np.random.default_rng(0),
                 center=[0, 0, 2.5], workspace_min=[-2.5, -2.5, 0], workspace_max=[2.5, 2.5, 5], d_safe=0.35)
     scaled = pts / np.array([1.0, 1.0, 2.0])
@@ -346,7 +346,7 @@ def test_points_csv_errors(tmp_path) -> None:
 
 
 def test_show_patterns_in_a_scenario_file(tmp_path) -> None:
-    from nbsdmpc import scenario
+    from nbsdmpc.problem import scenario
 
     from .conftest import TINY_DI
 
@@ -367,7 +367,7 @@ def test_show_patterns_in_a_scenario_file(tmp_path) -> None:
 
 
 def test_hello_text_scenario_spells_two_words() -> None:
-    from nbsdmpc import scenario
+    from nbsdmpc.problem import scenario
 
     sc = scenario.load("hello_text")
     assert [f.pattern for f in sc.show] == ["text", "text"]
@@ -377,7 +377,7 @@ def test_hello_text_scenario_spells_two_words() -> None:
 
 
 def test_a_spinning_globe_revolves_in_a_scenario(tmp_path) -> None:
-    from nbsdmpc import reference, scenario
+    from nbsdmpc.problem import reference, scenario
 
     from .conftest import TINY_DI
 

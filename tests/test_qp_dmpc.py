@@ -7,11 +7,12 @@ import pytest
 
 from baselines.bvc import BVC
 from baselines.qp_dmpc import QPDMPC, Prediction
-from nbsdmpc import reference, rundir, scenario
 from nbsdmpc.errors import InputError
-from nbsdmpc.ocp import LocalSolution
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import initial_conditions, simulate
+from nbsdmpc.io import rundir
+from nbsdmpc.ocp.local import LocalSolution
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import reference, scenario
+from nbsdmpc.sim.closed_loop import initial_conditions, simulate
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 

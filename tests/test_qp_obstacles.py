@@ -7,10 +7,11 @@ import pytest
 
 from baselines.bvc import BVC
 from baselines.qp_dmpc import QPDMPC, QPProblem
-from nbsdmpc import reference, rundir, scenario
-from nbsdmpc.fleet import obstacle_tracks
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import initial_conditions, simulate
+from nbsdmpc.io import rundir
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.planners.fleet import obstacle_tracks
+from nbsdmpc.problem import reference, scenario
+from nbsdmpc.sim.closed_loop import initial_conditions, simulate
 
 from .conftest import TINY_DI, write
 

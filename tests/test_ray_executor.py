@@ -8,12 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from nbsdmpc import scenario
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
-from nbsdmpc.parallel import RayExecutor, SolverSpec, make_executor, start_ray
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.ocp.parallel import RayExecutor, SolverSpec, make_executor, start_ray
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 from .conftest import write
 from .test_bargaining import CROSSING
@@ -105,8 +105,8 @@ def test_cli_run_on_ray_writes_a_run(tmp_path, ray_session):
 
 def _spec(sc) -> SolverSpec:
     """The local OCP recipe of scenario `sc` as the fleet builds it."""
-    from nbsdmpc.fleet import Fleet, LocalSettings
-    from nbsdmpc.reference import build
+    from nbsdmpc.planners.fleet import Fleet, LocalSettings
+    from nbsdmpc.problem.reference import build
 
     fleet = Fleet(sc, build(sc), LocalSettings(workers=1))
     try:

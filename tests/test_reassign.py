@@ -4,11 +4,11 @@ every later keyframe, one drone per slot of the pattern for their number; off, t
 import numpy as np
 import pytest
 
-from nbsdmpc import reference, scenario
+from nbsdmpc.check.metrics import mission_time, tracking_errors
 from nbsdmpc.errors import InputError
-from nbsdmpc.metrics import mission_time, tracking_errors
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import reference, scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 from .conftest import write
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from nbsdmpc import reference, scenario
+from nbsdmpc.problem import reference, scenario
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 

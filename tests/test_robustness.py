@@ -12,16 +12,17 @@ import time
 import numpy as np
 import pytest
 
-from nbsdmpc import rundir, scenario
-from nbsdmpc.disturbance import Wind, WindField
-from nbsdmpc.faults import Faults, Links
-from nbsdmpc.gn_sqp import GaussNewtonSQP
+from nbsdmpc.check.safety import check_run, interval_positions
+from nbsdmpc.io import rundir
+from nbsdmpc.io.trajectory import read_csv
 from nbsdmpc.models import make_model
-from nbsdmpc.ocp import LocalOCP
-from nbsdmpc.planning import make_planner
-from nbsdmpc.safety import check_run, interval_positions
-from nbsdmpc.closed_loop import simulate
-from nbsdmpc.trajectory import read_csv
+from nbsdmpc.ocp.gn_sqp import GaussNewtonSQP
+from nbsdmpc.ocp.local import LocalOCP
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.problem.disturbance import Wind, WindField
+from nbsdmpc.problem.faults import Faults, Links
+from nbsdmpc.sim.closed_loop import simulate
 
 from .conftest import TINY_UNICYCLE, write
 
@@ -231,8 +232,8 @@ PATH_OBSTACLE = {"shape": "sphere", "center": [-2.0, 0.0, 1.5], "radius": 0.3, "
 
 
 def test_checker_finds_a_drone_hit_by_an_obstacle_on_its_path():
-    from nbsdmpc.safety import CheckSpec, check
-    from nbsdmpc.trajectory import Trajectory
+    from nbsdmpc.check.safety import CheckSpec, check
+    from nbsdmpc.io.trajectory import Trajectory
     t = np.arange(31) * 0.1
     positions = np.tile([0.0, 0.5, 1.5], (31, 1, 1))  # a drone hovering 0.5 m beside the path
     traj = Trajectory(t=t, positions=positions, velocities=np.zeros_like(positions),

@@ -5,12 +5,13 @@ import json
 import numpy as np
 import pytest
 
-from nbsdmpc import rundir, scenario
+from nbsdmpc.check.safety import check_run
 from nbsdmpc.cli import main
-from nbsdmpc.planning import make_planner
-from nbsdmpc.safety import check_run
-from nbsdmpc.closed_loop import simulate
-from nbsdmpc.trajectory import read_csv, write_csv
+from nbsdmpc.io import rundir
+from nbsdmpc.io.trajectory import read_csv, write_csv
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
+from nbsdmpc.check.safety import CheckSpec, Violation, check, check_run, interval_positions
 from nbsdmpc.errors import InputError
-from nbsdmpc.safety import CheckSpec, Violation, check, check_run, interval_positions
-from nbsdmpc.trajectory import Trajectory, read_csv, write_csv
+from nbsdmpc.io.trajectory import Trajectory, read_csv, write_csv
 
 BIG = 1e4
 DI_COLUMNS = ("ax", "ay", "az")

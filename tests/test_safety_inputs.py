@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nbsdmpc import safety
+from nbsdmpc.check import safety
+from nbsdmpc.check.safety import CheckSpec, Violation, check, check_run, interval_positions, run_spec
 from nbsdmpc.errors import InputError
-from nbsdmpc.safety import CheckSpec, Violation, check, check_run, interval_positions, run_spec
-from nbsdmpc.trajectory import Trajectory, write_csv
+from nbsdmpc.io.trajectory import Trajectory, write_csv
 
 from .test_safety import di_traj, spec
 

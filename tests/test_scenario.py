@@ -6,8 +6,8 @@ import sys
 import numpy as np
 import pytest
 
-from nbsdmpc import scenario
 from nbsdmpc.errors import InputError
+from nbsdmpc.problem import scenario
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 
@@ -85,8 +85,8 @@ def test_bad_input_is_one_clear_line(tmp_path, old, new, fragments):
     path = write(tmp_path, TINY_UNICYCLE.replace(old, new, 1))
     with pytest.raises(InputError) as err:
         sc = scenario.load(path)
-        from nbsdmpc.planning import make_planner  # planner tables are validated when the planner starts
-        from nbsdmpc.reference import build
+        from nbsdmpc.planners.base import make_planner  # planner tables are validated when the planner starts
+        from nbsdmpc.problem.reference import build
         make_planner("decentral").reset(sc, build(sc), np.random.default_rng(0))
     message = str(err.value)
     assert "\n" not in message and message.startswith(str(path))
@@ -134,7 +134,7 @@ def test_cli_bad_arguments(args, fragment, capsys):
 
 def test_scenarios_command_lists_every_builtin(capsys):
     from nbsdmpc.cli import main
-    from nbsdmpc.scenario import builtin_names, load
+    from nbsdmpc.problem.scenario import builtin_names, load
 
     assert main(["scenarios"]) == 0
     lines = capsys.readouterr().out.splitlines()
@@ -145,7 +145,7 @@ def test_scenarios_command_lists_every_builtin(capsys):
 
 
 def test_scaled_table_grows_lengths_workspace_and_leg_times_not_holds():
-    from nbsdmpc.scenario import scaled_table
+    from nbsdmpc.problem.scenario import scaled_table
 
     raw = {"duration": 50.0, "agents": {"count": 10, "start": {"pattern": "circle", "radius": 20.0}},
            "workspace": {"min": [-50.0, -40.0, 0.0], "max": [50.0, 40.0, 100.0]},
@@ -182,7 +182,7 @@ def test_start_jitter_is_drawn_from_the_seed_and_keeps_starts_apart(tmp_path):
 def test_a_scaled_show_keeps_its_settling_time_after_the_grown_legs_arrive():
     """crossing_flows' leg arrives at 28.1 s, not at its keyframe's 20 s (the reference's speed), so the
     file leaves 11.9 s after it; grown to N = 50 the leg arrives at 70.3 s and the run still leaves that."""
-    from nbsdmpc.reference import build
+    from nbsdmpc.problem.reference import build
 
     file = scenario.load("crossing_flows")
     tail = file.duration - build(file).final_arrival

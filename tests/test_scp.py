@@ -3,10 +3,11 @@
 import numpy as np
 import pytest
 
-from nbsdmpc import rundir, scenario
 from nbsdmpc.errors import InputError
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.io import rundir
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import simulate
 from tests.conftest import TINY_DI, TINY_UNICYCLE, write
 
 SQUARE = [[-1.5, 0.0, 1.5], [1.5, 0.0, 1.5], [0.0, -1.5, 1.5], [0.0, 1.5, 1.5]]

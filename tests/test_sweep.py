@@ -6,9 +6,9 @@ import sys
 import pytest
 
 from nbsdmpc import cli
-from nbsdmpc import sweep as sweep_mod
 from nbsdmpc.errors import InputError
-from nbsdmpc.sweep import TIME_COLUMNS, SweepConfig, sweep
+from nbsdmpc.studies import sweep as sweep_mod
+from nbsdmpc.studies.sweep import TIME_COLUMNS, SweepConfig, sweep
 from tests.conftest import TINY_UNICYCLE, write
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
-from nbsdmpc.table1 import TABLE_COLUMNS, Cell, Table1Config, load, run
+from nbsdmpc.studies.table1 import TABLE_COLUMNS, Cell, Table1Config, load, run
 
 
 def rows_of(path):
@@ -61,8 +61,8 @@ def test_bad_input_is_exit_2(tmp_path, capsys):
 def test_an_interrupted_run_is_no_result(monkeypatch):
     """Ctrl-C arriving during the third control step: the closed loop ends the run cleanly, and run_cell
     refuses to record the partial run as the cell's result (the study stops; a restart flies it again)."""
-    from nbsdmpc.fleet import Fleet
-    from nbsdmpc.table1 import run_cell
+    from nbsdmpc.planners.fleet import Fleet
+    from nbsdmpc.studies.table1 import run_cell
 
     accept, calls = Fleet.accept, []
 

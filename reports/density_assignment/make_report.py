@@ -15,20 +15,18 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's nbsdmpc, not an installed one
-
-from nbsdmpc import rundir, scenario
-from nbsdmpc.assignment import assign, total_distance
 from nbsdmpc.errors import InputError
-from nbsdmpc.files import atomic_open
-from nbsdmpc.sweep import SweepConfig, read_rows, sweep
+from nbsdmpc.io import rundir
+from nbsdmpc.io.files import atomic_open
+from nbsdmpc.problem import scenario
+from nbsdmpc.problem.assignment import assign, total_distance
+from nbsdmpc.studies.sweep import SweepConfig, read_rows, sweep
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]

@@ -34,12 +34,12 @@ ROOT = HERE.parents[1]
 # module (or package directory) -> its own test files (unit level; closed-loop tests are left out, so a score
 # is what the module's own tests kill: tests elsewhere may kill more)
 MODULES: dict[str, list[str]] = {
-    "nbsdmpc/safety.py": ["tests/test_safety.py", "tests/test_safety_inputs.py"],
-    "nbsdmpc/metrics.py": ["tests/test_metrics.py"],
-    "nbsdmpc/assignment.py": ["tests/test_assignment.py"],
+    "nbsdmpc/check/safety.py": ["tests/test_safety.py", "tests/test_safety_inputs.py"],
+    "nbsdmpc/check/metrics.py": ["tests/test_metrics.py"],
+    "nbsdmpc/problem/assignment.py": ["tests/test_assignment.py"],
     "nbsdmpc/models": ["tests/test_models.py"],
-    "nbsdmpc/ocp.py": ["tests/test_gn_sqp.py", "tests/test_hard_constraints.py"],
-    "nbsdmpc/bargaining.py": ["tests/test_bargaining.py", "tests/test_nash_bargaining.py"],
+    "nbsdmpc/ocp/local.py": ["tests/test_gn_sqp.py", "tests/test_hard_constraints.py"],
+    "nbsdmpc/planners/nbs.py": ["tests/test_bargaining.py", "tests/test_nash_bargaining.py"],
 }
 # mutmut's string mutations (case changes, XX..XX wrapping) rewrite mostly error-message wording, which the bad-input
 # tests check only in part (the file, key and expectation); they are left out and the report says so
@@ -52,7 +52,7 @@ FIELDS = ["module", "mutants", *[s.replace(" ", "_") for s in STATUSES], "killed
           "minutes"]
 # modules whose tests are closed-loop runs (tens of seconds each): a seeded sample of this many mutants is tested,
 # and the killed share is reported with its 95 % (Wilson) interval
-SAMPLE = {"nbsdmpc/ocp.py": 120, "nbsdmpc/bargaining.py": 80}
+SAMPLE = {"nbsdmpc/ocp/local.py": 120, "nbsdmpc/planners/nbs.py": 80}
 
 
 def mutmut_table(module: str, tests: list[str]) -> str:
@@ -153,7 +153,7 @@ def merged(path: Path, new: list[dict], done: set[str], key) -> list[dict]:
 
 
 def function_of(mutant: str) -> str:
-    """'nbsdmpc.models.base.xǁModelǁstep__mutmut_3' -> 'Model.step'; 'nbsdmpc.metrics.x_compute__mutmut_8' -> 'compute'."""
+    """'nbsdmpc.models.base.xǁModelǁstep__mutmut_3' -> 'Model.step'; 'nbsdmpc.check.metrics.x_compute__mutmut_8' -> 'compute'."""
     name = mutant.rsplit(".", 1)[-1].split("__mutmut_")[0]
     return ".".join(part for part in name.split("ǁ")[1:]) if "ǁ" in name else name.removeprefix("x_")
 

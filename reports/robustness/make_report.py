@@ -17,17 +17,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's nbsdmpc, not an installed one
 
-from nbsdmpc import rundir, scenario
-from nbsdmpc.faults import Faults
-from nbsdmpc.files import atomic_open
-from nbsdmpc.planning import make_planner
-from nbsdmpc.closed_loop import simulate
+from nbsdmpc.io import rundir
+from nbsdmpc.io.files import atomic_open
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.problem.faults import Faults
+from nbsdmpc.sim.closed_loop import simulate
 
 NAMES = {"nbs": "NBS-DMPC", "decentral": "decentralized"}
 

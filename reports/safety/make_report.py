@@ -41,13 +41,13 @@ KEYS = ("success", "collision_pairs", "min_separation_m", "mission_time_s", "dea
 
 
 def builtin(name: str) -> dict:
-    from nbsdmpc.scenario import resolve
+    from nbsdmpc.problem.scenario import resolve
     return tomllib.loads(resolve(name).read_text())
 
 
 def antipodal(n: int, jitter: float = 0.0, seed: int = 0, comm_loss: float = 0.0) -> dict:
     """The bench's antipodal swap of N drones (radius grown), optional start jitter and packet loss."""
-    from nbsdmpc.bench import antipodal_table
+    from nbsdmpc.studies.bench import antipodal_table
     raw = antipodal_table(n)
     radius = raw["agents"]["start"]["radius"]
     if jitter > 0:
@@ -91,7 +91,7 @@ def box_swap(n: int = 40, seed: int = 0) -> dict:
 
 def cases() -> list[tuple[str, object, str, dict]]:
     """(case, scenario name or raw table, planner, planner overrides), in running order (quick first)."""
-    from nbsdmpc.scenario import builtin_names, load
+    from nbsdmpc.problem.scenario import builtin_names, load
     out = []
     for name in builtin_names():
         for planner in ("nbs", "decentral"):
@@ -121,9 +121,10 @@ def cases() -> list[tuple[str, object, str, dict]]:
 
 def run_case(case: str, source, planner: str, overrides: dict) -> dict:
     """Run one case (serial local solves) and write its run directory; the row of results.csv."""
-    from nbsdmpc import rundir, scenario
-    from nbsdmpc.planning import make_planner
-    from nbsdmpc.closed_loop import simulate
+    from nbsdmpc.io import rundir
+    from nbsdmpc.planners.base import make_planner
+    from nbsdmpc.problem import scenario
+    from nbsdmpc.sim.closed_loop import simulate
     out = RUNS / case
     if (out / "metrics.json").exists():
         metrics = json.loads((out / "metrics.json").read_text())

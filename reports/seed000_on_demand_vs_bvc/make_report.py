@@ -16,24 +16,23 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's nbsdmpc, not an installed one
 
-import matplotlib  # noqa: E402
+import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from nbsdmpc import rundir, safety, scenario  # noqa: E402
-from nbsdmpc.errors import InputError  # noqa: E402
-from nbsdmpc.planning import make_planner  # noqa: E402
-from nbsdmpc.closed_loop import Result, simulate  # noqa: E402
-from nbsdmpc.trajectory import read_csv  # noqa: E402
+from nbsdmpc.check import safety
+from nbsdmpc.errors import InputError
+from nbsdmpc.io import rundir
+from nbsdmpc.io.trajectory import read_csv
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim.closed_loop import Result, simulate
 
 SCENARIO = "seed000_square_obstacles"
 SEED = {  # seed 000, comparison table: proposed on-demand method vs BVC (4 drones, square, obstacles)

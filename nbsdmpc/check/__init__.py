@@ -1,0 +1,1 @@
+"""The independent continuous-time safety checker and the run metrics."""

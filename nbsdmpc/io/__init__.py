@@ -1,0 +1,1 @@
+"""Run directories, trajectory files and exports to drone-show formats."""

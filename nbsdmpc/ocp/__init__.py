@@ -1,0 +1,1 @@
+"""The local optimal control problem: its formulation, the Ipopt and Gauss-Newton SQP solvers, the executors."""

@@ -1,0 +1,467 @@
+"""NBS-DMPC (seed 003, DESIGN section 3): Nash bargaining over the drones' local MPC plans.
+
+Per control step k:
+  1. Disagreement point. Every drone solves its local NLP alone against its neighbours' shifted
+     previous plans (decentralized MPC); d_i = Jhat_i = J_i + P_i / sigma of that non-cooperative joint
+     profile, evaluated with every drone's decentralized plan.
+  2. Bargaining, p = 1..P_max, by one of two rules (`bargaining`):
+     nash (default): toward the Nash bargaining solution of the neighbourhood game,
+                    max sum_j log(d_j - Jhat_j) over the joint plan, Jhat_j = J_j + P_j / sigma with the
+                    game's fixed sigma. Drone i's plan enters its own Jhat_i and, through the pair
+                    penalties phi_ij = phi_ji, its neighbours' Jhat_j; so the optimality condition in
+                    drone i's plan, multiplied by its gain g_i = d_i - Jhat_i, is that of minimizing
+                        J_i + (1/sigma) [P_i + sum_{j in N_i} (g_i / g_j) phi_ij]
+                    (the weighted-sum form of the NBS, Nash 1950 / Harsanyi): every pair penalty
+                    weighted 1 + g_i / g_j. Each iteration every drone minimizes that with the gains of
+                    the last joint profile (floored at gain_floor max(|d|, 1), ratios capped at
+                    `weight_cap`; at p = 1 all gains are 0, so the weights are 2: the fleet's sum).
+                    A drone that gained more than its neighbour yields more to it. The pair weights are
+                    the penalty factors this rule updates; sigma itself stays the game's.
+     seed: seed 003's rule. Every drone minimizes Jhat_i^p = J_i + P_i / sigma_i^p, and the penalty
+                    factors are updated (`sigma_update`, below).
+     Both rules: every drone solves against its neighbours' proposals of iteration p - 1 (Jacobi;
+     Gauss-Seidel: in index order, each against the latest proposals). Each proposal moves `relaxation`
+     of the way from the previous one to the new solution (inputs blended, flown through the model):
+     plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other. The seed
+     rule's penalty-factor updates (`sigma_update`):
+       literal:     log sigma_i^{p+1} = log sigma + sum_{j in N_i} log max(d_j - Jhat_j^p, gain_floor),
+                    the seed's sigma * prod_j (d_j - Jhat_j^p) in log space. It has units of cost^|N_i|:
+                    large gains leave sigma at its cap, and one neighbour without gain multiplies it by
+                    gain_floor, so it swings between "no update" and "penalty x 1e6" (measured);
+       normalized:  (default) the same product made scale-free: relative gains (d_j - Jhat_j)/max(|d_j|, 1)
+                    clipped to [gain_floor, 1], geometric mean over N_i, so sigma_i = sigma x (typical
+                    relative gain of the neighbours): the less they gain, the harder the penalty;
+       fixed:       sigma_i = sigma (an ablation).
+     Safeguards for all: sigma_i never increases from one iteration to the next and never falls below
+     `sigma_min`.
+     Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * scale_i (relative, so one tolerance fits
+     costs of any scale) or at P_max: the seed rule's scale is max(1, |Jhat_i^{p-1}|), the nash rule's the
+     gain |d_i - Jhat_i^{p-1}| (floored), as gains are small beside the costs.
+     Under the nash rule (`patience` > 0) the bargaining keeps the joint profile with the largest Nash
+     log-product of the step (iteration 0 included), stops after `patience` iterations without a better one
+     and flies that profile: where relaxed Jacobi keeps moving without settling (a jam) it stops early and
+     flies its best bargain, not its last.
+     The right-hand rule's shift of the neighbours breaks the symmetry of the disagreement solve; under the
+     nash rule the bargaining and the costs it compares see the neighbours unshifted (the game of nash.py).
+  3. Individual rationality (nash rule): a drone whose final Jhat_i, at the final joint profile,
+     exceeds d_i flies its disagreement plan instead (feasible and safe: it was solved under the same
+     separating planes), counted in StepInfo.ir_fallbacks and logged at its disagreement point.
+  4. Each drone flies the first input of its final proposal of this step (the fleet's fallback when
+     none of its solves succeeded), and the plans shift.
+
+Logged per step and iteration (iteration 0 = the disagreement point): J, Jhat, P, sigma, d, gain = d - Jhat,
+G = sum_i Jhat_i and the Nash log-product sum_i log max(d_i - Jhat_i, gain_floor). Under the nash rule
+every row holds the true costs of the joint profile (unweighted penalty, all drones' latest proposals).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from nbsdmpc.errors import InputError
+from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
+from nbsdmpc.planners.base import StepInfo
+from nbsdmpc.planners.fleet import Fleet, LocalSettings, pair_slots
+from nbsdmpc.problem.disturbance import drifted
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
+
+COLUMNS = ("step", "iteration", "agent", "J", "Jhat", "P", "sigma", "d", "gain", "G", "nash_log_product")
+RULES = ("nash", "seed")
+MODES = ("jacobi", "gauss-seidel")
+SIGMA_UPDATES = ("normalized", "literal", "fixed")
+IR_TOL = 1e-9  # relative: Jhat_i > d_i (1 + IR_TOL) is a loss (bargaining.summarize counts with the same)
+
+
+@dataclass(frozen=True)
+class StepProfiles:
+    """The joint profiles of the last control step, for studies (nbsdmpc.studies.convergence): the neighbour
+    sets, every drone's disagreement plan (decentralized) and its final proposal."""
+
+    neighbors: list[np.ndarray]
+    disagreement: list[LocalSolution]
+    final: list[LocalSolution]
+
+
+@dataclass(frozen=True)
+class BargainingSettings:
+    """The [planner.nbs] keys beyond the local MPC's (module docstring)."""
+
+    bargaining: str = "nash"  # the rule: "nash" (toward the NBS) or "seed" (seed 003's sigma update)
+    max_iterations: int = 10  # P_max
+    tolerance: float = 1e-3  # epsilon, relative
+    mode: str = "jacobi"  # or "gauss-seidel"
+    relaxation: float = 0.5  # fraction of the way to each new solution
+    sigma_update: str = "normalized"  # or "literal", "fixed"
+    gain_floor: float = 1e-3
+    sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
+    weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
+    solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
+    patience: int = 2  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
+
+    def check(self, where: str) -> None:
+        for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
+            if getattr(self, key) not in choices:
+                raise InputError(f'{where}.{key}: unknown value "{getattr(self, key)}"; expected one of '
+                                 f'{", ".join(choices)}')
+        if not 0 < self.relaxation <= 1:
+            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
+        if self.patience < 0:
+            raise InputError(f"{where}.patience: expected an integer >= 0, got {self.patience}")
+        if self.solve_iterations < 0:
+            raise InputError(f"{where}.solve_iterations: expected an integer >= 0, got {self.solve_iterations}")
+        if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
+            raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
+        if not self.weight_cap > 0:
+            raise InputError(f"{where}.weight_cap: expected a number > 0, got {self.weight_cap:g}")
+
+
+@dataclass(frozen=True)
+class Best:
+    """The joint profile with the largest Nash log-product so far in a step's bargaining (`patience`)."""
+
+    value: float
+    iteration: int
+    proposals: np.ndarray
+    plans: list[LocalSolution]
+
+    def update(self, value: float, iteration: int, proposals: np.ndarray, plans: list[LocalSolution]) -> "Best":
+        """This profile if it has a larger product (by more than round-off), else self."""
+        if value > self.value + IR_TOL * max(1.0, abs(self.value)):
+            return Best(value, iteration, proposals, list(plans))
+        return self
+
+
+class NBSDMPC:
+    """The planner `nbs`."""
+
+    name = "nbs"
+
+    def __init__(self, **overrides):
+        self.overrides = overrides
+        self.fleet: Fleet | None = None
+        self.last_step: StepProfiles | None = None
+
+    @staticmethod
+    def read_settings(table: dict, where: str) -> tuple[LocalSettings, BargainingSettings]:
+        """The local MPC's and the bargaining's settings of a [planner.nbs] table, checked."""
+        settings, extra = LocalSettings.from_table(table, where, asdict(BargainingSettings()))
+        bargain = BargainingSettings(**extra)
+        bargain.check(where)
+        return settings, bargain
+
+    def configure(self, scenario: Scenario) -> None:
+        """Read and check the settings of [planner.nbs] and the overrides (without building solvers)."""
+        table = {**scenario.planner_settings(self.name), **self.overrides}
+        self.settings, self.bargain = self.read_settings(table, f"{scenario.source}: planner.{self.name}")
+
+    def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
+        self.configure(scenario)
+        self.close()
+        self.fleet = Fleet(scenario, reference, self.settings)
+        self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
+
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.fleet.set_reference(reference)
+
+    def close(self) -> None:
+        if self.fleet is not None:
+            self.fleet.close()
+            self.fleet = None
+
+    def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+        fleet, n = self.fleet, self.fleet.n
+        nash = self.bargain.bargaining == "nash"
+        start = time.perf_counter()
+        solve_s = np.zeros(n)
+        failed = 0
+        predictions, neighbors = fleet.begin_step(k, states)
+        sigma = np.full(n, self.settings.sigma)
+
+        # 1. disagreement point: the decentralized joint profile
+        current = fleet.solve(fleet.problems(k, states, u_prev, predictions, neighbors, 1 / sigma, True))
+        solve_s += [s.solve_time_s for s in current]
+        failed += sum(not s.success for s in current)
+        proposals = self._proposals(predictions, current)
+        evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current)
+        last, current = (proposals, evaluated), list(evaluated)
+        d = np.array([s.Jhat for s in current])  # d_i
+        disagreement = list(current)
+        rows = [self._log(k, 0, current, sigma, d)]
+
+        # 2. bargaining
+        jhat_prev, iterations = d, 0
+        keep_best = nash and self.bargain.patience > 0  # the seed rule flies its last profile
+        best = Best(rows[-1][0, -1], 0, proposals, list(current))
+        for p in range(1, self.bargain.max_iterations + 1):
+            iterations = p
+            weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
+            order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
+            for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
+                agents = self._affected(agents, current, proposals, neighbors)
+                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
+                                          biased=not nash)
+                if self.bargain.solve_iterations:
+                    problems = [replace(prob, max_iter=self.bargain.solve_iterations) for prob in problems]
+                solved = fleet.solve(problems)
+                for sol in solved:
+                    solve_s[sol.agent] += sol.solve_time_s
+                    failed += not sol.success
+                if nash:  # the plans' own costs, not the weighted objective they minimized
+                    problems = [self._unweighted(prob) for prob in problems]
+                    solved = [self._evaluated(prob, sol) for prob, sol in zip(problems, solved)]
+                relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
+                for prob, sol in zip(problems, relaxed):
+                    current[prob.agent] = sol
+                if self.bargain.mode != "jacobi":
+                    proposals = self._proposals(proposals, [current[i] for i in agents])
+            proposals = self._proposals(proposals, current)
+            if nash:
+                evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
+                last, current = (proposals, evaluated), list(evaluated)
+            jhat = np.array([s.Jhat for s in current])
+            rows.append(self._log(k, p, current, sigma, d))
+            converged = self._converged(jhat, jhat_prev, d if nash else None)
+            if not nash:
+                sigma = self._update_sigma(sigma, d, jhat, neighbors)
+            jhat_prev = jhat
+            if keep_best:
+                best = best.update(rows[-1][0, -1], p, proposals, current)
+            if converged or (keep_best and p - best.iteration >= self.bargain.patience):
+                break
+        if keep_best and best.iteration != iterations:
+            proposals, current = best.proposals, list(best.plans)
+            rows[-1] = self._log(k, iterations, current, sigma, d)  # a step's last rows: the outcome flown
+
+        # 3. individual rationality: who would lose against its disagreement point flies that plan
+        fallbacks = np.zeros(n, bool)
+        if nash and iterations:
+            current, fallbacks = self._rational(k, states, u_prev, proposals, neighbors, sigma, current,
+                                                disagreement, d)
+            if fallbacks.any():
+                rows[-1] = self._log(k, iterations, current, sigma, d)
+
+        # 4. apply the first inputs of the final proposals
+        inputs, failures, rejected = fleet.accept(states, current)
+        self.last_step = StepProfiles(neighbors, disagreement, list(current))
+        return inputs, StepInfo(time.perf_counter() - start, solve_s, failures, fleet.plans.positions.copy(),
+                                iterations=iterations, failed_solves=failed, detours=fleet.detouring(k),
+                                log=np.vstack(rows), info_age=fleet.info_age(), infeasible=fleet.slack[0],
+                                slack_m=fleet.slack[1], rejected=rejected, ir_fallbacks=int(fallbacks.sum()))
+
+    # ---- pieces
+    @staticmethod
+    def _proposals(previous: np.ndarray, solutions: list[LocalSolution]) -> np.ndarray:
+        """(N, H+1, 3) predicted positions: each successful plan's, else the previous proposal."""
+        out = previous.copy()
+        for s in solutions:
+            if s.success:
+                out[s.agent] = s.positions
+        return out
+
+    def _gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
+        """(N,) each plan's closest scaled distance to its neighbours' proposals over t = 1..H (inf: none)."""
+        owners, _ = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        own = np.array([s.positions[1:] for s in plans])[owners]
+        gaps = np.full(len(plans), np.inf)
+        distance = np.linalg.norm((proposals[others, 1:] - own) * self.fleet.scale, axis=2)
+        np.minimum.at(gaps, owners, distance.min(axis=1, initial=np.inf))
+        return gaps
+
+    def _neighbors_matter(self) -> bool:
+        """Whether a plan's costs can depend on its neighbours beyond the collision penalty's reach."""
+        fleet = self.fleet
+        return fleet.settings.keep_connected or fleet.scenario.q_formation > 0 or fleet.links is not None
+
+    def _affected(self, agents: np.ndarray, plans: list[LocalSolution], proposals: np.ndarray,
+                  neighbors: list[np.ndarray]) -> np.ndarray:
+        """The drones of `agents` that must solve again. Not one whose plan has zero penalty and stays farther
+        than the penalty's reach from every neighbour's proposal: then its NLP is unchanged near the plan (P and
+        its gradient vanish there, so sigma does not matter either) and the plan is still its optimum."""
+        fleet = self.fleet
+        if fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
+            return agents
+        reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
+        gaps = self._gaps(plans, proposals, neighbors)
+        again = [not plans[i].success or plans[i].P > 1e-12 or gaps[i] <= reach * 1.05 for i in agents]
+        return agents[np.array(again, bool)] if len(agents) else agents
+
+    def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+               neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+               last: tuple[np.ndarray, list[LocalSolution]] | None = None) -> list[LocalSolution]:
+        """Every plan with its costs J, P, Jhat in the joint profile `proposals` (all drones' latest). With
+        `last` = (proposals, plans) of an earlier call in this step (same sigma), only the drones whose plan
+        or whose own or a neighbour's proposal changed since are evaluated again: the others' costs are
+        those of the same plan in the same problem. Nor is a plan with P = 0 farther than the penalty's
+        reach from every neighbour's proposal: its J does not involve the neighbours and its P stays 0."""
+        dirty = np.ones(len(plans), bool)
+        if last is not None:
+            moved = np.any(proposals != last[0], axis=(1, 2))
+            dirty = np.array([plan is not before or moved[i] or moved[nb].any()
+                              for i, (plan, before, nb) in enumerate(zip(plans, last[1], neighbors))])
+        if not self._neighbors_matter():  # J ignores the neighbours; P = 0 stays 0 beyond the penalty's reach
+            reach = self.fleet.scenario.d_safe * (1 + self.fleet.settings.margin)
+            dirty &= ~(np.array([s.success and s.P == 0.0 for s in plans]) & (self._gaps(plans, proposals, neighbors) > reach))
+        agents = np.flatnonzero(dirty)
+        if not len(agents):
+            return list(plans)
+        joint = self.fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents,
+                                    biased=self.bargain.bargaining != "nash")
+        out = list(plans)
+        for prob in joint:
+            out[prob.agent] = self._evaluated(prob, plans[prob.agent])
+        return out
+
+    def _rational(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                  neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+                  disagreement: list[LocalSolution], d: np.ndarray) -> tuple[list[LocalSolution], np.ndarray]:
+        """The final plans made individually rational at the joint profile: every drone whose Jhat_i exceeds
+        d_i flies its disagreement plan; a drone that still loses after falling back (its neighbours' plans
+        changed) takes its neighbours back too, until nobody loses (at worst everyone flies the
+        disagreement profile, where Jhat = d exactly). The plans and who fell back."""
+        evaluated, plans, back = list(plans), list(plans), np.zeros(len(plans), bool)
+        slack = IR_TOL * np.maximum(1.0, np.abs(d))
+        while True:
+            lose = np.array([s.Jhat for s in plans]) > d + slack
+            new = lose & ~back
+            for i in np.flatnonzero(lose & back):
+                new[neighbors[i]] = True
+            new &= ~back
+            if not new.any():
+                return plans, back
+            back |= new
+            for i in np.flatnonzero(new):
+                plans[i] = disagreement[i]
+            last = (proposals, evaluated)
+            proposals = self._proposals(proposals, [plans[i] for i in np.flatnonzero(new)])
+            evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
+            plans = list(evaluated)
+
+    def _converged(self, jhat: np.ndarray, previous: np.ndarray, d: np.ndarray | None) -> bool:
+        """max_i |Jhat_i^p - Jhat_i^(p-1)| <= tolerance x scale_i: the seed rule's scale is max(1, |Jhat_i^(p-1)|);
+        the nash rule's the gain |d_i - Jhat_i^(p-1)| (floored as the weights'), as it bargains over gains,
+        which are small beside the costs."""
+        if d is None:
+            scale = np.maximum(1.0, np.abs(previous))
+        else:
+            scale = np.maximum(np.abs(d - previous), self.bargain.gain_floor * np.maximum(1.0, np.abs(d)))
+        return bool(np.all(np.abs(jhat - previous) <= self.bargain.tolerance * scale))
+
+    def _pair_weights(self, d: np.ndarray, jhat: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
+        """(N, M) the nash rule's weights 1 + g_i / g_j on drone i's penalty towards its neighbour in slot s
+        (module docstring): gains floored at gain_floor max(|d|, 1), ratios capped at weight_cap."""
+        gain = np.maximum(d - jhat, self.bargain.gain_floor * np.maximum(np.abs(d), 1.0))
+        owners, slots = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        weight = np.ones((self.fleet.n, self.fleet.M))
+        weight[owners, slots] = 1.0 + np.minimum(gain[owners] / gain[others], self.bargain.weight_cap)
+        return weight
+
+    @staticmethod
+    def _unweighted(prob: LocalProblem) -> LocalProblem:
+        """`prob` with every active pair penalty at weight 1: the problem whose J and P are the drone's costs."""
+        return replace(prob, neighbor_mask=(prob.neighbor_mask > 0).astype(float))
+
+    def _evaluated(self, prob: LocalProblem, sol: LocalSolution) -> LocalSolution:
+        """`sol` with J, P and Jhat of its plan in `prob` (another joint profile or penalty factor)."""
+        if not sol.success:
+            return sol
+        J, P = self.costs(prob, sol.states, sol.inputs)
+        return replace(sol, J=J, P=P, Jhat=J + prob.sigma_inv * P)
+
+    def _relaxed(self, problems: list[LocalProblem], previous: list[LocalSolution],
+                 new: list[LocalSolution]) -> list[LocalSolution]:
+        """Each proposal moves a fraction `relaxation` of the way from the previous plan to the new solution
+        (inputs blended, then flown through the model, all drones at once): damps the period-2 oscillation
+        of plain Jacobi iterations. relaxation = 1 takes the new solutions as they are; a failed solve keeps
+        the previous plan. Under the nash rule only drones that interact (a penalty in the previous or the new
+        plan) are blended: the step 1/2 is what makes a Jacobi sweep descend on an objective coupled in pairs,
+        and a drone coupled to no one takes its optimum."""
+        out = [n if n.success else p for p, n in zip(previous, new)]
+        coupled = (lambda p, n: p.P > 1e-12 or n.P > 1e-12) if self.bargain.bargaining == "nash" else (lambda p, n: True)
+        blend = [r for r, (p, n) in enumerate(zip(previous, new)) if n.success and p.success and coupled(p, n)]
+        if self.bargain.relaxation >= 1.0 or not blend:
+            return out
+        model, H = self.fleet.model, self.fleet.H
+        old_u = np.array([previous[r].inputs for r in blend])
+        inputs = model.project_inputs(old_u + self.bargain.relaxation * (np.array([new[r].inputs for r in blend]) - old_u))
+        x = np.array([problems[r].x0 for r in blend])
+        drift = [problems[r].drift for r in blend]
+        drift = None if all(d is None for d in drift) else np.array([np.zeros(3) if d is None else d for d in drift])
+        states = [x]
+        for h in range(H):
+            x = model.step(x, inputs[:, h])
+            states.append(x if drift is None else drifted(model, x, drift))
+            x = states[-1]
+        states = np.stack(states, axis=1)  # (B, H+1, nx)
+        altitude = np.array([problems[r].altitude for r in blend])
+        positions = model.positions(states.reshape(-1, model.nx), np.repeat(altitude, H + 1)).reshape(len(blend), H + 1, 3)
+        agents = np.array([problems[r].agent for r in blend])
+        # the blend of two safe unicycle plans can cross a plane (the solution itself cannot): keep the solution
+        safe = self.fleet.safe(agents, positions) if self.fleet.hard else np.ones(len(blend), bool)
+        for b, r in enumerate(blend):
+            if safe[b]:
+                out[r] = self._evaluated(problems[r], replace(new[r], states=states[b], inputs=inputs[b],
+                                                              positions=positions[b]))
+        return out
+
+    def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,
+                      neighbors: list[np.ndarray]) -> np.ndarray:
+        """The penalty-factor update (module docstring), floored and never increasing."""
+        if self.bargain.sigma_update == "fixed":
+            return sigma
+        if self.bargain.sigma_update == "literal":
+            log_gain = np.log(np.maximum(d - jhat, self.bargain.gain_floor))
+            log_new = np.array([log_gain[nb].sum() for nb in neighbors])
+        else:  # normalized: geometric mean of the neighbours' relative gains
+            log_gain = np.log(np.clip((d - jhat) / np.maximum(np.abs(d), 1.0), self.bargain.gain_floor, 1.0))
+            log_new = np.array([log_gain[nb].mean() if len(nb) else 0.0 for nb in neighbors])
+        new = np.exp(np.minimum(np.log(self.settings.sigma) + log_new, 700.0))
+        return np.clip(np.minimum(new, sigma), self.bargain.sigma_min, None)
+
+    def _log(self, k: int, p: int, current: list[LocalSolution], sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
+        J = np.array([s.J for s in current])
+        P = np.array([s.P for s in current])
+        jhat = np.array([s.Jhat for s in current])
+        n = len(J)
+        gain = d - jhat
+        nash = float(np.log(np.maximum(gain, self.bargain.gain_floor)).sum())
+        return np.column_stack([np.full(n, k), np.full(n, p), np.arange(n), J, jhat, P, sigma, d, gain,
+                                np.full(n, jhat.sum()), np.full(n, nash)])
+
+
+def summarize(log: np.ndarray, rel_tol: float = IR_TOL) -> dict:
+    """Convergence figures of a bargaining log (rows of COLUMNS) for metrics and reports.
+
+    - iterations per step (mean, max);
+    - share of steps in which G = sum_i Jhat_i is non-increasing over the iterations 0..last (up to a
+      relative rounding tolerance; seed 003 claims monotone decrease);
+    - share of drone-steps whose final Jhat_i <= d_i (individual rationality of the outcome).
+    """
+    step, iteration, agent = log[:, 0], log[:, 1], log[:, 2]
+    first_agent = agent == 0
+    steps = np.unique(step)
+    g_by_step = {k: log[first_agent & (step == k)] for k in steps}
+    iterations, monotone = [], []
+    for k, rows in g_by_step.items():
+        rows = rows[np.argsort(rows[:, 1])]
+        g = rows[:, COLUMNS.index("G")]
+        iterations.append(int(rows[-1, 1]))
+        monotone.append(bool(np.all(np.diff(g) <= rel_tol * np.maximum(1.0, np.abs(g[:-1])))))
+    order = np.lexsort((iteration, agent, step))  # the last iteration's row of every (step, agent)
+    keys = log[order][:, [0, 2]]
+    is_last = np.append(np.any(keys[1:] != keys[:-1], axis=1), True)
+    final = log[order][is_last]
+    jhat, d = final[:, COLUMNS.index("Jhat")], final[:, COLUMNS.index("d")]
+    rational = jhat <= d + rel_tol * np.maximum(1.0, np.abs(d))
+    return {
+        "bargaining_iterations_mean": float(np.mean(iterations)),
+        "bargaining_iterations_max": int(np.max(iterations)),
+        "g_monotone_share": float(np.mean(monotone)),
+        "individual_rationality_share": float(np.mean(rational)),
+    }

@@ -1,0 +1,1 @@
+"""The closed loop, the PettingZoo environment and its policies."""

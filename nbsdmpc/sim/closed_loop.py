@@ -1,0 +1,180 @@
+"""Closed-loop receding-horizon simulation: plan, apply the first input to the plant, log, repeat.
+
+The plant is the model's exact discrete map, plus the drift of the scenario's wind (`disturbance.py`);
+drones that dropped out (`faults.py`) fly the model's braking input whatever the planner says. Inputs a planner returns are checked: non-finite inputs
+are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
+the input box. With `[faults] reassign = true` the reference is rebuilt at each dropout step
+(`reference.reassign`) and handed to the planner through its `set_reference`.
+SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from nbsdmpc.errors import InputError
+from nbsdmpc.planners.base import Planner, StepInfo
+from nbsdmpc.problem import reference as reference_mod
+from nbsdmpc.problem.disturbance import WindField, drifted
+from nbsdmpc.problem.faults import hover_point
+from nbsdmpc.problem.reference import Reference
+from nbsdmpc.problem.scenario import Scenario
+
+
+_stop = {"requested": False}
+
+
+def request_stop() -> None:
+    """Ask the running simulation to stop after the current step (signal handlers call this: CasADi
+    catches a KeyboardInterrupt raised during a solve and only reports a failed solve)."""
+    _stop["requested"] = True
+
+
+@dataclass(frozen=True)
+class Result:
+    """Everything a run produced. Row k of `inputs` was applied on [t_k, t_k+1)."""
+
+    scenario: Scenario
+    planner: str
+    reference: Reference
+    t: np.ndarray  # (K+1,)
+    states: np.ndarray  # (K+1, N, nx)
+    inputs: np.ndarray  # (K, N, nu)
+    positions: np.ndarray  # (K+1, N, 3)
+    velocities: np.ndarray  # (K+1, N, 3)
+    references: np.ndarray  # (K+1, N, 3)
+    infos: tuple[StepInfo, ...]
+    complete: bool  # False when interrupted before the scenario's duration
+    invalid_inputs: int  # planner outputs replaced because they were not finite
+    winds: np.ndarray | None = None  # (K, N, 3) wind over each step (None: calm)
+    active: np.ndarray | None = None  # (K+1, N) drones still in the show (None: all, no dropout)
+
+    @cached_property
+    def safety(self):
+        """The continuous-time checker's SafetyReport on the trajectory as its run directory holds it
+        (numbers through trajectory.csv's format): what `nbsdmpc check` finds on the written run."""
+        from nbsdmpc.check import safety
+        from nbsdmpc.io import rundir, trajectory
+        info = json.loads(json.dumps(rundir.run_info(self), default=rundir.json_default))
+        spec, _ = safety.run_spec(info, Path("run.json (in memory)"))
+        return safety.check(trajectory.as_written(rundir.trajectory_of(self)), spec)
+
+    @cached_property
+    def metrics(self) -> dict:
+        """The run's metrics (DESIGN 4.2), as metrics.json of its run directory would hold them."""
+        from nbsdmpc.check.metrics import compute
+        return compute(self, self.safety)
+
+    def write(self, out: str | os.PathLike) -> dict:
+        """Write the run directory (DESIGN 4.2) to `out`, checked again from the written trajectory.csv;
+        its metrics."""
+        from nbsdmpc.io import rundir
+        return rundir.write(self, Path(out))[0]
+
+
+def initial_conditions(scenario: Scenario, model, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
+    """States at rest at the starts, facing each drone's first destination, and the rest inputs."""
+    towards = scenario.starts.copy()
+    for leg in reversed(reference.legs):  # the earliest leg target that differs from the start wins
+        target = leg.target.at(np.array([leg.arrive]))[0]
+        moved = np.linalg.norm(target - scenario.starts, axis=1) > 1e-6
+        towards[moved] = target[moved]
+    return model.initial_states(scenario.starts, towards), model.rest_inputs(scenario.n_agents)
+
+
+def plant_inputs(model, x: np.ndarray, u_prev: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, int]:
+    """The inputs the plant applies: non-finite rows replaced by braking (counted), the rest clipped."""
+    u = np.asarray(u, float)
+    bad = ~np.all(np.isfinite(u), axis=1)
+    if bad.any():
+        u = np.where(bad[:, None], model.brake(x, u_prev), u)
+    return np.clip(u, *model.u_bounds), int(bad.sum())
+
+
+def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = None,
+             n_steps: int | None = None) -> Result:
+    """Run `planner` in closed loop for the scenario's duration (or `n_steps`)."""
+    model = scenario.make_model()
+    reference = reference_mod.build(scenario)
+    n_steps = scenario.n_steps if n_steps is None else n_steps
+    x, u_prev = initial_conditions(scenario, model, reference)
+    states, inputs, infos, invalid, winds = [x], [], [], 0, []
+    field = (WindField(scenario.wind, scenario.dt, scenario.n_agents, scenario.seed, model.planar)
+             if scenario.wind is not None else None)
+    reassigning = scenario.faults.reassign and bool(scenario.faults.dropouts)
+    if reassigning and not hasattr(planner, "set_reference"):
+        raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
+                         "reference; expected reassign = false")
+    planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
+    out, hover = np.zeros(scenario.n_agents, bool), np.zeros((scenario.n_agents, 3))
+    show = sys.stderr.isatty() if progress is None else progress
+    complete = True
+    _stop["requested"] = False
+    try:
+        for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
+                      unit="step", leave=False):
+            if reassigning:
+                reference, out = _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover)
+            u, info = planner.step(k, x, u_prev)
+            if _stop["requested"]:
+                raise KeyboardInterrupt
+            u, bad = plant_inputs(model, x, u_prev, u)
+            invalid += bad
+            dropped = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
+            if dropped.any():
+                u[dropped] = model.brake(x[dropped], u_prev[dropped])
+            x = model.step(x, u)
+            if field is not None:
+                winds.append(field.next())
+                x = drifted(model, x, winds[-1])
+            states.append(x)
+            inputs.append(u)
+            infos.append(info)
+            u_prev = u
+    except KeyboardInterrupt:
+        complete = False
+    finally:
+        planner.close()
+    return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid, winds)
+
+
+def _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover):
+    """The reference after the drones that drop out at step k (if any), given to the planner; the drones
+    out so far. `hover` (N, 3) gets the new ones' hover points."""
+    now = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
+    new = now & ~out
+    if not new.any():
+        return reference, out
+    altitude = scenario.starts[:, 2]
+    hover[new] = hover_point(model, x[new], u_prev[new], altitude[new])
+    reference = reference_mod.reassign(scenario, reference, k * scenario.dt, model.positions(x, altitude), now, hover)
+    planner.set_reference(reference)
+    return reference, now
+
+
+def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid, winds) -> Result:
+    states = np.asarray(states)
+    inputs = np.asarray(inputs).reshape(len(states) - 1, scenario.n_agents, model.nu)
+    altitude = scenario.starts[:, 2]
+    held = np.concatenate([inputs, inputs[-1:]]) if len(inputs) else model.rest_inputs(scenario.n_agents)[None]
+    t = np.arange(len(states)) * scenario.dt
+    velocities = np.stack([model.velocities(s, u) for s, u in zip(states, held)])
+    wind = None
+    if winds:  # logged velocities are ground velocities: the model's plus the wind's
+        wind = np.asarray(winds)
+        velocities = velocities + np.concatenate([wind, wind[-1:]])
+    return Result(
+        scenario=scenario, planner=name, reference=reference, t=t, states=states, inputs=inputs,
+        positions=np.stack([model.positions(s, altitude) for s in states]),
+        velocities=velocities, references=reference.positions(t), infos=tuple(infos), complete=complete,
+        invalid_inputs=invalid, winds=wind,
+        active=scenario.faults.active(t, scenario.n_agents) if scenario.faults.dropouts else None,
+    )

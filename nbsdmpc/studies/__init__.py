@@ -1,0 +1,1 @@
+"""Comparisons, sweeps, convergence studies, the benchmark and Table 1."""

@@ -1,0 +1,358 @@
+"""`nbsdmpc table1`: seed 003's Table 1 measured where drones interact, over seeds and fleet sizes.
+
+The grid: scenarios (the family where drones must negotiate: crossing flows, head-on line swaps, the
+antipodal circle, a denser star -> spiral) x fleet sizes (each scenario grown to N at constant slot
+spacing and speed, `scenario.scaled_table`) x seeds (the start jitter of `agents.start.jitter`, a fraction
+of d_safe, drawn from each seed: symmetric scenarios give a different draw per seed) x planner variants
+(`VARIANTS`: NBS-DMPC, decentralized and centralized MPC, and the ablations). Every cell is one closed-loop
+run judged by the continuous-time checker (`nbsdmpc.simulate`, in memory). Rows go to runs.csv as runs
+finish (rewritten atomically); a restarted study skips the runs it holds, so the grid may span sessions.
+table.csv aggregates them (mean, sample std, 95 % t-interval); report.md sets seed 003's Table 1 beside
+ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from nbsdmpc.errors import InputError, did_you_mean
+from nbsdmpc.io.files import atomic_open
+
+FAMILY = ("crossing_flows", "line_swap", "antipodal_circle", "star_to_spiral_dense")
+VARIANTS: dict[str, tuple[str, dict, str]] = {  # name -> (planner, settings overrides, what it is)
+    "nbs": ("nbs", {}, "NBS-DMPC (nash rule, hard constraints: the defaults)"),
+    "decentral": ("decentral", {}, "decentralized MPC (hard constraints)"),
+    "central": ("central", {}, "centralized MPC"),
+    "nbs-fixed-sigma": ("nbs", {"bargaining": "seed", "sigma_update": "fixed"},
+                        "relaxed Jacobi with sigma fixed: iterated best responses, no bargaining update"),
+    "nbs-seed-rule": ("nbs", {"bargaining": "seed"}, "NBS-DMPC with seed 003's sigma update"),
+    "nbs-penalty": ("nbs", {"collision": "penalty"}, "NBS-DMPC, collisions by penalty only (seed 003)"),
+    "decentral-penalty": ("decentral", {"collision": "penalty"}, "decentralized MPC, penalty only"),
+}
+# seed 003, Table 1 (N = 50-200, 10 runs): total energy kJ, tracking error m, collision rate %, s per step
+SEED003 = {"central": (125.3, 0.15, 0.0, 12.5), "decentral": (142.8, 0.32, 2.1, 0.3), "nbs": (128.6, 0.18, 0.0, 1.2)}
+METRICS = ("excess_energy_kj", "accel_sq_per_drone", "accel_mean", "energy_kj", "tracking_error_m",
+           "collision_rate_pct", "min_separation_m", "compute_time_per_step_s", "success", "solver_failures",
+           "bargaining_iterations_mean")
+RUN_COLUMNS = ("scenario", "n_agents", "variant", "seed", *METRICS, "wall_time_s", "error")
+TABLE_COLUMNS = ("scenario", "n_agents", "planner", "runs", "excess_energy_kj_mean", "excess_energy_kj_std",
+                 "accel_sq_mean", "accel_mean_mean", "energy_kj_mean", "tracking_error_m_mean",
+                 "tracking_error_m_std", "collision_rate_pct_mean", "min_separation_m_min",
+                 "compute_time_per_step_s_mean", "success_share")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of the grid, picklable for worker processes."""
+
+    scenario: str
+    n_agents: int
+    variant: str
+    seed: int
+    jitter: float  # start jitter, fraction of d_safe
+    steps: int | None = None  # None: the scenario's duration
+
+
+@dataclass(frozen=True)
+class Table1Config:
+    scenarios: tuple[str, ...] = FAMILY
+    agents: tuple[int, ...] = (50, 100, 200)
+    seeds: int = 10  # seeds 0 .. seeds - 1
+    variants: tuple[str, ...] = tuple(VARIANTS)
+    central_max_agents: int = 100  # centralized MPC only up to this N
+    jitter: float = 0.1  # x d_safe
+    steps: int | None = None
+    workers: int = 0  # parallel runs (0 = one per core)
+    out: Path = Path("reports/table1")
+    progress: bool | None = None
+
+
+def load(cell: Cell):
+    """The cell's scenario: grown to N, with the start jitter of its seed."""
+    from dataclasses import replace
+
+    from nbsdmpc.problem import scenario
+    sc = scenario.load(cell.scenario, n_agents=cell.n_agents, seed=cell.seed, scaled=True)
+    if cell.jitter <= 0:
+        return sc
+    rng = np.random.default_rng((sc.seed, scenario.JITTER_STREAM))  # as agents.start.jitter draws it
+    return replace(sc, starts=scenario.jittered(sc.starts, cell.jitter * sc.d_safe, rng, sc.make_model().planar,
+                                                sc.d_safe, sc.downwash, sc.workspace_min, sc.workspace_max))
+
+
+def run_cell(cell: Cell) -> dict:
+    """Fly one cell; any exception becomes a row carrying the error (the study goes on). A run cut short by
+    Ctrl-C or SIGTERM (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and
+    a restart flies the cell again."""
+    from nbsdmpc import simulate
+
+    start = time.perf_counter()
+    row = {"scenario": cell.scenario, "n_agents": cell.n_agents, "variant": cell.variant, "seed": cell.seed}
+    try:
+        planner, overrides, _ = VARIANTS[cell.variant]
+        result = simulate(load(cell), planner, steps=cell.steps, workers=1, **overrides)
+        if not result.complete:
+            raise KeyboardInterrupt
+        metrics = result.metrics
+        row.update({k: metrics.get(k, "") for k in METRICS}, error="")
+    except Exception as exc:  # recorded, never lost
+        row.update(error=f"{type(exc).__name__}: {exc}".replace("\n", " "))
+    row["wall_time_s"] = time.perf_counter() - start
+    return {c: row.get(c, "") for c in RUN_COLUMNS}
+
+
+def cells(config: Table1Config) -> list[Cell]:
+    return [Cell(s, n, v, seed, config.jitter, config.steps) for s in config.scenarios for n in config.agents
+            for seed in range(config.seeds) for v in config.variants
+            if not (VARIANTS[v][0] == "central" and n > config.central_max_agents)]
+
+
+def validate(config: Table1Config) -> None:
+    """Bad input fails before any run: variants, sizes, seeds, and every scenario at every N."""
+    for v in config.variants:
+        if v not in VARIANTS:
+            raise InputError(f'--variants: unknown variant "{v}"{did_you_mean(v, VARIANTS)}; '
+                             f"expected some of {', '.join(VARIANTS)}")
+    if not config.agents or min(config.agents) < 1 or len(set(config.agents)) != len(config.agents):
+        raise InputError(f"--agents: expected distinct fleet sizes >= 1, got {list(config.agents)}")
+    if config.seeds < 1:
+        raise InputError(f"--seeds: expected an integer >= 1, got {config.seeds}")
+    if not (0 <= config.jitter < 1e3):
+        raise InputError(f"--jitter: expected a fraction of d_safe >= 0, got {config.jitter:g}")
+    for s in config.scenarios:
+        for n in config.agents:
+            load(Cell(s, n, config.variants[0], 0, config.jitter))
+
+
+def read_runs(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        if tuple(reader.fieldnames or ()) != RUN_COLUMNS:
+            raise InputError(f"{path}: not a runs.csv of this version; expected the header {','.join(RUN_COLUMNS)}")
+        return [{**r, "n_agents": int(r["n_agents"]), "seed": int(r["seed"])} for r in reader]
+
+
+def write_rows(path: Path, rows: list[dict], columns: tuple[str, ...]) -> None:
+    with atomic_open(path) as fh:
+        writer = csv.DictWriter(fh, fieldnames=columns, lineterminator="\n")
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({c: _cell(row[c]) for c in columns})
+
+
+def _cell(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return f"{value:.10g}" if math.isfinite(value) else ""
+    return "" if value is None else str(value)
+
+
+def run(config: Table1Config) -> list[dict]:
+    """Fly the cells runs.csv does not hold yet, then write table.csv, report.md and table1.png."""
+    from nbsdmpc.io.rundir import load_average
+
+    validate(config)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "runs.csv"
+    rows = read_runs(path)
+    done = {(r["scenario"], r["n_agents"], r["variant"], r["seed"]) for r in rows}
+    todo = [c for c in cells(config) if (c.scenario, c.n_agents, c.variant, c.seed) not in done]
+    load_start = load_average()
+    workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
+    show = sys.stderr.isatty() if config.progress is None else config.progress
+    order = {name: i for i, name in enumerate(VARIANTS)}
+    key = lambda r: (r["scenario"], int(r["n_agents"]), order.get(r["variant"], 99), int(r["seed"]))  # noqa: E731
+    try:
+        with tqdm(total=len(todo), desc="table1", unit="run", disable=not show) as bar:
+            for row in _runs(todo, workers):
+                rows.append(row)
+                write_rows(path, sorted(rows, key=key), RUN_COLUMNS)
+                bar.update()
+    finally:
+        table = aggregate(rows)
+        write_rows(out / "table.csv", table, TABLE_COLUMNS)
+        (out / "report.md").write_text(report(table, config, load_start, load_average()))
+        if table:
+            plot(table, out / "table1.png")
+    return table
+
+
+def _runs(todo: list[Cell], workers: int):
+    """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt),
+    stopped at once on Ctrl-C or SIGTERM (the sweep's pool)."""
+    if workers <= 1:
+        yield from map(run_cell, todo)
+        return
+    from nbsdmpc.studies.sweep import _process
+    yield from _process(todo, workers, None, run=run_cell, crashed=_crashed)
+
+
+def _crashed(cell: Cell, exc: BaseException) -> dict:
+    return {**dict.fromkeys(RUN_COLUMNS, ""), "scenario": cell.scenario, "n_agents": cell.n_agents,
+            "variant": cell.variant, "seed": cell.seed, "error": f"worker died: {exc}"}
+
+
+# ---------------------------------------------------------------- aggregation and report
+def _floats(rows: list[dict], key: str) -> np.ndarray:
+    values = [float(r[key]) for r in rows if r[key] not in ("", None)]
+    return np.array(values, float)
+
+
+def interval(x: np.ndarray) -> float:
+    """Half-width of the 95 % t-interval of the mean (nan for fewer than 2 values)."""
+    if len(x) < 2:
+        return float("nan")
+    from scipy.stats import t
+    return float(t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x)))
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """table.csv: one row per scenario x N x variant over the runs without error."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if not r["error"]:
+            groups.setdefault((r["scenario"], int(r["n_agents"]), r["variant"]), []).append(r)
+    order = {name: i for i, name in enumerate(VARIANTS)}
+    out = []
+    for (s, n, v), group in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
+        stat = {k: _floats(group, k) for k in METRICS if k != "success"}
+        mean = lambda k: float(stat[k].mean()) if len(stat[k]) else float("nan")  # noqa: E731
+        std = lambda k: float(stat[k].std(ddof=1)) if len(stat[k]) > 1 else float("nan")  # noqa: E731
+        out.append({"scenario": s, "n_agents": n, "planner": v, "runs": len(group),
+                    "excess_energy_kj_mean": mean("excess_energy_kj"), "excess_energy_kj_std": std("excess_energy_kj"),
+                    "accel_sq_mean": mean("accel_sq_per_drone"), "accel_mean_mean": mean("accel_mean"),
+                    "energy_kj_mean": mean("energy_kj"), "tracking_error_m_mean": mean("tracking_error_m"),
+                    "tracking_error_m_std": std("tracking_error_m"),
+                    "collision_rate_pct_mean": mean("collision_rate_pct"),
+                    "min_separation_m_min": float(stat["min_separation_m"].min()) if len(stat["min_separation_m"])
+                    else float("nan"),
+                    "compute_time_per_step_s_mean": mean("compute_time_per_step_s"),
+                    "success_share": float(np.mean([r["success"] in ("true", True) for r in group])),
+                    "_ci": {k: interval(stat[k]) for k in ("excess_energy_kj", "tracking_error_m", "accel_sq_per_drone")}})
+    return out
+
+
+def _pm(row: dict, key: str, column: str) -> str:
+    """mean ± the 95 % interval's half-width, 3 significant digits."""
+    mean, ci = row[column], row["_ci"][key]
+    return f"{mean:.3g}" + ("" if math.isnan(ci) else f" ± {ci:.2g}")
+
+
+def report(table: list[dict], config: Table1Config, load_start: float | None, load_end: float | None) -> str:
+    """report.md: what ran, seed 003's Table 1, ours per scenario and N, and what the numbers say."""
+    from nbsdmpc import __version__
+    scenarios = list(dict.fromkeys(r["scenario"] for r in table))  # every cell runs.csv holds, not only this grid's
+    agents = sorted({r["n_agents"] for r in table})
+    variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
+    lines = ["# Seed 003's Table 1, measured where drones interact", "",
+             "Regenerate: `nbsdmpc table1` (resumable: runs.csv holds the finished runs; the full grid takes days",
+             "on 2 cores, so it spans sessions). Every cell is one closed-loop run judged by the continuous-time",
+             "checker; ± is the 95 % t-interval of the mean over the runs of the cell.", "",
+             f"- runs held (runs.csv, from every invocation so far): scenarios {', '.join(scenarios)}; "
+             f"N = {', '.join(map(str, agents))} (each grown at constant slot spacing and speed); variants "
+             f"{', '.join(variants)}; seeds 0, 1, … per cell (the runs column counts them) with start jitter "
+             f"{config.jitter:g} d_safe",
+             f"- machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; Python "
+             f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at the start of the "
+             f"last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv)",
+             "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in variants), "",
+             "## Seed 003's Table 1 (N = 50–200, 10 runs; its own set-up, not re-run here)", "",
+             "| planner | total energy (kJ) | tracking error (m) | collision rate (%) | s per step |",
+             "|---|---|---|---|---|"]
+    for v, (e, t, c, s) in SEED003.items():
+        lines.append(f"| {v} | {e} | {t} | {c} | {s} |")
+    lines += ["", "Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
+              "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
+              "per drone and mean ‖a‖ (docs/usage.md, Metrics).", ""]
+    for s in scenarios:
+        for n in agents:
+            cell = [r for r in table if r["scenario"] == s and r["n_agents"] == n]
+            if not cell:
+                continue
+            lines += [f"## {s}, N = {n}", "",
+                      "| planner | runs | excess energy (kJ) | ∫‖a‖² dt per drone | mean ‖a‖ (m/s²) | energy (kJ) | "
+                      "tracking error (m) | collision rate (%) | min separation (m) | s per step | success |",
+                      "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for r in cell:
+                lines.append(f"| {r['planner']} | {r['runs']} | {_pm(r, 'excess_energy_kj', 'excess_energy_kj_mean')} | "
+                             f"{_pm(r, 'accel_sq_per_drone', 'accel_sq_mean')} | {r['accel_mean_mean']:.3f} | "
+                             f"{r['energy_kj_mean']:.1f} | {_pm(r, 'tracking_error_m', 'tracking_error_m_mean')} | "
+                             f"{r['collision_rate_pct_mean']:.2f} | {r['min_separation_m_min']:.2f} | "
+                             f"{r['compute_time_per_step_s_mean']:.3f} | {100 * r['success_share']:.0f} % |")
+            lines += [""] + findings(cell) + [""]
+    return "\n".join(lines) + "\n"
+
+
+def findings(cell: list[dict]) -> list[str]:
+    """What the cell's numbers say about seed 003's claims, computed (no prose decided in advance)."""
+    by = {r["planner"]: r for r in cell}
+    out = []
+    nbs, dec, cen = by.get("nbs"), by.get("decentral"), by.get("central")
+    for key, label in (("excess_energy_kj_mean", "excess energy"), ("accel_sq_mean", "∫‖a‖² dt"),
+                       ("tracking_error_m_mean", "tracking error")):
+        if nbs and dec:
+            change = 100 * (nbs[key] - dec[key]) / abs(dec[key]) if dec[key] else float("nan")
+            text = f"- {label}: NBS-DMPC {nbs[key]:.4g} against decentralized {dec[key]:.4g} ({change:+.1f} %)"
+            if cen:
+                low, high = sorted((cen[key], dec[key]))
+                text += (f", centralized {cen[key]:.4g}: NBS-DMPC {'lies' if low <= nbs[key] <= high else 'does not lie'}"
+                         " between them")
+            out.append(text + ".")
+    if nbs:
+        for v, r in by.items():
+            if v.startswith("nbs-"):
+                change = 100 * (r["excess_energy_kj_mean"] - nbs["excess_energy_kj_mean"]) / abs(nbs["excess_energy_kj_mean"]) \
+                    if nbs["excess_energy_kj_mean"] else float("nan")
+                out.append(f"- ablation `{v}`: excess energy {change:+.1f} % against NBS-DMPC, tracking error "
+                           f"{r['tracking_error_m_mean']:.3f} m, collision rate {r['collision_rate_pct_mean']:.2f} %.")
+        if cen and nbs["compute_time_per_step_s_mean"] > 0:
+            out.append(f"- time per step, centralized / NBS-DMPC: {cen['compute_time_per_step_s_mean'] / nbs['compute_time_per_step_s_mean']:.1f}× "
+                       "(measured in the same study; seed 003: 10×).")
+        out.append(f"- NBS-DMPC collisions: {'none' if nbs['collision_rate_pct_mean'] == 0 else 'some'} in {nbs['runs']} runs "
+                   f"(closest {nbs['min_separation_m_min']:.2f} m).")
+    return out
+
+
+def _load(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
+
+
+def plot(table: list[dict], path: Path) -> None:
+    """Excess energy and tracking error against N per scenario and planner (95 % intervals as error bars)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({r["scenario"] for r in table})
+    fig, axes = plt.subplots(2, len(scenarios), figsize=(4 * len(scenarios), 6), squeeze=False)
+    for col, s in enumerate(scenarios):
+        for row, (key, ci, label) in enumerate((("excess_energy_kj_mean", "excess_energy_kj", "excess energy (kJ)"),
+                                                ("tracking_error_m_mean", "tracking_error_m", "tracking error (m)"))):
+            ax = axes[row][col]
+            for v in VARIANTS:
+                pts = sorted((r["n_agents"], r[key], r["_ci"][ci]) for r in table if r["scenario"] == s and r["planner"] == v)
+                if pts:
+                    n, y, e = zip(*pts)
+                    ax.errorbar(n, y, yerr=np.nan_to_num(e), marker="o", capsize=3, label=v)
+            ax.set_xlabel("N")
+            ax.set_ylabel(label)
+            if row == 0:
+                ax.set_title(s)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
