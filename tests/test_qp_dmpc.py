@@ -12,7 +12,8 @@ from nbsdmpc.io import rundir
 from nbsdmpc.ocp.local import LocalSolution
 from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem import reference, scenario
-from nbsdmpc.sim.closed_loop import initial_conditions, simulate
+from nbsdmpc.sim.closed_loop import simulate
+from nbsdmpc.sim.plant import initial_conditions
 
 from .conftest import TINY_DI, TINY_UNICYCLE, write
 

@@ -23,10 +23,10 @@ from tqdm import tqdm
 from nbsdmpc.errors import InputError
 from nbsdmpc.planners.base import Planner, StepInfo
 from nbsdmpc.problem import reference as reference_mod
-from nbsdmpc.problem.disturbance import WindField, drifted
 from nbsdmpc.problem.faults import hover_point
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
+from nbsdmpc.sim.plant import Plant, initial_conditions
 
 
 _stop = {"requested": False}
@@ -80,25 +80,6 @@ class Result:
         return rundir.write(self, Path(out))[0]
 
 
-def initial_conditions(scenario: Scenario, model, reference: Reference) -> tuple[np.ndarray, np.ndarray]:
-    """States at rest at the starts, facing each drone's first destination, and the rest inputs."""
-    towards = scenario.starts.copy()
-    for leg in reversed(reference.legs):  # the earliest leg target that differs from the start wins
-        target = leg.target.at(np.array([leg.arrive]))[0]
-        moved = np.linalg.norm(target - scenario.starts, axis=1) > 1e-6
-        towards[moved] = target[moved]
-    return model.initial_states(scenario.starts, towards), model.rest_inputs(scenario.n_agents)
-
-
-def plant_inputs(model, x: np.ndarray, u_prev: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, int]:
-    """The inputs the plant applies: non-finite rows replaced by braking (counted), the rest clipped."""
-    u = np.asarray(u, float)
-    bad = ~np.all(np.isfinite(u), axis=1)
-    if bad.any():
-        u = np.where(bad[:, None], model.brake(x, u_prev), u)
-    return np.clip(u, *model.u_bounds), int(bad.sum())
-
-
 def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = None,
              n_steps: int | None = None) -> Result:
     """Run `planner` in closed loop for the scenario's duration (or `n_steps`)."""
@@ -107,8 +88,7 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     n_steps = scenario.n_steps if n_steps is None else n_steps
     x, u_prev = initial_conditions(scenario, model, reference)
     states, inputs, infos, invalid, winds = [x], [], [], 0, []
-    field = (WindField(scenario.wind, scenario.dt, scenario.n_agents, scenario.seed, model.planar)
-             if scenario.wind is not None else None)
+    plant = Plant(scenario, model)
     reassigning = scenario.faults.reassign and bool(scenario.faults.dropouts)
     if reassigning and not hasattr(planner, "set_reference"):
         raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
@@ -126,15 +106,10 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
             u, info = planner.step(k, x, u_prev)
             if _stop["requested"]:
                 raise KeyboardInterrupt
-            u, bad = plant_inputs(model, x, u_prev, u)
+            x, u, bad, wind = plant.step(x, u_prev, u, scenario.faults.dropped(k * scenario.dt, scenario.n_agents))
             invalid += bad
-            dropped = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
-            if dropped.any():
-                u[dropped] = model.brake(x[dropped], u_prev[dropped])
-            x = model.step(x, u)
-            if field is not None:
-                winds.append(field.next())
-                x = drifted(model, x, winds[-1])
+            if wind is not None:
+                winds.append(wind)
             states.append(x)
             inputs.append(u)
             infos.append(info)

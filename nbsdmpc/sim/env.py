@@ -42,9 +42,8 @@ from scipy.spatial import cKDTree
 from nbsdmpc.errors import InputError
 from nbsdmpc.problem import reference as reference_mod
 from nbsdmpc.problem import scenario as scenario_mod
-from nbsdmpc.problem.disturbance import WindField, drifted
 from nbsdmpc.problem.scenario import Scenario
-from nbsdmpc.sim.closed_loop import initial_conditions, plant_inputs
+from nbsdmpc.sim.plant import Plant, initial_conditions
 
 DEFAULT_SCENARIO, DEFAULT_AGENTS = "antipodal_circle", 4
 RENDER_MODES = ("human", "rgb_array")
@@ -109,16 +108,14 @@ class FormationEnv(ParallelEnv):
         self.altitude = self.scenario.starts[:, 2].copy()
         self.k = 0
         self.active = np.ones(self.scenario.n_agents, bool)
-        s = self.scenario
-        self.wind_field = WindField(s.wind, s.dt, s.n_agents, s.seed, self.model.planar) if s.wind else None
-        self.wind = np.zeros((s.n_agents, 3))  # over the last step
+        self.plant = Plant(self.scenario, self.model)
+        self.wind = np.zeros((self.scenario.n_agents, 3))  # over the last step
         self.agents = list(self.possible_agents)
         observations = self._observations()
         return observations, self._infos()
 
     def step(self, actions: dict):
-        u = self.u_prev.copy()
-        u[~self.active] = self.model.brake(self.x[~self.active], self.u_prev[~self.active])
+        u = self.u_prev.copy()  # the drones out of the episode brake (Plant.step)
         for agent, action in actions.items():
             if agent not in self.agent_index:
                 raise InputError(f"FormationEnv.step: unknown agent {agent!r}; expected one of env.agents")
@@ -129,12 +126,10 @@ class FormationEnv(ParallelEnv):
             if self.possible_agents[i] not in actions:
                 raise InputError(f"FormationEnv.step: no action for {self.possible_agents[i]}; expected one for "
                                  "every agent in env.agents")
-        u, _ = plant_inputs(self.model, self.x, self.u_prev, u)
         previous = self.positions()
-        self.x = self.model.step(self.x, u)
-        if self.wind_field is not None:  # as in simulate: the plant drifts with the wind of this step
-            self.wind = self.wind_field.next()
-            self.x = drifted(self.model, self.x, self.wind)
+        self.x, u, _, wind = self.plant.step(self.x, self.u_prev, u, ~self.active)
+        if wind is not None:
+            self.wind = wind
         self.u_prev = u
         self.k += 1
         ref = self.reference.positions(self.k * self.scenario.dt)[0]
