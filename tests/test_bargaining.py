@@ -11,7 +11,7 @@ import pytest
 from nbsdmpc.cli import main
 from nbsdmpc.errors import InputError
 from nbsdmpc.planners.base import make_planner
-from nbsdmpc.planners.nbs import COLUMNS
+from nbsdmpc.io.bargaining_log import COLUMNS
 from nbsdmpc.problem import scenario
 from nbsdmpc.problem.reference import build
 

@@ -139,7 +139,7 @@ def test_iterations_per_step_are_counted_from_the_log():
     at 0..1 once, and G's rises are counted where G went up."""
     from types import SimpleNamespace
 
-    from nbsdmpc.planners.nbs import COLUMNS
+    from nbsdmpc.io.bargaining_log import COLUMNS
     from nbsdmpc.studies.convergence import step_rows
 
     rows = []

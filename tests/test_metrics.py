@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from nbsdmpc.check import metrics
-from nbsdmpc.planners import nbs as bargaining
+from nbsdmpc.io import bargaining_log
 from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.problem import scenario
 from nbsdmpc.sim.closed_loop import Result
@@ -231,7 +231,7 @@ def test_optional_metrics_appear_only_with_their_data(tmp_path):
     winds = np.zeros((2, 2, 3))
     winds[0, 0] = [3.0, 4.0, 0.0]  # 5 m/s
     winds[1, 1] = [0.0, 0.0, 1.0]  # 1 m/s
-    row = np.zeros(len(bargaining.COLUMNS))
+    row = np.zeros(len(bargaining_log.COLUMNS))
     log = np.array([row, row])
     log[1, 1] = 1.0  # iteration 1 of step 0, agent 0
     infos = [StepInfo(0.1, np.zeros(2), 0, np.zeros((2, 2, 3)), info_age=(1.0, 2, 10.0), infeasible=1, slack_m=0.25,

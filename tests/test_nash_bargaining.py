@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from nbsdmpc.planners import nash
-from nbsdmpc.planners.nbs import IR_TOL, NBSDMPC
+from nbsdmpc.io.bargaining_log import IR_TOL
+from nbsdmpc.planners.nbs import NBSDMPC
 from nbsdmpc.problem import scenario
 from nbsdmpc.sim.closed_loop import simulate
 from nbsdmpc.studies.convergence import RecordingNBS
@@ -87,7 +88,7 @@ def test_fallback_makes_every_outcome_individually_rational(tmp_path):
     assert sum(f for f, _ in fallbacks) > 0, "nobody lost: the test no longer exercises the fallback"
     assert all(back >= f for f, back in fallbacks)
     assert max(losses) <= IR_TOL
-    from nbsdmpc.planners.nbs import summarize
+    from nbsdmpc.io.bargaining_log import summarize
     assert summarize(np.vstack([i.log for i in result.infos]))["individual_rationality_share"] == 1.0
 
 
@@ -110,7 +111,7 @@ def test_patience_flies_the_best_profile_and_stops_early(tmp_path):
         assert product[info.iterations] >= max(product.values()) - 1e-9 * max(1.0, abs(max(product.values())))
         checked += 1
     assert checked >= 5, "too few bargaining steps to check"
-    from nbsdmpc.planners.nbs import summarize
+    from nbsdmpc.io.bargaining_log import summarize
     assert summarize(np.vstack([i.log for i in runs[1]]))["individual_rationality_share"] == 1.0
 
 
@@ -141,10 +142,10 @@ def test_seed_rule_is_unchanged(tmp_path):
 
 
 def test_summarize_counts_iterations_monotone_steps_and_rationality_from_a_log():
-    """A hand-made log (columns bargaining.COLUMNS): step 0 with iterations 0..2 and G 10, 9, 9 (monotone), step 1
+    """A hand-made log (columns bargaining_log.COLUMNS): step 0 with iterations 0..2 and G 10, 9, 9 (monotone), step 1
     with iterations 0..1 and G 5, 6 (not); the final Jhat of drone 1 in step 1 lies 1e-3 above its d = 2e6, within
     the relative tolerance (1e-9 x 2e6 = 2e-3), so no loss; 1 above it is a loss."""
-    from nbsdmpc.planners.nbs import COLUMNS, summarize
+    from nbsdmpc.io.bargaining_log import COLUMNS, summarize
 
     def row(step, iteration, agent, jhat, d, g):
         r = dict.fromkeys(COLUMNS, 0.0) | {"step": step, "iteration": iteration, "agent": agent, "Jhat": jhat, "d": d,

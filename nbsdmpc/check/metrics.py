@@ -135,7 +135,7 @@ def compute(result: Result, safety: SafetyReport) -> dict:
                        messages_lost_pct=float(ages[:, 2].mean()))
     logs = [i.log for i in infos if i.log is not None]
     if logs:
-        from nbsdmpc.planners.nbs import summarize
+        from nbsdmpc.io.bargaining_log import summarize
         metrics.update(summarize(np.vstack(logs)), ir_fallbacks=int(sum(i.ir_fallbacks for i in infos)))
     return metrics
 

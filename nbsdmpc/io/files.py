@@ -59,3 +59,9 @@ def atomic_path(path: str | os.PathLike):
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write `text` to `path` through a temp file in the same directory and an atomic rename."""
+    with atomic_open(path) as fh:
+        fh.write(text)

@@ -16,15 +16,10 @@ import numpy as np
 
 from nbsdmpc import __version__
 from nbsdmpc.check import metrics, safety
-from nbsdmpc.io.files import atomic_open
+from nbsdmpc.io import bargaining_log
+from nbsdmpc.io.files import atomic_write_text
 from nbsdmpc.io.trajectory import Trajectory, write_csv
 from nbsdmpc.sim.closed_loop import Result
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write `text` to `path` through a temp file in the same directory and an atomic rename."""
-    with atomic_open(path) as fh:
-        fh.write(text)
 
 
 def write_json(path: Path, obj) -> None:
@@ -96,7 +91,7 @@ def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
     report = safety.check_run(out)
     logs = [i.log for i in result.infos if i.log is not None]
     if logs:
-        write_bargaining_csv(out / "bargaining.csv", np.vstack(logs))
+        bargaining_log.write_csv(out / "bargaining.csv", np.vstack(logs))
     ages = [(k, i.info_age) for k, i in enumerate(result.infos) if i.info_age is not None]
     if ages:  # age of information of the neighbour plans, per step
         atomic_write_text(out / "comm.csv", "step,info_age_mean_steps,info_age_max_steps,lost_pct\n" + "".join(
@@ -106,15 +101,6 @@ def write(result: Result, out: Path) -> tuple[dict, safety.SafetyReport]:
     write_json(out / "safety.json", report.to_dict())
     write_json(out / "run.json", {**info, "metrics": values})
     return values, report
-
-
-def write_bargaining_csv(path: Path, rows: np.ndarray) -> None:
-    """bargaining.csv (DESIGN 4.2): step, iteration, agent as integers, then the costs and factors."""
-    from nbsdmpc.planners.nbs import COLUMNS
-    ints = rows[:, :3].astype(np.int64)
-    body = "\n".join(
-        f"{a},{b},{c}," + ",".join(f"{v:.10g}" for v in rest) for (a, b, c), rest in zip(ints, rows[:, 3:]))
-    atomic_write_text(path, ",".join(COLUMNS) + "\n" + body + "\n")
 
 
 def json_default(obj):

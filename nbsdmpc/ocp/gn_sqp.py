@@ -1,4 +1,4 @@
-"""A second local solver for the NLP of ocp.py: condensed (single-shooting) Gauss-Newton SQP with DAQP.
+"""A second local solver for the NLP of ocp/local.py: condensed (single-shooting) Gauss-Newton SQP with DAQP.
 
 The states are eliminated through the dynamics (with the drift carry), so the decision is the inputs U
 alone: w(U) = (X(U), U). The cost J + P / sigma is a sum of squares ||r||^2 (ocp.formulate keeps the

@@ -45,7 +45,7 @@ class StepInfo:
     iterations: int = 1  # bargaining iterations (1 for non-iterative planners)
     failed_solves: int = 0  # local solves that failed in this step, whether or not a fallback flew
     detours: int = 0  # drones flying a detour of the deadlock rule in this step
-    log: np.ndarray | None = None  # NBS: rows of bargaining.csv (columns nbsdmpc.planners.nbs.COLUMNS)
+    log: np.ndarray | None = None  # planners that bargain: rows of bargaining.csv (nbsdmpc.io.bargaining_log)
     info_age: tuple[float, int, float] | None = None  # comm. loss: mean, max age (steps) of neighbour plans, % lost
     infeasible: int = 0  # hard constraints: drones whose committed plans came closer than d_safe (planes relaxed)
     slack_m: float = 0.0  # hard constraints: the largest separation given up by those relaxed planes (m)

@@ -62,6 +62,7 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 
 from nbsdmpc.errors import InputError
+from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
 from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.planners.fleet import Fleet, LocalSettings, pair_slots
@@ -69,11 +70,9 @@ from nbsdmpc.problem.disturbance import drifted
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
-COLUMNS = ("step", "iteration", "agent", "J", "Jhat", "P", "sigma", "d", "gain", "G", "nash_log_product")
 RULES = ("nash", "seed")
 MODES = ("jacobi", "gauss-seidel")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
-IR_TOL = 1e-9  # relative: Jhat_i > d_i (1 + IR_TOL) is a loss (bargaining.summarize counts with the same)
 
 
 @dataclass(frozen=True)
@@ -433,35 +432,3 @@ class NBSDMPC:
         nash = float(np.log(np.maximum(gain, self.bargain.gain_floor)).sum())
         return np.column_stack([np.full(n, k), np.full(n, p), np.arange(n), J, jhat, P, sigma, d, gain,
                                 np.full(n, jhat.sum()), np.full(n, nash)])
-
-
-def summarize(log: np.ndarray, rel_tol: float = IR_TOL) -> dict:
-    """Convergence figures of a bargaining log (rows of COLUMNS) for metrics and reports.
-
-    - iterations per step (mean, max);
-    - share of steps in which G = sum_i Jhat_i is non-increasing over the iterations 0..last (up to a
-      relative rounding tolerance; seed 003 claims monotone decrease);
-    - share of drone-steps whose final Jhat_i <= d_i (individual rationality of the outcome).
-    """
-    step, iteration, agent = log[:, 0], log[:, 1], log[:, 2]
-    first_agent = agent == 0
-    steps = np.unique(step)
-    g_by_step = {k: log[first_agent & (step == k)] for k in steps}
-    iterations, monotone = [], []
-    for k, rows in g_by_step.items():
-        rows = rows[np.argsort(rows[:, 1])]
-        g = rows[:, COLUMNS.index("G")]
-        iterations.append(int(rows[-1, 1]))
-        monotone.append(bool(np.all(np.diff(g) <= rel_tol * np.maximum(1.0, np.abs(g[:-1])))))
-    order = np.lexsort((iteration, agent, step))  # the last iteration's row of every (step, agent)
-    keys = log[order][:, [0, 2]]
-    is_last = np.append(np.any(keys[1:] != keys[:-1], axis=1), True)
-    final = log[order][is_last]
-    jhat, d = final[:, COLUMNS.index("Jhat")], final[:, COLUMNS.index("d")]
-    rational = jhat <= d + rel_tol * np.maximum(1.0, np.abs(d))
-    return {
-        "bargaining_iterations_mean": float(np.mean(iterations)),
-        "bargaining_iterations_max": int(np.max(iterations)),
-        "g_monotone_share": float(np.mean(monotone)),
-        "individual_rationality_share": float(np.mean(rational)),
-    }

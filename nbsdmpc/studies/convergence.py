@@ -39,14 +39,15 @@ from tqdm import tqdm
 from nbsdmpc.io import rundir
 from nbsdmpc.io.files import atomic_open
 from nbsdmpc.planners import nash
-from nbsdmpc.planners.nbs import COLUMNS, NBSDMPC, StepProfiles
+from nbsdmpc.io.bargaining_log import COLUMNS
+from nbsdmpc.planners.nbs import NBSDMPC, StepProfiles
 from nbsdmpc.problem import scenario as scenario_mod
 from nbsdmpc.problem.reference import build as build_reference
 from nbsdmpc.sim.closed_loop import simulate
 
 C = {name: i for i, name in enumerate(COLUMNS)}
 SEED_ITERATIONS = (5, 10)  # seed 003: "convergence occurred within 5-10 iterations per time step" (N = 100)
-REL_TOL = 1e-9  # rounding tolerance of "non-increasing" (as bargaining.summarize)
+REL_TOL = 1e-9  # rounding tolerance of "non-increasing" (as bargaining_log.summarize)
 BARGAIN_REL = 1e-3  # a conflict step is compared when some player gains > this x max |d| at the central NBS
 
 
@@ -60,7 +61,7 @@ class Config:
     tolerance: float
     max_iterations: int
     mode: str
-    bargaining: str = "nash"  # the rule (bargaining.RULES)
+    bargaining: str = "nash"  # the rule (nbs.RULES)
     sigma_update: str = "normalized"  # the seed rule's sigma update
 
     @property

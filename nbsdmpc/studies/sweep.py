@@ -366,7 +366,8 @@ def _fmt(value, pattern: str) -> str:
 
 def _write_report(out: Path, config: SweepConfig, base_seed: int, summary: list[dict], rows: list[dict],
                   load_start: float | None) -> None:
-    from nbsdmpc.io.rundir import atomic_write_text, load_average, load_note, versions
+    from nbsdmpc.io.files import atomic_write_text
+    from nbsdmpc.io.rundir import load_average, load_note, versions
 
     v = versions()
     lines = [
