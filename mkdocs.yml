@@ -5,6 +5,7 @@ nav:
   - Usage: usage.md
   - Scenario files: scenarios.md
   - Planners: planners.md
+  - Planner settings: settings.md
   - Safety: safety.md
   - Results: results.md
   - Studies: studies.md

@@ -28,7 +28,7 @@ from nbsdmpc.ocp.local import SUCCESS_STATUSES, LocalSolution
 from nbsdmpc.ocp.parallel import EXECUTOR_KEYS
 from nbsdmpc.ocp.separation import TOLERANCE_M, chord_deviation, planes, scaling
 from nbsdmpc.planners.base import StepInfo
-from nbsdmpc.planners.fleet import read_settings
+from nbsdmpc.problem.settings import read_settings
 from nbsdmpc.planners.plans import Detours, Plans
 from nbsdmpc.problem.faults import braking
 from nbsdmpc.problem.reference import Reference
@@ -40,8 +40,8 @@ class CentralSettings:
     sigma: float = 0.01  # the workspace penalty weight is 1/sigma, as in the local MPC
     margin: float = 0.05  # hard constraint at d_safe (1 + margin): room for the motion between samples
     pair_slack: float = 1.5  # the NLP holds every pair within pair_slack x reach
-    max_iter: int = 500
-    tol: float = 1e-6
+    max_iter: int = 500  # Ipopt iterations per solve
+    tol: float = 1e-6  # Ipopt tolerance
     collision: str = "hard"  # "hard": separating planes of the committed plans, plans end at rest; "distance"
 
     def check(self, where: str) -> None:
@@ -56,6 +56,7 @@ class CentralizedMPC:
     """The planner `central`."""
 
     name = "central"
+    settings_tables = (CentralSettings,)  # and the executor keys, accepted and ignored (one NLP)
 
     def __init__(self, **overrides):
         # one NLP: nothing to spread over processes

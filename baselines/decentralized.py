@@ -16,6 +16,7 @@ from nbsdmpc.problem.scenario import Scenario
 
 class DecentralizedMPC:
     name = "decentral"
+    settings_tables = (LocalSettings,)
 
     def __init__(self, **overrides):
         self.overrides = overrides

@@ -60,7 +60,7 @@ the shifted previous solution.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, replace
 
 import casadi as ca
 import daqp
@@ -72,7 +72,8 @@ from nbsdmpc.models import Model, make_model
 from nbsdmpc.ocp.local import LocalSolution
 from nbsdmpc.ocp.parallel import check_executor, make_executor
 from nbsdmpc.planners.base import StepInfo
-from nbsdmpc.planners.fleet import obstacle_tracks, read_table
+from nbsdmpc.planners.fleet import obstacle_tracks
+from nbsdmpc.problem.settings import read_settings
 from nbsdmpc.planners.plans import Detours, Plans
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
@@ -105,10 +106,7 @@ class QPSettings:
 
     @classmethod
     def from_table(cls, table: dict, where: str) -> QPSettings:
-        values = read_table(table, {f.name: getattr(cls, f.name) for f in fields(cls)}, where)
-        settings = cls(**values)
-        settings.check(where)
-        return settings
+        return read_settings(cls, table, where)
 
     def check(self, where: str) -> None:
         for key in ("q", "r", "s", "zeta", "lam"):
@@ -393,8 +391,9 @@ class LocalQP:
         """Problem i of the batch through CasADi's conic plugin, warm-started from the shifted previous solution."""
         x0, lam_x0, lam_a0 = self._warm_start(p)
         start = time.perf_counter()
-        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=q.g[i], a=ca.DM(self.A_sp, q.A[i][self.A_rows, self.A_cols]),
-                          lba=q.lba[i], uba=q.uba[i], lbx=q.lbx[i], ubx=q.ubx[i], x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
+        a = ca.DM(self.A_sp, q.A[i][self.A_rows, self.A_cols])
+        out = self.solver(h=ca.DM(self.H_sp, self.H_vals), g=q.g[i], a=a, lba=q.lba[i], uba=q.uba[i], lbx=q.lbx[i],
+                          ubx=q.ubx[i], x0=x0, lam_x0=lam_x0, lam_a0=lam_a0)
         elapsed = time.perf_counter() - start
         stats = self.solver.stats()
         z = np.array(out["x"]).ravel()
@@ -467,6 +466,7 @@ class QPDMPC:
     """`qp-dmpc`: soft on-demand collision rows (module docstring)."""
 
     name = "qp-dmpc"
+    settings_tables = (QPSettings,)
     soft = True
     detour = False  # the deadlock rule of `nbsdmpc.planners.plans` (right-hand detours of stuck drones)
 

@@ -46,7 +46,7 @@ import scipy.sparse as sp
 from nbsdmpc.errors import InputError
 from nbsdmpc.ocp.parallel import EXECUTOR_KEYS
 from nbsdmpc.planners.base import StepInfo
-from nbsdmpc.planners.fleet import read_settings
+from nbsdmpc.problem.settings import read_settings
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
@@ -57,7 +57,7 @@ QP_SOLVERS = ("osqp", "piqp", "qpoases")
 class SCPSettings:
     margin: float = 0.1  # r_hard = d_safe (1 + margin): room for the motion between time points
     substeps: int = 2  # collision rows at S time points per step (k + m/S) h, m = 0..S-1
-    max_iterations: int = 30
+    max_iterations: int = 30  # SCP iterations at most
     tolerance: float = 0.01  # m: converged when no position moved more than this between iterates
     pair_buffer: float = 0.1  # m: (pair, step) rows for every pair that came within r_hard + this
     pair_tolerance: float = 1e-3  # m: a pair below r_hard - this blocks convergence
@@ -308,6 +308,7 @@ class _OfflineSCP:
     """Plans the whole transition at step 0, then flies it open loop (zero acceleration afterwards)."""
 
     name = "scp"
+    settings_tables = (SCPSettings,)  # and the executor keys, accepted and ignored (one process)
 
     def __init__(self, **overrides):
         # one process: the QPs are solved one after another

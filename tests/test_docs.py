@@ -36,3 +36,14 @@ def test_every_docs_page_is_in_the_mkdocs_nav_and_exists():
     assert set(nav) == pages, (set(nav) ^ pages)
     readme_links = set(re.findall(r"\(docs/(\S+?\.md)\)", (ROOT / "README.md").read_text()))
     assert readme_links <= pages and readme_links >= pages - {"index.md"}
+
+
+def test_settings_page_is_generated_from_the_declarations_and_every_key_has_a_meaning():
+    make = load(ROOT / "docs" / "make_settings.py")
+    assert (ROOT / "docs" / "settings.md").read_text() == make.text(), "run python docs/make_settings.py"
+    from nbsdmpc.planners.base import BUILTIN_PLANNERS, planner_class
+    from nbsdmpc.problem.settings import describe
+    for name in BUILTIN_PLANNERS:
+        for cls in planner_class(name).settings_tables:
+            undocumented = [key for key, _, _, doc in describe(cls) if not doc]
+            assert not undocumented, f"{cls.__name__}: give these fields a comment: {undocumented}"

@@ -11,22 +11,22 @@ The deadlock rule (`plans.Detours`) replaces a stuck drone's reference by a deto
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from nbsdmpc.errors import InputError, did_you_mean
+from nbsdmpc.errors import InputError
 from nbsdmpc.ocp.gn_sqp import compiler
 from nbsdmpc.ocp.local import LocalProblem, LocalSolution, OCPShape
 from nbsdmpc.ocp.parallel import SolverSpec, check_executor, make_executor
+from nbsdmpc.ocp.separation import (TOLERANCE_M, Planes, chord_deviation, clearance, near_pairs, obstacle_planes,
+                                    planes, scaling)
 from nbsdmpc.planners.plans import Detours, Plans
 from nbsdmpc.problem.faults import Links, braking
 from nbsdmpc.problem.reference import REFERENCE_SPEED_FRACTION, Reference
 from nbsdmpc.problem.scenario import Scenario
-from nbsdmpc.ocp.separation import (TOLERANCE_M, Planes, chord_deviation, clearance, near_pairs, obstacle_planes, planes,
-                         scaling)
+from nbsdmpc.problem.settings import read_table
 
 LOCAL_SOLVERS = ("ipopt", "gn-sqp")
 CODEGEN_RULES = ("auto", "on", "off")  # auto: on when a C compiler exists and the run is long (AUTO_CODEGEN_DRONE_STEPS)
@@ -106,47 +106,6 @@ def compiles(settings: LocalSettings, scenario: Scenario) -> bool:
         return False
     steps = scenario.n_agents * round(scenario.duration / scenario.dt)
     return settings.codegen == "on" or (steps >= AUTO_CODEGEN_DRONE_STEPS and compiler() is not None)
-
-
-def read_table(table: dict, defaults: dict, where: str) -> dict:
-    """A settings table checked against its defaults (unknown keys, types); missing keys take defaults."""
-    values = dict(defaults)
-    for key, value in table.items():
-        if key not in defaults:
-            raise InputError(f"{where}.{key}: unknown key{did_you_mean(key, defaults)}; "
-                             f"expected one of {', '.join(defaults)}")
-        values[key] = _typed(value, defaults[key], f"{where}.{key}")
-    return values
-
-
-def read_settings(cls, table: dict, where: str, ignore: tuple[str, ...] = ()):
-    """The settings dataclass `cls` (defaults = its field defaults, a `check(where)` method) from a
-    [planner.NAME] table, the keys in `ignore` dropped first; checked."""
-    defaults = {f: getattr(cls, f) for f in cls.__dataclass_fields__}
-    settings = cls(**read_table({k: v for k, v in table.items() if k not in ignore}, defaults, where))
-    settings.check(where)
-    return settings
-
-
-def _typed(value, default, key: str):
-    """Check a planner setting against the type of its default."""
-    if isinstance(default, bool):
-        if not isinstance(value, bool):
-            raise InputError(f"{key}: expected true or false, got {value!r}")
-        return value
-    if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise InputError(f"{key}: expected an integer, got {value!r}")
-        return value
-    if isinstance(default, float):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise InputError(f"{key}: expected a finite number, got {value!r}")
-        return float(value)
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise InputError(f"{key}: expected a string, got {value!r}")
-        return value
-    return value
 
 
 def obstacle_tracks(scenario: Scenario, k: int, horizon: int) -> np.ndarray:

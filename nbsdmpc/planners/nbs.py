@@ -95,7 +95,7 @@ class BargainingSettings:
     mode: str = "jacobi"  # or "gauss-seidel"
     relaxation: float = 0.5  # fraction of the way to each new solution
     sigma_update: str = "normalized"  # or "literal", "fixed"
-    gain_floor: float = 1e-3
+    gain_floor: float = 1e-3  # gains d_i - Jhat_i below this count as this (logs, weights, sigma updates)
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
     weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
     solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
@@ -138,6 +138,7 @@ class NBSDMPC:
     """The planner `nbs`."""
 
     name = "nbs"
+    settings_tables = (LocalSettings, BargainingSettings)  # the keys of [planner.nbs] (problem/settings.py)
 
     def __init__(self, **overrides):
         self.overrides = overrides
