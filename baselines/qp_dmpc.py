@@ -357,10 +357,8 @@ class LocalQP:
             return []
         K, nU, pred = self.K, self.nU, self.pred
         q = self.assemble(problems)
-        Z = np.zeros_like(q.g)
         out = [self._daqp(q, i) if self.solver is None else self._conic(p, q, i) for i, p in enumerate(problems)]
-        for i, (z, *_) in enumerate(out):
-            Z[i] = z
+        Z = np.stack([z for z, *_ in out])
         x0 = np.stack([p.x0 for p in problems])
         X = (x0 @ pred.Ax.T + Z[:, :nU] @ pred.Bx.T).reshape(len(problems), K, self.nx)
         positions = (x0 @ pred.A0.T + Z[:, :nU] @ pred.Lam.T).reshape(len(problems), K, 3)
