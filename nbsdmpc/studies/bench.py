@@ -345,7 +345,8 @@ def _ray_section(rows: list[dict], settings: BenchSettings) -> list[str]:
     head = [f"## The cluster path: the same shows on {settings.ray_workers} Ray actors (a local Ray)", ""]
     ray_rows = sorted((r for r in rows if r["case"] == "ray"), key=lambda r: (r["planner"], r["n_agents"]))
     if not ray_rows:
-        return head + ["Not measured: Ray is not installed (`pip install -e \".[ray]\"`).", ""]
+        why = "the bench has not flown them yet" if ray_installed() else 'Ray is not installed (`pip install -e ".[ray]"`)'
+        return head + [f"Not measured: {why}.", ""]
     lines = head + ["| planner | N | Ray median / p95 (s) | local median (s) | overhead per step (s) | local solve median (ms) "
                     "| collisions | peak memory (MB) | largest position difference to the local run (m) |",
                     "|---|---|---|---|---|---|---|---|---|"]
