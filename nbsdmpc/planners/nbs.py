@@ -270,6 +270,7 @@ class NBSDMPC:
         own = np.array([s.positions[1:] for s in plans])[owners]
         gaps = np.full(len(plans), np.inf)
         distance = np.linalg.norm((proposals[others, 1:] - own) * self.fleet.scale, axis=2)
+        distance[np.isnan(distance)] = 0.0  # a failed plan (NaN) counts as touching: re-solved and re-evaluated
         np.minimum.at(gaps, owners, distance.min(axis=1, initial=np.inf))
         return gaps
 
