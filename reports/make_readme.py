@@ -62,16 +62,20 @@ def bench_lines() -> list[str]:
     bench = json.loads((ROOT / "reports/bench/bench.json").read_text())
     out = [f"- **Compute** (`reports/bench/`, one run on {bench['machine']['cpu_count']} cores, "
            f"{bench['started'].split(' (')[0]}): wall time of the whole fleet per control step", "",
-           "| case | planner | median (s) | p95 (s) | bargaining iterations, mean |", "|---|---|---|---|---|"]
+           "| case | planner | median (s) | p95 (s) | bargaining iterations, mean | peak memory (MB) |",
+           "|---|---|---|---|---|---|"]
+    largest = max((r["n_agents"] for r in bench["rows"] if r["case"] == "show"), default=None)
     for row in bench["rows"]:
         if row["variant"] or row["planner"] not in ("nbs", "decentral"):
             continue
-        what = {"show": "`star_to_spiral`", "swap": "full antipodal swap"}.get(row["case"])
-        if what and (row["case"] == "swap" or row["n_agents"] == 100):
+        what = {"show": "`star_to_spiral`", "swap": "full antipodal swap",
+                "ray": "`star_to_spiral` on 2 Ray actors"}.get(row["case"])
+        if what and (row["case"] in ("swap", "ray") or row["n_agents"] in (100, largest)):
             what += f", N = {row['n_agents']}"
             iterations = f"{row['iterations_mean']:.2f}" if row["planner"] == "nbs" else "–"
+            memory = f"{row['peak_memory_mb']:.0f}" if row.get("peak_memory_mb") else "–"
             out.append(f"| {what} | {NAMES[row['planner']]} | {row['step_median_s']:.3f} | {row['step_p95_s']:.3f} | "
-                       f"{iterations} |")
+                       f"{iterations} | {memory} |")
     return out
 
 
