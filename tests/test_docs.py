@@ -47,3 +47,8 @@ def test_settings_page_is_generated_from_the_declarations_and_every_key_has_a_me
         for cls in planner_class(name).settings_tables:
             undocumented = [key for key, _, _, doc in describe(cls) if not doc]
             assert not undocumented, f"{cls.__name__}: give these fields a comment: {undocumented}"
+
+
+def test_results_page_is_generated_from_the_committed_reports():
+    make = load(ROOT / "reports" / "make_results.py")
+    assert (ROOT / "docs" / "results.md").read_text() == make.text(), "run python reports/make_results.py"
