@@ -44,7 +44,7 @@ MODULES: dict[str, list[str]] = {
 # mutmut's string mutations (case changes, XX..XX wrapping) rewrite mostly error-message wording, which the bad-input
 # tests check only in part (the file, key and expectation); they are left out and the report says so
 DISABLED = ("string.lower", "string.upper", "string.wrap")
-COPIED = ["baselines/", "reports/", "docs/", "examples/", "benchmarks/", "README.md"]  # into mutmut's mutants/
+COPIED = ["baselines/", "scenarios/", "reports/", "docs/", "examples/", "benchmarks/", "README.md"]  # into mutmut's mutants/
 STATUSES = ("killed", "survived", "no tests", "timeout", "suspicious", "skipped", "segfault", "caught by type check",
             "not checked")
 NOT_KILLED = ("survived", "timeout", "no tests")  # listed in survivors.csv, each to be explained in reasons.csv
