@@ -59,12 +59,17 @@ def verdict(row: dict) -> str:
     return "yes" if row.get("success") == "True" else "safe, not arrived" if row.get("complete") == "True" else "incomplete"
 
 
+def heading(report: str, command: str, table: list[dict], columns: list[str]) -> list[str]:
+    """The report's title line (size, command, date) and the table header."""
+    return [f"### `{report}` (N = {table[0]['n_agents']}; `{command}`, {started(report)})", "",
+            "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+
+
 def show_table(report: str, command: str) -> list[str]:
     table = rows(ROOT / "reports" / report / "metrics.csv")
-    n = table[0]["n_agents"]
-    lines = [f"### `{report}` (N = {n}; `{command}`, {started(report)})", "",
-             "| planner | success | min separation (m) | excess energy (kJ) | ∫‖a‖² dt per drone | tracking (m) "
-             "| s per step | bargaining iterations, mean |", "|---|---|---|---|---|---|---|---|"]
+    lines = heading(report, command, table, ["planner", "success", "min separation (m)", "excess energy (kJ)",
+                                             "∫‖a‖² dt per drone", "tracking (m)", "s per step",
+                                             "bargaining iterations, mean"])
     for r in table:
         lines.append(f"| {NAMES.get(r['planner'], r['planner'])} | {verdict(r)} | {cell(number(r, 'min_separation_m'), '{:.2f}')} | "
                      f"{cell(number(r, 'excess_energy_kj'), '{:.2f}')} | {cell(number(r, 'accel_sq_per_drone'), '{:.1f}')} | "
@@ -75,10 +80,9 @@ def show_table(report: str, command: str) -> list[str]:
 
 def transition_table(report: str, command: str) -> list[str]:
     table = rows(ROOT / "reports" / report / "metrics.csv")
-    n = table[0]["n_agents"]
-    lines = [f"### `{report}` (N = {n}; `{command}`, {started(report)})", "",
-             "| planner | success | min separation (m) | mission time (s) | path per drone (m) | tracking (m) "
-             "| compute per step / whole run (s) | solver failures |", "|---|---|---|---|---|---|---|---|"]
+    lines = heading(report, command, table, ["planner", "success", "min separation (m)", "mission time (s)",
+                                             "path per drone (m)", "tracking (m)", "compute per step / whole run (s)",
+                                             "solver failures"])
     for r in table:
         steps, per_step = number(r, "steps"), number(r, "compute_time_per_step_s")
         total = per_step * steps if per_step is not None and steps else None
