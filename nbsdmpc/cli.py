@@ -222,7 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--density", type=_positive, help="drones per m^3: the workspace becomes a cube of N / density")
     sweep.add_argument("--assignment", help="target assignment for every trial: hungarian, swap or fixed")
 
-    table1 = sub.add_parser("table1", help="seed 003's Table 1 over scenarios x N x seeds x planner variants")
+    table1 = sub.add_parser("table1", help="NBS-DMPC against centralized and decentralized MPC, Table 1 of the "
+                            "NBS-DMPC write-up, over scenarios x N x seeds x planner variants")
     table1.add_argument("--scenarios", type=_list(str), help="comma-separated scenarios (default the Table 1 family)")
     table1.add_argument("--agents", type=_sizes, default=(50, 100, 200), help="fleet sizes (default 50,100,200)")
     table1.add_argument("--seeds", type=_integer(1), default=10, help="seeds 0..S-1 per cell (default 10)")
