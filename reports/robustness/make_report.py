@@ -128,8 +128,10 @@ def main() -> None:
     with atomic_open(saved) as fh:
         json.dump(results, fh, indent=2)
     wind, cross, drop, comm = (results[k] for k in ("wind", "crossing", "dropout", "comm"))
-    nbs = [r for r in wind + cross + drop + comm if r["planner"] == "nbs"]
-    unsafe = [f"{r['case']} ({r['collision_rate_pct']:.3g} %)" for r in nbs if r["collision_rate_pct"] > 0]
+    studied = {"wind_gusts": wind, "wind while crossing": cross, "dropout": drop, "communication loss": comm}
+    unsafe = [f"{study}, {r['case']} ({r['collision_rate_pct']:.3g} % of the drones, min separation "
+              f"{r['min_separation_m']:.2f} m)" for study, rows in studied.items() for r in rows
+              if r["planner"] == "nbs" and r["collision_rate_pct"] > 0]
     verdict = ("NBS-DMPC: 0 collisions by the checker in every run above." if not unsafe else
                f"NBS-DMPC collided (by the checker) in: {', '.join(unsafe)}.")
     iters = [("bargaining it. mean", "bargaining_iterations_mean", ".2f"), ("it. max", "bargaining_iterations_max", "d")]
@@ -155,10 +157,7 @@ scenario gives the estimate to NBS-DMPC only, as seed 003 describes.
 
 In `wind_gusts` the drones never come within the collision penalty's reach of each other, so
 NBS-DMPC's bargaining leaves every plan as it is and it flies exactly like decentralized MPC.
-No `wind_gusts` run has a mission time (every drone within 1 m of its slot to the end). In calm air,
-drone 0 stops 2.4 m from its slot and stays there. A unicycle at V = 0 with the wrong heading sits on
-a stationary point of its NLP, and the stall rule in `ocp.py` only acts beyond d_safe / 2 = 2.5 m.
-In wind, the gusts keep the final errors above 1 m.
+A mission time is given when every drone is within the goal tolerance of its slot from then to the end.
 
 ## Wind while crossing (`antipodal_circle`, 8 drones, the same wind; both planners with the estimate)
 
@@ -166,7 +165,8 @@ In wind, the gusts keep the final errors above 1 m.
 
 Tracking error added by the wind: NBS-DMPC **{delta(cross, "nbs", "wind"):+.3f} m**, decentralized MPC
 **{delta(cross, "decentral", "wind"):+.3f} m**. Tracking error here mostly measures the detours around
-the centre.
+the centre. The hard constraints keep drones apart when the plant flies the plans; the wind moves it off
+them (docs/safety.md, "What breaks the guarantee"), so this case lies outside the guarantee.
 
 ## Dropout (`dropout`: 12 unicycles, drone 0 lost at 5 s, drone 6 at 16 s; both brake and hover)
 
