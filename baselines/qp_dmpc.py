@@ -104,10 +104,6 @@ class QPSettings:
     executor: str = "local"  # local | ray (nbsdmpc.ocp.parallel)
     address: str = ""  # Ray cluster address HOST:PORT; "" = a local Ray
 
-    @classmethod
-    def from_table(cls, table: dict, where: str) -> QPSettings:
-        return read_settings(cls, table, where)
-
     def check(self, where: str) -> None:
         for key in ("q", "r", "s", "zeta", "lam"):
             if not getattr(self, key) >= 0:
@@ -218,6 +214,8 @@ class QPData:
     """The assembled QPs of a batch of drones (LocalQP.assemble), one row per drone: min ½ zᵀ H z + gᵀ z
     s.t. lba <= A z <= uba, lbx <= z <= ubx (H is the shape's, shared)."""
 
+    x0: np.ndarray  # (P, nx) the drones' states
+    free: np.ndarray  # (P, 3K) their positions at steps 1..K without input (A0 x0)
     g: np.ndarray  # (P, nz)
     A: np.ndarray  # (P, m, nz)
     lba: np.ndarray  # (P, m)
@@ -291,11 +289,10 @@ class LocalQP:
         self.QtLam = self.Qt @ pred.Lam
         self.daqp: daqp.Model | None = None  # DAQP's workspace, set up at the first solve
 
-    def linear_terms(self, problems: list[QPProblem]) -> np.ndarray:
-        """(P, nz) g of the cost ½ zᵀ H z + gᵀ z of each drone's problem (the constant is left out)."""
+    def linear_terms(self, problems: list[QPProblem], free: np.ndarray) -> np.ndarray:
+        """(P, nz) g of the cost ½ zᵀ H z + gᵀ z of each drone's problem (the constant is left out), from the
+        positions without input `free` (P, 3K)."""
         st, nU = self.shape.settings, self.nU
-        x0 = np.stack([p.x0 for p in problems])
-        free = x0 @ self.pred.A0.T  # (P, 3K) positions without input
         goals = np.stack([p.p_goal.reshape(-1) for p in problems])
         g = np.full((len(problems), nU + self.nS), -st.lam)
         g[:, :nU] = 2 * (free - goals) @ self.QtLam
@@ -308,20 +305,21 @@ class LocalQP:
     def cost(self, p: QPProblem, U: np.ndarray) -> float:
         """The QP's cost of the input sequence U (no slack), up to a constant."""
         z = np.concatenate([np.ravel(U), np.zeros(self.nS)])
-        return float(0.5 * z @ self.H @ z + self.linear_terms([p])[0] @ z)
+        return float(0.5 * z @ self.H @ z + self.linear_terms([p], (self.pred.A0 @ p.x0)[None])[0] @ z)
 
     def assemble(self, problems: list[QPProblem]) -> QPData:
         """The QPs of a batch of drones, built at once: static rows, then each drone's collision and obstacle
         rows ν_mᵀ (A0 x0 + Λ U)(steps[m]) - scale[m] ε >= rho[m], unused rows free and their slacks fixed to 0."""
         P, S, R, nU = len(problems), self.S, self.R, self.nU
         x0 = np.stack([p.x0 for p in problems])
+        free = x0 @ self.pred.A0.T
         at, normals, rho, scale, used = self._padded_rows(problems)
         A = np.zeros((P, S + R, nU + self.nS))
         A[:, :S, :nU] = self.static_A
         A[:, S:, :nU] = (normals.reshape(-1, 1, 3) @ self.Lam_steps[at.ravel()]).reshape(P, R, nU)
-        free = (x0 @ self.pred.A0.T).reshape(P, self.K, 3)[np.arange(P)[:, None], at]  # (P, R, 3) at each row's step
+        at_step = free.reshape(P, self.K, 3)[np.arange(P)[:, None], at]  # (P, R, 3) at each row's step
         lba = np.concatenate([self.bounds_lo - x0 @ self.static_b.T,
-                              np.where(used, rho - np.sum(normals * free, axis=2), -np.inf)], axis=1)
+                              np.where(used, rho - np.sum(normals * at_step, axis=2), -np.inf)], axis=1)
         uba = np.full((P, S + R), np.inf)
         uba[:, :S] = self.bounds_hi - x0 @ self.static_b.T
         lbx, ubx = np.tile(self.lbx, (P, 1)), np.tile(self.ubx, (P, 1))
@@ -330,7 +328,7 @@ class LocalQP:
             A[:, S + np.arange(R), slack] = -scale
             lbx[:, nU:] = 0.0  # unused slacks fixed to 0
             lbx[:, slack] = np.where(used, -np.inf, 0.0)
-        return QPData(self.linear_terms(problems), A, lba, uba, lbx, ubx)
+        return QPData(x0, free, self.linear_terms(problems, free), A, lba, uba, lbx, ubx)
 
     def _padded_rows(self, problems: list[QPProblem]) -> tuple[np.ndarray, ...]:
         """Every drone's rows padded to R: step index (0-based), normals, rho, scale and which are used."""
@@ -359,9 +357,8 @@ class LocalQP:
         q = self.assemble(problems)
         out = [self._daqp(q, i) if self.solver is None else self._conic(p, q, i) for i, p in enumerate(problems)]
         Z = np.stack([z for z, *_ in out])
-        x0 = np.stack([p.x0 for p in problems])
-        X = (x0 @ pred.Ax.T + Z[:, :nU] @ pred.Bx.T).reshape(len(problems), K, self.nx)
-        positions = (x0 @ pred.A0.T + Z[:, :nU] @ pred.Lam.T).reshape(len(problems), K, 3)
+        X = (q.x0 @ pred.Ax.T + Z[:, :nU] @ pred.Bx.T).reshape(len(problems), K, self.nx)
+        positions = (q.free + Z[:, :nU] @ pred.Lam.T).reshape(len(problems), K, 3)
         J = 0.5 * np.einsum("pz,pz->p", Z @ self.H, Z) + np.einsum("pz,pz->p", q.g, Z)
         slack = np.abs(Z[:, nU:]).sum(axis=1)
         solutions = []
@@ -549,7 +546,7 @@ class QPDMPC:
     @staticmethod
     def read_settings(table: dict, where: str) -> QPSettings:
         """The settings of a [planner.qp-dmpc] (or -hard, bvc) table, checked."""
-        return QPSettings.from_table(table, where)
+        return read_settings(QPSettings, table, where)
 
     def reset(self, scenario: Scenario, reference: Reference, rng: np.random.Generator) -> None:
         self.settings = settings = self.read_settings({**scenario.planner_settings(self.name), **self.overrides},
