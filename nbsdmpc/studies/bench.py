@@ -191,7 +191,7 @@ def bench(out: Path, settings: BenchSettings = BenchSettings(), progress=print) 
         row, positions = timed_run(planner, scenario, steps, out / "runs" / f"{label}{index}-{planner}-{scenario.n_agents}",
                                    options)
         key = (planner, scenario.n_agents)
-        if label == "show":
+        if label == "show" and scenario.n_agents in settings.ray_agents:
             flown[key] = positions
         elif label == "ray" and key in flown and flown[key].shape == positions.shape:
             row["max_position_difference_m"] = float(np.max(np.abs(positions - flown[key])))
