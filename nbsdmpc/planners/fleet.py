@@ -140,14 +140,16 @@ class StepPlanes:
     required: np.ndarray  # (P,) the half-gap b the drone keeps
 
     def rows(self, agents: np.ndarray, slots: int, buffer: float) -> tuple[np.ndarray, np.ndarray]:
-        """(N, slots, H, 3) normals and (N, slots, H, 2) lower bounds (asking `buffer` more than b) of the
-        plane rows of `agents`; unused slots (and other drones) hold rows that never bind."""
-        n, H = len(self.offsets) - 1, self.planes.half_gap.shape[1]
-        owners, slot = pair_slots(np.diff(self.offsets))
-        pick = np.isin(owners, agents)
-        normal, lower = np.zeros((n, slots, H, 3)), np.full((n, slots, H, 2), -1.0)
-        normal[owners[pick], slot[pick]] = self.planes.normal[pick]
-        lower[owners[pick], slot[pick]] = self.planes.lower(self.required + buffer)[pick]
+        """(len(agents), slots, H, 3) normals and (len(agents), slots, H, 2) lower bounds (asking `buffer` more
+        than b) of the plane rows of `agents`; unused slots hold rows that never bind."""
+        H = self.planes.half_gap.shape[1]
+        counts = np.diff(self.offsets)[agents]
+        row, slot = pair_slots(counts)
+        pairs = np.repeat(self.offsets[agents], counts) + slot  # the pairs of `agents`, in order
+        normal, lower = np.zeros((len(agents), slots, H, 3)), np.full((len(agents), slots, H, 2), -1.0)
+        picked = self.planes.take(pairs)
+        normal[row, slot] = picked.normal
+        lower[row, slot] = picked.lower(self.required[pairs] + buffer)
         return normal, lower
 
     def of(self, i: int) -> tuple[np.ndarray, Planes, np.ndarray]:
@@ -199,6 +201,7 @@ class Fleet:
         self.stale_scale = 1.0 + faults.stale_margin / (1.0 + settings.margin)
         self.drift = np.zeros((self.n, 3))  # the wind estimate, m/s
         self.dropped = np.zeros(self.n, bool)
+        self._references: tuple[int, np.ndarray | None] = (-1, None)  # (step, horizon_references of that step)
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Shifted predictions and neighbours for step k (as each drone's radio delivered them);
@@ -302,6 +305,13 @@ class Fleet:
     def set_reference(self, reference: Reference) -> None:
         """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
         self.reference = self.detours.reference = reference
+        self._references = (-1, None)
+
+    def horizon_references(self, k: int) -> np.ndarray:
+        """(H, N, 3) every drone's true reference at times k+1..k+H (computed once per step)."""
+        if self._references[0] != k:
+            self._references = (k, self.reference.positions((k + np.arange(1, self.H + 1)) * self.scenario.dt))
+        return self._references[1]
 
     def info_age(self) -> tuple[float, int, float] | None:
         """This step's age of information (mean, max over the neighbour links) and % of messages lost."""
@@ -357,31 +367,31 @@ class Fleet:
         """The local problems of `agents` (default all) against the given neighbour predictions; `pair_weight`
         (N, M) scales each neighbour's collision penalty (default 1; the Nash bargaining's weights);
         `biased` = False leaves the neighbours where they are predicted (no right-hand shift)."""
+        agents = np.arange(self.n) if agents is None else np.asarray(agents, int)
         times = (k + np.arange(1, self.H + 1)) * self.scenario.dt
-        true_refs = self.reference.positions(times)  # (H, N, 3)
-        refs = self.detours.apply(k, true_refs)
+        true_refs = self.horizon_references(k)
+        refs = self.detours.apply(k, true_refs)[:, agents]
         if self.hard:  # the seed's penalty-only planner (the ablation) keeps its uncapped reference
-            refs = within_reach(refs, self.model.positions(states, self.altitude),
+            refs = within_reach(refs, self.model.positions(states[agents], self.altitude[agents]),
                                 self.model.v_max * self.H * self.scenario.dt)
         obstacles = self.obstacle_tracks(k)
         radius = np.array([o.radius for o in self.scenario.obstacles])
         cylinder = np.array([o.shape == "cylinder" for o in self.scenario.obstacles], float)
         waypoints = self.reference.waypoints(times) if self.scenario.beta > 0 else None
-        agents = np.arange(self.n) if agents is None else np.asarray(agents, int)
         table = self._neighbor_table(predictions, neighbors, agents, true_refs, biased)
-        mask = table["mask"] if pair_weight is None else table["mask"] * pair_weight
+        mask = table["mask"] if pair_weight is None else table["mask"] * pair_weight[agents]
         box = self.boxes() if self.hard else None
         out = []
-        for i in agents:
+        for r, i in enumerate(agents):
             out.append(LocalProblem(
                 agent=int(i), x0=states[i], u_prev=u_prev[i], altitude=float(self.altitude[i]),
-                p_ref=refs[:, i], neighbors=table["nbr"][i], neighbor_mask=mask[i],
-                connect_mask=table["mask"][i] if self.settings.keep_connected else np.zeros(self.M),
+                p_ref=refs[:, r], neighbors=table["nbr"][r], neighbor_mask=mask[r],
+                connect_mask=table["mask"][r] if self.settings.keep_connected else np.zeros(self.M),
                 obstacles=obstacles, obstacle_radius=radius, obstacle_cylinder=cylinder,
-                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=table["offset"][i],
+                obstacle_mask=np.ones(self.O), sigma_inv=float(sigma_inv[i]), neighbor_offset=table["offset"][r],
                 waypoint=None if waypoints is None else waypoints[:, i], new_step=new_step,
-                neighbor_scale=table["scale"][i], drift=self.drift[i] if self.settings.wind_estimate else None,
-                plane_normal=table["normal"][i], plane_lower=table["lower"][i],
+                neighbor_scale=table["scale"][r], drift=self.drift[i] if self.settings.wind_estimate else None,
+                plane_normal=table["normal"][r], plane_lower=table["lower"][r],
                 committed=(self.plans.committed[2][i], self.plans.committed[0][i]) if self.hard else None,
                 box=(box[0][i], box[1][i]) if self.hard else None,
             ))
@@ -400,34 +410,34 @@ class Fleet:
 
     def _neighbor_table(self, predictions: np.ndarray, neighbors: list[np.ndarray], agents: np.ndarray,
                         true_refs: np.ndarray, biased: bool = True) -> dict[str, np.ndarray]:
-        """The neighbour rows of every local problem at once, (N, M, ...) arrays by drone and neighbour slot:
-        predictions as the radio delivered them and shifted by the right-hand rule, masks, stale-plan
-        factors, planes (hard) and formation offsets; rows of drones not in `agents` stay empty."""
-        N, M, H = self.n, self.M, self.H
-        owners, slots = pair_slots([len(ids) for ids in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
-        pick = np.isin(owners, agents)
+        """The neighbour rows of the local problems of `agents` at once, (len(agents), M, ...) arrays by drone
+        and neighbour slot: predictions as the radio delivered them and shifted by the right-hand rule, masks,
+        stale-plan factors, planes (hard) and formation offsets."""
+        A, M, H = len(agents), self.M, self.H
+        chosen = [neighbors[i] for i in agents]
+        rows, slots = pair_slots([len(ids) for ids in chosen])
+        owners = agents[rows]
+        others = np.concatenate([*chosen, np.zeros(0, int)])
         seen = predictions[others] if self.links is None else self.links.seen_pairs(owners, others, predictions)
         nbr = self._biased(predictions[owners, 1:], seen[:, 1:]) if biased else seen[:, 1:]
-        table = {"nbr": np.zeros((N, M, H, 3)), "mask": np.zeros((N, M)), "scale": np.ones((N, M)),
+        table = {"nbr": np.zeros((A, M, H, 3)), "mask": np.zeros((A, M)), "scale": np.ones((A, M)),
                  "normal": None, "lower": None, "offset": None}
-        o, s = owners[pick], slots[pick]
-        table["nbr"][o, s], table["mask"][o, s] = nbr[pick], 1.0
+        table["nbr"][rows, slots], table["mask"][rows, slots] = nbr, 1.0
         if self.links is not None:
             stale = self.links.age[owners, others] > self.scenario.faults.stale_after
-            table["scale"][o, s] = np.where(stale, self.stale_scale, 1.0)[pick]
+            table["scale"][rows, slots] = np.where(stale, self.stale_scale, 1.0)
         if self.hard:
             normal, lower = self.step_planes.rows(agents, self.Mp, self.buffer)
-            table["normal"] = np.concatenate([normal, self.obstacle_rows[0]], axis=1)
-            table["lower"] = np.concatenate([lower, self.obstacle_rows[1]], axis=1)
+            table["normal"] = np.concatenate([normal, self.obstacle_rows[0][agents]], axis=1)
+            table["lower"] = np.concatenate([lower, self.obstacle_rows[1][agents]], axis=1)
         if self.scenario.q_formation > 0:  # d_ij,ref, corrected for the right-hand shift of nbr
             offset = (true_refs[:, owners].transpose(1, 0, 2) - true_refs[:, others].transpose(1, 0, 2)
                       - (nbr - seen[:, 1:]))
-            table["offset"] = np.zeros((N, M, H, 3))
-            table["offset"][o, s] = offset[pick]
+            table["offset"] = np.zeros((A, M, H, 3))
+            table["offset"][rows, slots] = offset
         for key in ("normal", "lower", "offset"):
             if table[key] is None:
-                table[key] = [None] * N
+                table[key] = [None] * A
         return table
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:

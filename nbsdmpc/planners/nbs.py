@@ -263,15 +263,17 @@ class NBSDMPC:
                 out[s.agent] = s.positions
         return out
 
-    def _gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray]) -> np.ndarray:
-        """(N,) each plan's closest scaled distance to its neighbours' proposals over t = 1..H (inf: none)."""
-        owners, _ = pair_slots([len(nb) for nb in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
-        own = np.array([s.positions[1:] for s in plans])[owners]
-        gaps = np.full(len(plans), np.inf)
+    def _gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray],
+              agents: np.ndarray) -> np.ndarray:
+        """(len(agents),) each of their plans' closest scaled distance to its neighbours' proposals over
+        t = 1..H (inf: none)."""
+        rows, _ = pair_slots([len(neighbors[i]) for i in agents])
+        others = np.concatenate([*(neighbors[i] for i in agents), np.zeros(0, int)])
+        own = np.array([plans[i].positions[1:] for i in agents]).reshape(len(agents), self.fleet.H, 3)[rows]
+        gaps = np.full(len(agents), np.inf)
         distance = np.linalg.norm((proposals[others, 1:] - own) * self.fleet.scale, axis=2)
         distance[np.isnan(distance)] = 0.0  # a failed plan (NaN) counts as touching: re-solved and re-evaluated
-        np.minimum.at(gaps, owners, distance.min(axis=1, initial=np.inf))
+        np.minimum.at(gaps, rows, distance.min(axis=1, initial=np.inf))
         return gaps
 
     def _neighbors_matter(self) -> bool:
@@ -288,9 +290,10 @@ class NBSDMPC:
         if fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
             return agents
         reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
-        gaps = self._gaps(plans, proposals, neighbors)
-        again = [not plans[i].success or plans[i].P > 1e-12 or gaps[i] <= reach * 1.05 for i in agents]
-        return agents[np.array(again, bool)] if len(agents) else agents
+        again = np.array([not plans[i].success or plans[i].P > 1e-12 for i in agents], bool)
+        quiet = agents[~again]
+        again[~again] = self._gaps(plans, proposals, neighbors, quiet) <= reach * 1.05
+        return agents[again]
 
     def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
@@ -307,7 +310,8 @@ class NBSDMPC:
                               for i, (plan, before, nb) in enumerate(zip(plans, last[1], neighbors))])
         if not self._neighbors_matter():  # J ignores the neighbours; P = 0 stays 0 beyond the penalty's reach
             reach = self.fleet.scenario.d_safe * (1 + self.fleet.settings.margin)
-            dirty &= ~(np.array([s.success and s.P == 0.0 for s in plans]) & (self._gaps(plans, proposals, neighbors) > reach))
+            quiet = np.flatnonzero(dirty & np.array([s.success and s.P == 0.0 for s in plans]))
+            dirty[quiet[self._gaps(plans, proposals, neighbors, quiet) > reach]] = False
         agents = np.flatnonzero(dirty)
         if not len(agents):
             return list(plans)
