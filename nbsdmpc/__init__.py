@@ -16,7 +16,7 @@ from __future__ import annotations
 import os
 from typing import TYPE_CHECKING
 
-__version__ = "0.1.0"
+from nbsdmpc.version import __version__
 
 if TYPE_CHECKING:
     from nbsdmpc.planners.base import Planner

@@ -15,10 +15,13 @@ the first time after the last keyframe's arrival from which every drone stays ar
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from nbsdmpc.check.safety import SafetyReport
-from nbsdmpc.sim.closed_loop import Result
+if TYPE_CHECKING:  # types only: Result.metrics calls this module
+    from nbsdmpc.sim.closed_loop import Result
 
 GRAVITY = 9.81
 

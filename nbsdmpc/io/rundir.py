@@ -11,15 +11,17 @@ import json
 import os
 import platform
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from nbsdmpc import __version__
 from nbsdmpc.check import metrics, safety
 from nbsdmpc.io import bargaining_log
 from nbsdmpc.io.files import atomic_write_text
 from nbsdmpc.io.trajectory import Trajectory, write_csv
-from nbsdmpc.sim.closed_loop import Result
+from nbsdmpc.version import __version__
+if TYPE_CHECKING:  # types only: Result.write calls this module
+    from nbsdmpc.sim.closed_loop import Result
 
 
 def write_json(path: Path, obj) -> None:

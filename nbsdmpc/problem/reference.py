@@ -20,11 +20,13 @@ The dropped drones' reference is frozen at their hover point.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from nbsdmpc.problem.assignment import assign
-from nbsdmpc.problem.scenario import Keyframe, Scenario
+if TYPE_CHECKING:  # types only: scenario.py builds references (scaled shows), so no runtime import back
+    from nbsdmpc.problem.scenario import Keyframe, Scenario
 
 REFERENCE_SPEED_FRACTION = 0.8
 PEAK_RATE = {"smooth": 1.875, "linear": 1.0, "step": 0.0}  # max ds/dtau of each profile

@@ -254,7 +254,7 @@ def _pm(row: dict, key: str, column: str) -> str:
 
 def report(table: list[dict], config: Table1Config, load_start: float | None, load_end: float | None) -> str:
     """report.md: what ran, seed 003's Table 1, ours per scenario and N, and what the numbers say."""
-    from nbsdmpc import __version__
+    from nbsdmpc.version import __version__
     scenarios = list(dict.fromkeys(r["scenario"] for r in table))  # every cell runs.csv holds, not only this grid's
     agents = sorted({r["n_agents"] for r in table})
     variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
