@@ -38,6 +38,16 @@ def test_every_docs_page_is_in_the_mkdocs_nav_and_exists():
     assert readme_links <= pages and readme_links >= pages - {"index.md"}
 
 
+def test_links_between_docs_pages_resolve_inside_docs():
+    """What `mkdocs build --strict` refuses: a relative link from a page to a file outside docs/ or missing."""
+    for page in (ROOT / "docs").glob("*.md"):
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if "://" in target or target.startswith("mailto:"):
+                continue
+            path = (page.parent / target).resolve()
+            assert path.is_relative_to(ROOT / "docs") and path.exists(), f"{page.name}: link to {target}"
+
+
 def test_settings_page_is_generated_from_the_declarations_and_every_key_has_a_meaning():
     make = load(ROOT / "docs" / "make_settings.py")
     assert (ROOT / "docs" / "settings.md").read_text() == make.text(), "run python docs/make_settings.py"
