@@ -8,6 +8,7 @@ import nbsdmpc.sim.env as env_module
 from nbsdmpc.errors import InputError
 from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem import scenario
+from nbsdmpc.problem.reference import build as build_reference
 from nbsdmpc.sim.closed_loop import simulate
 from nbsdmpc.sim.env import FormationEnv, env, parallel_env
 from nbsdmpc.sim.policies import DecentralizedPolicy, NBSPolicy
@@ -161,6 +162,33 @@ def test_wind_and_dropouts_move_the_env_like_nbsdmpc_run(tmp_path):
     assert ended == {"drone_1": 6}  # the first step ending at t >= 0.55 s (dt 0.1 s)
     assert np.all(np.linalg.norm(e.wind, axis=1) > 0.5)  # ground velocity = the model's + the wind's
     np.testing.assert_allclose(e.velocities(), e.model.velocities(e.x, e.u_prev) + e.wind)
+
+
+class _SteadyFollowing(_Steady):
+    """_Steady that accepts a re-assigned reference (and ignores it)."""
+
+    def set_reference(self, reference):
+        self.reference = reference
+
+
+def test_reassignment_moves_the_env_references_like_nbsdmpc_run():
+    """The built-in dropout show (drone 0 out at 5 s, the rest re-assigned): the env's reference slots, in
+    its infos, are those `nbsdmpc run` flies against, before and after the dropout."""
+    steps, u = 125, [1.0, 0.05]
+    sc = scenario.load("dropout")
+    expected = simulate(sc, _SteadyFollowing(u), progress=False, n_steps=steps)
+    e = FormationEnv(scenario="dropout", max_cycles=steps, randomize=False)
+    _, infos = e.reset()
+    references = [np.array([infos[a]["reference"] for a in e.possible_agents])]
+    while e.agents:
+        _, _, _, _, infos = e.step({a: np.array(u) for a in e.agents})
+        references.append(np.array([infos[a]["reference"] if a in infos else np.nan * np.ones(3)
+                                    for a in e.possible_agents]))
+    references = np.array(references)
+    live = ~np.isnan(references)
+    np.testing.assert_allclose(references[live], expected.references[live], atol=1e-9, rtol=0)
+    unassigned = build_reference(sc).positions(steps * sc.dt)[0]
+    assert np.abs(expected.references[-1, 1:] - unassigned[1:]).max() > 5.0  # the slots did change
 
 
 def test_episodes_are_drawn_from_the_seed():

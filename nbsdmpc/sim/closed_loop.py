@@ -102,7 +102,10 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
         for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
                       unit="step", leave=False):
             if reassigning:
-                reference, out = _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover)
+                before = reference
+                reference, out = reassigned(scenario, model, reference, k, x, u_prev, out, hover)
+                if reference is not before:
+                    planner.set_reference(reference)
             u, info = planner.step(k, x, u_prev)
             if _stop["requested"]:
                 raise KeyboardInterrupt
@@ -121,9 +124,11 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid, winds)
 
 
-def _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover):
-    """The reference after the drones that drop out at step k (if any), given to the planner; the drones
-    out so far. `hover` (N, 3) gets the new ones' hover points."""
+def reassigned(scenario: Scenario, model, reference: Reference, k: int, x: np.ndarray, u_prev: np.ndarray,
+               out: np.ndarray, hover: np.ndarray) -> tuple[Reference, np.ndarray]:
+    """`[faults] reassign`: the reference after the drones that drop out at step k (if any; else the same
+    object) and the drones out so far. `hover` (N, 3) gets the new ones' hover points. Used by simulate and
+    by the PettingZoo env, so both follow the same re-assigned slots."""
     now = scenario.faults.dropped(k * scenario.dt, scenario.n_agents)
     new = now & ~out
     if not new.any():
@@ -131,7 +136,6 @@ def _reassigned(scenario, model, planner, reference, k, x, u_prev, out, hover):
     altitude = scenario.starts[:, 2]
     hover[new] = hover_point(model, x[new], u_prev[new], altitude[new])
     reference = reference_mod.reassign(scenario, reference, k * scenario.dt, model.positions(x, altitude), now, hover)
-    planner.set_reference(reference)
     return reference, now
 
 

@@ -14,7 +14,9 @@
   every drone is truncated after `max_cycles` steps (default: the scenario's duration);
 - the scenario's `[wind]` moves the drones like in `nbsdmpc run` (same seeded gusts; observed velocities are
   ground velocities over the last step), and a drone of `[faults]` dropouts terminates at its dropout time and hovers on as an
-  obstacle; communication loss and re-assignment act on planners, not on the plant, so the env ignores them;
+  obstacle; with `reassign = true` the others' reference slots (observations, rewards, infos) are re-assigned at
+  each dropout as in `nbsdmpc run` (`closed_loop.reassigned`); communication loss concerns what planners tell
+  each other, not what the env observes, so the env ignores it;
 - episodes are drawn from the seed, as in MPE: `reset(seed=s)` reloads the scenario with seed s (new random
   patterns) and moves every start by a random offset of at most `start_jitter` x d_safe (horizontal for the
   unicycle), capped at half the room the starts leave above d_safe and kept in the workspace, so the starts
@@ -43,6 +45,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.problem import reference as reference_mod
 from nbsdmpc.problem import scenario as scenario_mod
 from nbsdmpc.problem.scenario import Scenario
+from nbsdmpc.sim.closed_loop import reassigned
 from nbsdmpc.sim.plant import Plant, initial_conditions
 
 DEFAULT_SCENARIO, DEFAULT_AGENTS = "antipodal_circle", 4
@@ -111,8 +114,16 @@ class FormationEnv(ParallelEnv):
         self.plant = Plant(self.scenario, self.model)
         self.wind = np.zeros((self.scenario.n_agents, 3))  # over the last step
         self.agents = list(self.possible_agents)
+        self.out, self.hover = np.zeros(self.scenario.n_agents, bool), np.zeros((self.scenario.n_agents, 3))
+        self._reassign()
         observations = self._observations()
         return observations, self._infos()
+
+    def _reassign(self) -> None:
+        """`[faults] reassign`: the reference after this step's dropouts, as simulate re-assigns it."""
+        if self.scenario.faults.reassign and self.scenario.faults.dropouts:
+            self.reference, self.out = reassigned(self.scenario, self.model, self.reference, self.k, self.x,
+                                                  self.u_prev, self.out, self.hover)
 
     def step(self, actions: dict):
         u = self.u_prev.copy()  # the drones out of the episode brake (Plant.step)
@@ -132,6 +143,7 @@ class FormationEnv(ParallelEnv):
             self.wind = wind
         self.u_prev = u
         self.k += 1
+        self._reassign()
         ref = self.reference.positions(self.k * self.scenario.dt)[0]
         here = self.positions()
         collided = self._collided(previous, here)
