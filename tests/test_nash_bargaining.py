@@ -115,6 +115,33 @@ def test_patience_flies_the_best_profile_and_stops_early(tmp_path):
     assert summarize(np.vstack([i.log for i in runs[1]]))["individual_rationality_share"] == 1.0
 
 
+def _wasted(info) -> bool:
+    """Whether a step flew a smaller Nash product than one of its bargaining iterations in which nobody lost
+    (a step's last log rows are the outcome flown, the rows before them the iterations' profiles)."""
+    log, last = info.log, info.iterations
+    flown = log[log[:, 1] == last][0, -1]
+    rational = [rows[0, -1] for rows in (log[log[:, 1] == p] for p in range(last))
+                if np.all(rows[:, 4] <= rows[:, 7] + IR_TOL * np.maximum(1.0, np.abs(rows[:, 7])))]
+    return max(rational, default=-np.inf) > flown + IR_TOL * max(1.0, abs(flown))
+
+
+def test_rational_best_flies_no_worse_than_the_best_profile_nobody_lost_in():
+    """Ten drones of the scaled star_to_spiral bargain at steps 100-130, where falling back cascades: by
+    default 4 steps fly a made-rational profile worse than one the bargaining had passed in which nobody
+    lost (the bench's case); with rational_best none does, fewer drones fall back, and all stay safe and
+    individually rational."""
+    sc = scenario.load("star_to_spiral", n_agents=10, scaled=True)
+    runs = {rb: simulate(sc, NBSDMPC(rational_best=rb, workers=1), n_steps=130, progress=False)
+            for rb in (False, True)}
+    wasted = {rb: sum(_wasted(i) for i in r.infos if i.iterations) for rb, r in runs.items()}
+    fallbacks = {rb: sum(i.ir_fallbacks for i in r.infos) for rb, r in runs.items()}
+    assert wasted[False] > 0 and wasted[True] == 0, wasted
+    assert fallbacks[True] < fallbacks[False], fallbacks
+    for result in runs.values():
+        assert result.metrics["collision_pairs"] == 0
+        assert result.metrics["individual_rationality_share"] == 1.0
+
+
 @pytest.mark.parametrize("key,value,fragment", [
     ("bargaining", '"nbs"', 'planner.nbs.bargaining: unknown value "nbs"'),
     ("weight_cap", "0.0", "planner.nbs.weight_cap: expected a number > 0"),

@@ -45,7 +45,11 @@ Per control step k:
      nash rule the bargaining and the costs it compares see the neighbours unshifted (the game of nash.py).
   3. Individual rationality (nash rule): a drone whose final Jhat_i, at the final joint profile,
      exceeds d_i flies its disagreement plan instead (feasible and safe: it was solved under the same
-     separating planes), counted in StepInfo.ir_fallbacks and logged at its disagreement point.
+     separating planes), counted in StepInfo.ir_fallbacks and logged at its disagreement point. Falling
+     back can cascade (the returned plan crowds a neighbour's new one): with `rational_best` (and
+     `patience`) the step flies whichever has the larger Nash product, that made-rational profile or the
+     best profile of the bargaining in which nobody lost (the Nash bargaining solution is the best
+     individually rational profile; the disagreement profile, iteration 0, is one).
   4. Each drone flies the first input of its final proposal of this step (the fleet's fallback when
      none of its solves succeeded), and the plans shift.
 
@@ -100,6 +104,7 @@ class BargainingSettings:
     weight_cap: float = 100.0  # nash: the largest gain ratio g_i / g_j a pair weight 1 + g_i / g_j takes
     solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
     patience: int = 2  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
+    rational_best: bool = False  # nash, patience: where falling back cascades, fly the best profile nobody lost in
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -196,7 +201,9 @@ class NBSDMPC:
         # 2. bargaining
         jhat_prev, iterations = d, 0
         keep_best = nash and self.bargain.patience > 0  # the seed rule flies its last profile
+        rational_best = keep_best and self.bargain.rational_best
         best = Best(rows[-1][0, -1], 0, proposals, list(current))
+        best_rational = best  # the same, among the profiles in which no drone loses against d
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
@@ -231,6 +238,8 @@ class NBSDMPC:
             jhat_prev = jhat
             if keep_best:
                 best = best.update(rows[-1][0, -1], p, proposals, current)
+                if rational_best and self._rational_profile(jhat, d):
+                    best_rational = best_rational.update(rows[-1][0, -1], p, proposals, current)
             if converged or (keep_best and p - best.iteration >= self.bargain.patience):
                 break
         if keep_best and best.iteration != iterations:
@@ -244,6 +253,10 @@ class NBSDMPC:
                                                 disagreement, d)
             if fallbacks.any():
                 rows[-1] = self._log(k, iterations, current, sigma, d)
+                if rational_best and best_rational.value > rows[-1][0, -1]:
+                    proposals, current = best_rational.proposals, list(best_rational.plans)
+                    fallbacks[:] = False
+                    rows[-1] = self._log(k, iterations, current, sigma, d)
 
         # 4. apply the first inputs of the final proposals
         inputs, failures, rejected = fleet.accept(states, current)
@@ -346,6 +359,11 @@ class NBSDMPC:
             proposals = self._proposals(proposals, [plans[i] for i in np.flatnonzero(new)])
             evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
             plans = list(evaluated)
+
+    @staticmethod
+    def _rational_profile(jhat: np.ndarray, d: np.ndarray) -> bool:
+        """Whether no drone's Jhat_i exceeds d_i (by more than round-off, as `_rational` judges)."""
+        return bool(np.all(jhat <= d + IR_TOL * np.maximum(1.0, np.abs(d))))
 
     def _converged(self, jhat: np.ndarray, previous: np.ndarray, d: np.ndarray | None) -> bool:
         """max_i |Jhat_i^p - Jhat_i^(p-1)| <= tolerance x scale_i: the seed rule's scale is max(1, |Jhat_i^(p-1)|);

@@ -160,6 +160,11 @@ def builtin_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
 
 
+def shown(source: str) -> str:
+    """A scenario's source as reports print it: a built-in as scenarios/<name>.toml, not this machine's path."""
+    return source.replace(str(SCENARIO_DIR), "scenarios")
+
+
 def load(name_or_path: str | Path, *, n_agents: int | None = None, seed: int | None = None,
          density: float | None = None, assignment: str | None = None, scaled: bool = False,
          jitter: float | None = None) -> Scenario:

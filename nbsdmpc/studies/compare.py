@@ -16,7 +16,7 @@ from pathlib import Path
 from nbsdmpc.errors import InputError
 from nbsdmpc.io import rundir
 from nbsdmpc.planners.base import make_planner
-from nbsdmpc.problem.scenario import Scenario
+from nbsdmpc.problem.scenario import Scenario, shown
 from nbsdmpc.sim.closed_loop import Result, simulate
 from nbsdmpc.viz import plots
 
@@ -120,7 +120,7 @@ def _markdown(s: Scenario, planners: list[str], rows: dict, figures: dict, start
         "",
         "## What was run",
         "",
-        f"- scenario `{s.name}` ({s.source}), model `{s.model_name}`, N = {s.n_agents} drones, seed {s.seed}",
+        f"- scenario `{s.name}` ({shown(s.source)}), model `{s.model_name}`, N = {s.n_agents} drones, seed {s.seed}",
         f"- dt = {s.dt:g} s, horizon H = {s.horizon}, duration {s.duration:g} s, d_safe = {s.d_safe:g} m, "
         f"downwash c = {s.downwash:g}, limits {dict(s.limits)}, cost q = {s.q:g}, R = diag{tuple(s.r)}",
         f"- planners, run one after another on the same machine: {', '.join(planners)}",

@@ -561,7 +561,7 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
         f"# Convergence of the NBS-DMPC bargaining: {sc.name}", "",
         "## What was run", "",
         f"- command: `{study.command}`" if study.command else "- command: (library call)",
-        f"- scenario `{sc.name}` ({sc.source}), model `{sc.model_name}`, seed {sc.seed}, dt = {sc.dt:g} s, "
+        f"- scenario `{sc.name}` ({scenario_mod.shown(sc.source)}), model `{sc.model_name}`, seed {sc.seed}, dt = {sc.dt:g} s, "
         f"H = {sc.horizon}, d_safe = {sc.d_safe:g} m"
         + ("; the show grown with N at constant slot spacing (lengths, workspace and leg times x N / the file's count)"
            if study.scaled else ""),
