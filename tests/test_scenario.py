@@ -191,3 +191,12 @@ def test_a_scaled_show_keeps_its_settling_time_after_the_grown_legs_arrive():
     assert arrival > 2 * build(file).final_arrival
     assert arrival + tail <= grown.duration < arrival + tail + grown.dt + 1e-9
     assert round(grown.duration / grown.dt, 6).is_integer()
+
+
+def test_reports_name_a_builtin_by_its_repository_path_not_this_machines(tmp_path):
+    """Committed reports print a scenario's source: a built-in as scenarios/<name>.toml, a user file as given."""
+    assert scenario.shown(scenario.load("antipodal_circle").source) == "scenarios/antipodal_circle.toml"
+    assert scenario.shown(scenario.load("antipodal_circle", n_agents=30, scaled=True).source).startswith(
+        "scenarios/antipodal_circle.toml (scaled")
+    own = str(tmp_path / "mine.toml")
+    assert scenario.shown(own) == own
