@@ -31,7 +31,7 @@ def read_log(path):
     return np.array(rows[1:], float)
 
 
-@pytest.mark.parametrize("mode", ["jacobi", "gauss-seidel"])
+@pytest.mark.parametrize("mode", ["jacobi", "gauss-seidel", "colored"])
 def test_nbs_four_drones_crossing_is_safe_and_logged(tmp_path, mode):
     text = CROSSING + f'\n[planner.nbs]\nworkers = 1\nmode = "{mode}"\n'
     path = write(tmp_path, text)

@@ -1,6 +1,8 @@
 """The nash bargaining rule: its pair weights, its outcome against the centralized NBS, individual
 rationality by construction, and the seed rule kept as it was."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -113,6 +115,41 @@ def test_patience_flies_the_best_profile_and_stops_early(tmp_path):
     assert checked >= 5, "too few bargaining steps to check"
     from nbsdmpc.io.bargaining_log import summarize
     assert summarize(np.vstack([i.log for i in runs[1]]))["individual_rationality_share"] == 1.0
+
+
+def test_colored_batches_are_a_colouring_of_the_neighbour_graph():
+    """mode = "colored": every drone in one batch, no two neighbours (either way round) in the same one,
+    and no more batches than the largest degree + 1 (greedy colouring); Jacobi is one batch, Gauss-Seidel
+    one drone per batch."""
+    rng = np.random.default_rng(3)
+    n = 40
+    neighbors = [np.sort(rng.choice(np.delete(np.arange(n), i), size=rng.integers(0, 6), replace=False))
+                 for i in range(n)]
+    adjacent = {(int(i), int(j)) for i, nb in enumerate(neighbors) for j in nb}
+    adjacent |= {(j, i) for i, j in adjacent}
+    planner = NBSDMPC()
+    planner.configure(scenario.load("crossing_flows"))
+    orders = {}
+    for mode in ("jacobi", "gauss-seidel", "colored"):
+        planner.bargain = replace(planner.bargain, mode=mode)
+        orders[mode] = planner._order(neighbors)
+    assert [list(b) for b in orders["jacobi"]] == [list(range(n))]
+    assert [list(b) for b in orders["gauss-seidel"]] == [[i] for i in range(n)]
+    batches = orders["colored"]
+    assert sorted(int(i) for b in batches for i in b) == list(range(n))
+    degree = max(sum(1 for a, _ in adjacent if a == i) for i in range(n))
+    assert len(batches) <= degree + 1
+    for b in batches:
+        assert not any((int(i), int(j)) in adjacent for i in b for j in b)
+
+
+def test_colored_is_gauss_seidel_where_every_drone_neighbours_every_other(tmp_path):
+    """Four drones crossing are all neighbours of each other: the colouring gives one drone per class, in
+    index order, so mode = "colored" flies Gauss-Seidel's trajectories exactly."""
+    sc = scenario.load(write(tmp_path, CROSSING + "\n[planner.nbs]\nworkers = 1\n"))
+    runs = [simulate(sc, NBSDMPC(mode=mode), n_steps=60, progress=False) for mode in ("gauss-seidel", "colored")]
+    assert any(i.iterations > 1 for i in runs[0].infos)
+    np.testing.assert_array_equal(runs[0].states, runs[1].states)
 
 
 def _wasted(info) -> bool:

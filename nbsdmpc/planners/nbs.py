@@ -20,7 +20,9 @@ Per control step k:
      seed: seed 003's rule. Every drone minimizes Jhat_i^p = J_i + P_i / sigma_i^p, and the penalty
                     factors are updated (`sigma_update`, below).
      Both rules: every drone solves against its neighbours' proposals of iteration p - 1 (Jacobi;
-     Gauss-Seidel: in index order, each against the latest proposals). Each proposal moves `relaxation`
+     Gauss-Seidel: in index order, each against the latest proposals; colored: Gauss-Seidel over the
+     classes of a greedy colouring of the neighbour graph, the drones of a class, no two of them
+     neighbours, at once). Each proposal moves `relaxation`
      of the way from the previous one to the new solution (inputs blended, flown through the model):
      plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other. The seed
      rule's penalty-factor updates (`sigma_update`):
@@ -75,7 +77,7 @@ from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
 RULES = ("nash", "seed")
-MODES = ("jacobi", "gauss-seidel")
+MODES = ("jacobi", "gauss-seidel", "colored")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
 
 
@@ -96,7 +98,7 @@ class BargainingSettings:
     bargaining: str = "nash"  # the rule: "nash" (toward the NBS) or "seed" (seed 003's sigma update)
     max_iterations: int = 10  # P_max
     tolerance: float = 1e-3  # epsilon, relative
-    mode: str = "jacobi"  # or "gauss-seidel"
+    mode: str = "jacobi"  # or "gauss-seidel" (one drone at a time), "colored" (non-neighbours together)
     relaxation: float = 0.5  # fraction of the way to each new solution
     sigma_update: str = "normalized"  # or "literal", "fixed"
     gain_floor: float = 1e-3  # gains d_i - Jhat_i below this count as this (logs, weights, sigma updates)
@@ -204,11 +206,11 @@ class NBSDMPC:
         rational_best = keep_best and self.bargain.rational_best
         best = Best(rows[-1][0, -1], 0, proposals, list(current))
         best_rational = best  # the same, among the profiles in which no drone loses against d
+        order = self._order(neighbors)
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
-            order = [np.arange(n)] if self.bargain.mode == "jacobi" else [np.array([i]) for i in range(n)]
-            for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one by one, latest
+            for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one (colored: a class) at a time
                 agents = self._affected(agents, current, proposals, neighbors)
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
                                           biased=not nash)
@@ -359,6 +361,26 @@ class NBSDMPC:
             proposals = self._proposals(proposals, [plans[i] for i in np.flatnonzero(new)])
             evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
             plans = list(evaluated)
+
+    def _order(self, neighbors: list[np.ndarray]) -> list[np.ndarray]:
+        """The batches of a bargaining iteration, solved one after another: Jacobi one batch of all drones;
+        Gauss-Seidel one drone each, in index order; colored the classes of a greedy colouring of the
+        neighbour graph made symmetric (each drone takes the smallest colour none of its lower-indexed
+        neighbours has), in colour order."""
+        n = len(neighbors)
+        if self.bargain.mode == "jacobi":
+            return [np.arange(n)]
+        if self.bargain.mode == "gauss-seidel":
+            return [np.array([i]) for i in range(n)]
+        adjacent = [set(map(int, nb)) for nb in neighbors]
+        for i, nb in enumerate(neighbors):
+            for j in nb:
+                adjacent[j].add(i)
+        colour = np.zeros(n, int)
+        for i in range(n):
+            taken = {colour[j] for j in adjacent[i] if j < i}
+            colour[i] = min(set(range(len(taken) + 1)) - taken)
+        return [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
 
     @staticmethod
     def _rational_profile(jhat: np.ndarray, d: np.ndarray) -> bool:
