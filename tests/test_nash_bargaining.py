@@ -9,7 +9,7 @@ import pytest
 from nbsdmpc.planners import nash
 from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.planners.nbs import NBSDMPC
-from nbsdmpc.problem import scenario
+from nbsdmpc.problem import reference, scenario
 from nbsdmpc.sim.closed_loop import simulate
 from nbsdmpc.studies.convergence import RecordingNBS
 
@@ -143,13 +143,23 @@ def test_colored_batches_are_a_colouring_of_the_neighbour_graph():
         assert not any((int(i), int(j)) in adjacent for i in b for j in b)
 
 
-def test_colored_is_gauss_seidel_where_every_drone_neighbours_every_other(tmp_path):
-    """Four drones crossing are all neighbours of each other: the colouring gives one drone per class, in
-    index order, so mode = "colored" flies Gauss-Seidel's trajectories exactly."""
-    sc = scenario.load(write(tmp_path, CROSSING + "\n[planner.nbs]\nworkers = 1\n"))
-    runs = [simulate(sc, NBSDMPC(mode=mode), n_steps=60, progress=False) for mode in ("gauss-seidel", "colored")]
-    assert any(i.iterations > 1 for i in runs[0].infos)
-    np.testing.assert_array_equal(runs[0].states, runs[1].states)
+def test_colored_colours_only_drones_within_the_penalty_reach():
+    """Given the proposals, neighbours farther apart than the penalty's reach solve in the same batch (neither
+    problem depends on the other's plan); the two that come close are in different batches, in index order."""
+    sc = scenario.load("crossing_flows", n_agents=6)
+    planner = NBSDMPC(mode="colored", workers=1)
+    planner.reset(sc, reference.build(sc), np.random.default_rng(0))
+    try:
+        H = sc.horizon
+        proposals = np.zeros((6, H + 1, 3))
+        proposals[:, :, 0] = 100.0 * np.arange(6)[:, None]  # 100 m apart
+        proposals[4, :, 0] = proposals[1, :, 0] + 0.5 * sc.d_safe  # drone 4 beside drone 1
+        neighbors = [np.delete(np.arange(6), i) for i in range(6)]
+        batches = [list(map(int, b)) for b in planner._order(neighbors, proposals)]
+    finally:
+        planner.close()
+    assert batches == [[0, 1, 2, 3, 5], [4]]
+    assert len(planner._order(neighbors)) == 6  # without proposals: the whole neighbour graph, all adjacent
 
 
 def _wasted(info) -> bool:
@@ -236,3 +246,35 @@ def test_only_connectivity_formation_or_links_make_the_neighbours_matter_beyond_
 
     assert not matters(False, 0.0, None)
     assert matters(True, 0.0, None) and matters(False, 0.5, None) and matters(False, 0.0, object())
+
+
+def test_ascent_never_lowers_the_nash_product_within_a_step(tmp_path):
+    """mode = "gauss-seidel" with `ascent`: each accepted move keeps the Nash log-product of the drones it
+    touches, and nobody else's costs change, so the product of the joint profile never falls from one
+    iteration to the next (iteration 0, the disagreement profile, included); without it, it does."""
+    sc = scenario.load(write(tmp_path, THREE))
+    falls = {}
+    for ascent in (False, True):
+        run = simulate(sc, NBSDMPC(mode="gauss-seidel", ascent=ascent, patience=0), n_steps=60, progress=False)
+        worst = 0.0
+        for info in run.infos:
+            log, last = info.log, info.iterations
+            product = [log[log[:, 1] == p][0, -1] for p in range(last)]  # the last rows: the outcome flown
+            worst = min(worst, min(np.diff(product), default=0.0))
+        falls[ascent] = worst
+        assert any(i.iterations > 2 for i in run.infos)
+    assert falls[True] >= -1e-9
+    assert falls[False] < -1e-3
+
+
+def test_pattern_moves_keep_limits_and_separation():
+    """`pattern` continues the iterations' joint moves: the flown inputs stay in their box and rate limits
+    and the drones stay d_safe apart by the continuous-time checker (the continued plans are checked)."""
+    sc = scenario.load("antipodal_circle", n_agents=6)
+    run = simulate(sc, NBSDMPC(mode="colored", pattern=1.0, ascent=True, workers=1), n_steps=120, progress=False)
+    model = sc.make_model()
+    lb, ub = model.u_bounds
+    assert np.all(run.inputs >= lb - 1e-9) and np.all(run.inputs <= ub + 1e-9)
+    assert np.all(np.abs(np.diff(run.inputs, axis=0)) <= model.du_max + 1e-9)
+    assert run.metrics["collision_pairs"] == 0 and run.metrics["min_separation_m"] >= sc.d_safe - 1e-6
+    assert sum(i.iterations for i in run.infos) > 120

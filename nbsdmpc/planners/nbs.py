@@ -21,8 +21,8 @@ Per control step k:
                     factors are updated (`sigma_update`, below).
      Both rules: every drone solves against its neighbours' proposals of iteration p - 1 (Jacobi;
      Gauss-Seidel: in index order, each against the latest proposals; colored: Gauss-Seidel over the
-     classes of a greedy colouring of the neighbour graph, the drones of a class, no two of them
-     neighbours, at once). Each proposal moves `relaxation`
+     classes of a greedy colouring of the graph of neighbours whose proposals come within the penalty's
+     reach, the drones of a class, no two of them adjacent, at once). Each proposal moves `relaxation`
      of the way from the previous one to the new solution (inputs blended, flown through the model):
      plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other. The seed
      rule's penalty-factor updates (`sigma_update`):
@@ -39,6 +39,11 @@ Per control step k:
      Stop when max_i |Jhat_i^p - Jhat_i^{p-1}| <= tolerance * scale_i (relative, so one tolerance fits
      costs of any scale) or at P_max: the seed rule's scale is max(1, |Jhat_i^{p-1}|), the nash rule's the
      gain |d_i - Jhat_i^{p-1}| (floored), as gains are small beside the costs.
+     Nash rule, options: `ascent` keeps a drone's new proposal only where it does not lower the Nash
+     log-product of the drones whose costs it enters (the weighted problem is the product's tangent, and a
+     step along it can overshoot); `pattern` > 0 continues each iteration's joint move by that factor,
+     doubled while the product rises (a pattern move, Hooke and Jeeves 1961: best responses move one drone
+     at a time, and where the drones must move together each iteration's step is small).
      Under the nash rule (`patience` > 0) the bargaining keeps the joint profile with the largest Nash
      log-product of the step (iteration 0 included), stops after `patience` iterations without a better one
      and flies that profile: where relaxed Jacobi keeps moving without settling (a jam) it stops early and
@@ -77,6 +82,7 @@ from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
 RULES = ("nash", "seed")
+PATTERN_TRIES = 3  # a pattern move tries factors f, 2f + 1, 4f + 3 (the total move doubling)
 MODES = ("jacobi", "gauss-seidel", "colored")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
 
@@ -107,6 +113,8 @@ class BargainingSettings:
     solve_iterations: int = 0  # gn-sqp: iterations per bargaining solve (inexact best responses; 0 = converge)
     patience: int = 2  # nash: stop after this many iterations without a better Nash product, fly the best (0 = off)
     rational_best: bool = False  # nash, patience: where falling back cascades, fly the best profile nobody lost in
+    ascent: bool = False  # nash: a drone's new proposal only where it does not lower the product of those it touches
+    pattern: float = 0.0  # nash: after each iteration try its move continued by this factor (0 = off), keep if better
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -206,11 +214,11 @@ class NBSDMPC:
         rational_best = keep_best and self.bargain.rational_best
         best = Best(rows[-1][0, -1], 0, proposals, list(current))
         best_rational = best  # the same, among the profiles in which no drone loses against d
-        order = self._order(neighbors)
+        before = list(current)  # the joint profile at the start of the iteration
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
-            for agents in order:  # Jacobi: everyone against p - 1; Gauss-Seidel: one (colored: a class) at a time
+            for agents in self._order(neighbors, proposals):  # Jacobi: all against p - 1; else batch after batch
                 agents = self._affected(agents, current, proposals, neighbors)
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
                                           biased=not nash)
@@ -224,6 +232,9 @@ class NBSDMPC:
                     problems = [self._unweighted(prob) for prob in problems]
                     solved = [self._evaluated(prob, sol) for prob, sol in zip(problems, solved)]
                 relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
+                if nash and self.bargain.ascent:
+                    relaxed, last = self._ascent(k, states, u_prev, proposals, neighbors, sigma, current, last,
+                                                 relaxed, d)
                 for prob, sol in zip(problems, relaxed):
                     current[prob.agent] = sol
                 if self.bargain.mode != "jacobi":
@@ -232,6 +243,10 @@ class NBSDMPC:
             if nash:
                 evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
                 last, current = (proposals, evaluated), list(evaluated)
+                if self.bargain.pattern > 0:
+                    proposals, current, last = self._pattern_move(k, states, u_prev, neighbors, sigma, before,
+                                                                  last, d)
+            before = list(current)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
             converged = self._converged(jhat, jhat_prev, d if nash else None)
@@ -362,20 +377,82 @@ class NBSDMPC:
             evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
             plans = list(evaluated)
 
-    def _order(self, neighbors: list[np.ndarray]) -> list[np.ndarray]:
+    def _ascent(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+                last: tuple[np.ndarray, list[LocalSolution]], new: list[LocalSolution],
+                d: np.ndarray) -> tuple[list[LocalSolution], tuple]:
+        """`new` (proposals of some drones) where each does not lower the Nash log-product of the drones whose
+        costs its plan enters (itself and those that have it as a neighbour), judged with all of them moved;
+        a drone that would lower it keeps its plan. The weighted problem is the product's tangent, and a step
+        along a tangent of the concave log can overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5). Also the cache (proposals, plans) of the last joint evaluation."""
+        base = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
+        trial = list(base)
+        for sol in new:
+            trial[sol.agent] = sol
+        trial_proposals = self._proposals(proposals, new)
+        trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, (proposals, base))
+        floor = self.bargain.gain_floor
+        change = (np.log(np.maximum(d - np.array([s.Jhat for s in trial]), floor))
+                  - np.log(np.maximum(d - np.array([s.Jhat for s in base]), floor)))
+        users = [[i] for i in range(len(plans))]  # users[i]: i and the drones with i among their neighbours
+        for j, nb in enumerate(neighbors):
+            for i in nb:
+                users[i].append(j)
+        kept = [sol if change[users[sol.agent]].sum() >= 0 else base[sol.agent] for sol in new]
+        return kept, (proposals, base)
+
+    def _pattern_move(self, k: int, states: np.ndarray, u_prev: np.ndarray, neighbors: list[np.ndarray],
+                      sigma: np.ndarray, before: list[LocalSolution], after: tuple[np.ndarray, list[LocalSolution]],
+                      d: np.ndarray) -> tuple[np.ndarray, list[LocalSolution], tuple]:
+        """A pattern move (Hooke and Jeeves): the iteration's joint move, before -> after, continued by the factor
+        `pattern` (inputs extrapolated, flown through the model; a drone whose continued plan is not safe keeps
+        its plan), kept where its Nash log-product is larger. Best responses move one drone at a time; where the
+        drones must move together (a knot that has to turn), each iteration's step is small and this repeats it."""
+        proposals, plans = after
+        moved = np.array([i for i, (b, a) in enumerate(zip(before, plans)) if a is not b and a.success and b.success],
+                         int)
+        if not len(moved):
+            return proposals, plans, after
+        problems = [self._unweighted(prob) for prob in self.fleet.problems(k, states, u_prev, proposals, neighbors,
+                                                                            1 / sigma, False, moved, biased=False)]
+        value = lambda ps: np.log(np.maximum(d - np.array([s.Jhat for s in ps]), self.bargain.gain_floor)).sum()
+        best, factor = (proposals, plans, after), self.bargain.pattern
+        for _ in range(PATTERN_TRIES):  # the continued move doubled while it gains
+            continued = self._relaxed(problems, [before[i] for i in moved], [plans[i] for i in moved], 1.0 + factor)
+            trial = list(plans)
+            for i, plan in zip(moved, continued):
+                trial[i] = plan
+            trial_proposals = self._proposals(proposals, trial)
+            trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, after)
+            if not value(trial) > value(best[1]):
+                break
+            best, factor = (trial_proposals, trial, (trial_proposals, trial)), 2 * factor + 1
+        return best
+
+    def _order(self, neighbors: list[np.ndarray], proposals: np.ndarray | None = None) -> list[np.ndarray]:
         """The batches of a bargaining iteration, solved one after another: Jacobi one batch of all drones;
         Gauss-Seidel one drone each, in index order; colored the classes of a greedy colouring of the
         neighbour graph made symmetric (each drone takes the smallest colour none of its lower-indexed
-        neighbours has), in colour order."""
+        neighbours has), in colour order. Given the `proposals`, only neighbours whose proposals come within
+        the penalty's reach are adjacent (farther apart, neither's problem depends on the other's plan), so a
+        sparse fleet keeps Jacobi's parallelism."""
         n = len(neighbors)
         if self.bargain.mode == "jacobi":
             return [np.arange(n)]
         if self.bargain.mode == "gauss-seidel":
             return [np.array([i]) for i in range(n)]
-        adjacent = [set(map(int, nb)) for nb in neighbors]
-        for i, nb in enumerate(neighbors):
-            for j in nb:
-                adjacent[j].add(i)
+        owners, _ = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        if proposals is not None and not self._neighbors_matter() and len(owners):
+            fleet = self.fleet
+            reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias) * 1.05
+            gap = np.linalg.norm((proposals[others, 1:] - proposals[owners, 1:]) * fleet.scale, axis=2).min(axis=1)
+            near = ~(gap > reach)  # NaN (a failed plan) counts as near
+            owners, others = owners[near], others[near]
+        adjacent = [set() for _ in range(n)]
+        for i, j in zip(owners.tolist(), others.tolist()):
+            adjacent[i].add(j)
+            adjacent[j].add(i)
         colour = np.zeros(n, int)
         for i in range(n):
             taken = {colour[j] for j in adjacent[i] if j < i}
@@ -420,7 +497,7 @@ class NBSDMPC:
         return replace(sol, J=J, P=P, Jhat=J + prob.sigma_inv * P)
 
     def _relaxed(self, problems: list[LocalProblem], previous: list[LocalSolution],
-                 new: list[LocalSolution]) -> list[LocalSolution]:
+                 new: list[LocalSolution], fraction: float | None = None) -> list[LocalSolution]:
         """Each proposal moves a fraction `relaxation` of the way from the previous plan to the new solution
         (inputs blended, then flown through the model, all drones at once): damps the period-2 oscillation
         of plain Jacobi iterations. relaxation = 1 takes the new solutions as they are; a failed solve keeps
@@ -430,11 +507,12 @@ class NBSDMPC:
         out = [n if n.success else p for p, n in zip(previous, new)]
         coupled = (lambda p, n: p.P > 1e-12 or n.P > 1e-12) if self.bargain.bargaining == "nash" else (lambda p, n: True)
         blend = [r for r, (p, n) in enumerate(zip(previous, new)) if n.success and p.success and coupled(p, n)]
-        if self.bargain.relaxation >= 1.0 or not blend:
+        fraction = self.bargain.relaxation if fraction is None else fraction
+        if fraction == 1.0 or not blend:
             return out
         model, H = self.fleet.model, self.fleet.H
         old_u = np.array([previous[r].inputs for r in blend])
-        inputs = model.project_inputs(old_u + self.bargain.relaxation * (np.array([new[r].inputs for r in blend]) - old_u))
+        inputs = model.project_inputs(old_u + fraction * (np.array([new[r].inputs for r in blend]) - old_u))
         x = np.array([problems[r].x0 for r in blend])
         drift = [problems[r].drift for r in blend]
         drift = None if all(d is None for d in drift) else np.array([np.zeros(3) if d is None else d for d in drift])
@@ -449,11 +527,27 @@ class NBSDMPC:
         agents = np.array([problems[r].agent for r in blend])
         # the blend of two safe unicycle plans can cross a plane (the solution itself cannot): keep the solution
         safe = self.fleet.safe(agents, positions) if self.fleet.hard else np.ones(len(blend), bool)
+        if fraction > 1.0:  # beyond the new solution the limits can break (a blend of two feasible plans keeps them)
+            safe &= self._within_limits(agents, inputs, positions, np.array([problems[r].u_prev for r in blend]))
         for b, r in enumerate(blend):
             if safe[b]:
                 out[r] = self._evaluated(problems[r], replace(new[r], states=states[b], inputs=inputs[b],
                                                               positions=positions[b]))
         return out
+
+    def _within_limits(self, agents: np.ndarray, inputs: np.ndarray, positions: np.ndarray,
+                       u_prev: np.ndarray) -> np.ndarray:
+        """(B,) whether plans (B, H, nu) inputs, (B, H+1, 3) positions keep the input box, the rate limits and
+        (hard) the workspace box their problems hold; the turn-radius limit is kept by project_inputs."""
+        model, tol = self.fleet.model, 1e-9
+        lb, ub = model.u_bounds
+        ok = np.all((inputs >= lb - tol) & (inputs <= ub + tol), axis=(1, 2))
+        rate = np.abs(np.diff(np.concatenate([u_prev[:, None], inputs], axis=1), axis=1))
+        ok &= np.all(rate <= model.du_max + tol, axis=(1, 2))
+        if self.fleet.hard:
+            low, high = (corner[agents][:, None] for corner in self.fleet.boxes())
+            ok &= np.all((positions[:, 1:] >= low - tol) & (positions[:, 1:] <= high + tol), axis=(1, 2))
+        return ok
 
     def _update_sigma(self, sigma: np.ndarray, d: np.ndarray, jhat: np.ndarray,
                       neighbors: list[np.ndarray]) -> np.ndarray:
