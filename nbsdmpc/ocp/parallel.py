@@ -107,14 +107,15 @@ class ProcessExecutor:
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
         batches = shard(problems, self.workers)
-        for conn, batch in zip(self.conns, batches[1:]):
+        busy = [(conn, batch) for conn, batch in zip(self.conns, batches[1:]) if batch]  # no round trip for nothing
+        for conn, batch in busy:
             conn.send(batch)
         own, error = [], None
         try:
             own = self.own.solve(batches[0])
         except Exception as exc:  # collect the workers' answers first, so none is left in a pipe
             error = exc
-        answers = [conn.recv() for conn in self.conns]
+        answers = [conn.recv() for conn, _ in busy]
         for answer in [error, *answers]:
             if isinstance(answer, Exception):
                 raise answer

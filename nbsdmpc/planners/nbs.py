@@ -220,6 +220,8 @@ class NBSDMPC:
             weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
             for agents in self._order(neighbors, proposals):  # Jacobi: all against p - 1; else batch after batch
                 agents = self._affected(agents, current, proposals, neighbors)
+                if not len(agents):
+                    continue
                 problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
                                           biased=not nash)
                 if self.bargain.solve_iterations:
