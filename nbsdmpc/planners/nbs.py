@@ -246,8 +246,8 @@ class NBSDMPC:
                 evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
                 last, current = (proposals, evaluated), list(evaluated)
                 if self.bargain.pattern > 0:
-                    proposals, current, last = self._pattern_move(k, states, u_prev, neighbors, sigma, before,
-                                                                  last, d)
+                    last = self._pattern_move(k, states, u_prev, neighbors, sigma, before, last, d)
+                    proposals, current = last[0], list(last[1])
             before = list(current)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
@@ -386,16 +386,15 @@ class NBSDMPC:
         """`new` (proposals of some drones) where each does not lower the Nash log-product of the drones whose
         costs its plan enters (itself and those that have it as a neighbour), judged with all of them moved;
         a drone that would lower it keeps its plan. The weighted problem is the product's tangent, and a step
-        along a tangent of the concave log can overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5). Also the cache (proposals, plans) of the last joint evaluation."""
+        along a tangent of the concave log can overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5).
+        Also the cache (proposals, plans) of the last joint evaluation."""
         base = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
         trial = list(base)
         for sol in new:
             trial[sol.agent] = sol
         trial_proposals = self._proposals(proposals, new)
         trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, (proposals, base))
-        floor = self.bargain.gain_floor
-        change = (np.log(np.maximum(d - np.array([s.Jhat for s in trial]), floor))
-                  - np.log(np.maximum(d - np.array([s.Jhat for s in base]), floor)))
+        change = self._log_gains(d, trial) - self._log_gains(d, base)
         users = [[i] for i in range(len(plans))]  # users[i]: i and the drones with i among their neighbours
         for j, nb in enumerate(neighbors):
             for i in nb:
@@ -405,7 +404,7 @@ class NBSDMPC:
 
     def _pattern_move(self, k: int, states: np.ndarray, u_prev: np.ndarray, neighbors: list[np.ndarray],
                       sigma: np.ndarray, before: list[LocalSolution], after: tuple[np.ndarray, list[LocalSolution]],
-                      d: np.ndarray) -> tuple[np.ndarray, list[LocalSolution], tuple]:
+                      d: np.ndarray) -> tuple[np.ndarray, list[LocalSolution]]:
         """A pattern move (Hooke and Jeeves): the iteration's joint move, before -> after, continued by the factor
         `pattern` (inputs extrapolated, flown through the model; a drone whose continued plan is not safe keeps
         its plan), kept where its Nash log-product is larger. Best responses move one drone at a time; where the
@@ -414,11 +413,10 @@ class NBSDMPC:
         moved = np.array([i for i, (b, a) in enumerate(zip(before, plans)) if a is not b and a.success and b.success],
                          int)
         if not len(moved):
-            return proposals, plans, after
+            return after
         problems = [self._unweighted(prob) for prob in self.fleet.problems(k, states, u_prev, proposals, neighbors,
                                                                             1 / sigma, False, moved, biased=False)]
-        value = lambda ps: np.log(np.maximum(d - np.array([s.Jhat for s in ps]), self.bargain.gain_floor)).sum()
-        best, factor = (proposals, plans, after), self.bargain.pattern
+        best, factor = after, self.bargain.pattern
         for _ in range(PATTERN_TRIES):  # the continued move doubled while it gains
             continued = self._relaxed(problems, [before[i] for i in moved], [plans[i] for i in moved], 1.0 + factor)
             trial = list(plans)
@@ -426,9 +424,9 @@ class NBSDMPC:
                 trial[i] = plan
             trial_proposals = self._proposals(proposals, trial)
             trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, after)
-            if not value(trial) > value(best[1]):
+            if not self._log_gains(d, trial).sum() > self._log_gains(d, best[1]).sum():
                 break
-            best, factor = (trial_proposals, trial, (trial_proposals, trial)), 2 * factor + 1
+            best, factor = (trial_proposals, trial), 2 * factor + 1
         return best
 
     def _order(self, neighbors: list[np.ndarray], proposals: np.ndarray | None = None) -> list[np.ndarray]:
@@ -565,12 +563,16 @@ class NBSDMPC:
         new = np.exp(np.minimum(np.log(self.settings.sigma) + log_new, 700.0))
         return np.clip(np.minimum(new, sigma), self.bargain.sigma_min, None)
 
+    def _log_gains(self, d: np.ndarray, plans: list[LocalSolution]) -> np.ndarray:
+        """(N,) log max(d_i - Jhat_i, gain_floor): the terms of the Nash log-product the bargaining compares."""
+        return np.log(np.maximum(d - np.array([s.Jhat for s in plans]), self.bargain.gain_floor))
+
     def _log(self, k: int, p: int, current: list[LocalSolution], sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
         J = np.array([s.J for s in current])
         P = np.array([s.P for s in current])
         jhat = np.array([s.Jhat for s in current])
         n = len(J)
         gain = d - jhat
-        nash = float(np.log(np.maximum(gain, self.bargain.gain_floor)).sum())
+        nash = float(self._log_gains(d, current).sum())
         return np.column_stack([np.full(n, k), np.full(n, p), np.arange(n), J, jhat, P, sigma, d, gain,
                                 np.full(n, jhat.sum()), np.full(n, nash)])
