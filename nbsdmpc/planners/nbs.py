@@ -303,10 +303,20 @@ class NBSDMPC:
         others = np.concatenate([*(neighbors[i] for i in agents), np.zeros(0, int)])
         own = np.array([plans[i].positions[1:] for i in agents]).reshape(len(agents), self.fleet.H, 3)[rows]
         gaps = np.full(len(agents), np.inf)
-        distance = np.linalg.norm((proposals[others, 1:] - own) * self.fleet.scale, axis=2)
-        distance[np.isnan(distance)] = 0.0  # a failed plan (NaN) counts as touching: re-solved and re-evaluated
-        np.minimum.at(gaps, rows, distance.min(axis=1, initial=np.inf))
+        np.minimum.at(gaps, rows, self._closest(own, proposals[others, 1:]))
         return gaps
+
+    def _closest(self, own: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """(P,) the closest scaled distance over t = 1..H of the pairs of paths own[p], others[p] (P, H, 3);
+        a failed plan (NaN) counts as touching: re-solved and re-evaluated."""
+        distance = np.linalg.norm((others - own) * self.fleet.scale, axis=2)
+        distance[np.isnan(distance)] = 0.0
+        return distance.min(axis=1, initial=np.inf)
+
+    def _reach(self) -> float:
+        """The scaled distance within which two plans can touch each other's penalty (with a 5 % allowance)."""
+        settings = self.fleet.settings
+        return self.fleet.scenario.d_safe * (1 + settings.margin + settings.right_hand_bias) * 1.05
 
     def _neighbors_matter(self) -> bool:
         """Whether a plan's costs can depend on its neighbours beyond the collision penalty's reach."""
@@ -321,10 +331,9 @@ class NBSDMPC:
         fleet = self.fleet
         if fleet.settings.keep_connected or fleet.scenario.q_formation > 0:
             return agents
-        reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias)
         again = np.array([not plans[i].success or plans[i].P > 1e-12 for i in agents], bool)
         quiet = agents[~again]
-        again[~again] = self._gaps(plans, proposals, neighbors, quiet) <= reach * 1.05
+        again[~again] = self._gaps(plans, proposals, neighbors, quiet) <= self._reach()
         return agents[again]
 
     def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
@@ -444,10 +453,7 @@ class NBSDMPC:
         owners, _ = pair_slots([len(nb) for nb in neighbors])
         others = np.concatenate([*neighbors, np.zeros(0, int)])
         if proposals is not None and not self._neighbors_matter() and len(owners):
-            fleet = self.fleet
-            reach = fleet.scenario.d_safe * (1 + fleet.settings.margin + fleet.settings.right_hand_bias) * 1.05
-            gap = np.linalg.norm((proposals[others, 1:] - proposals[owners, 1:]) * fleet.scale, axis=2).min(axis=1)
-            near = ~(gap > reach)  # NaN (a failed plan) counts as near
+            near = self._closest(proposals[owners, 1:], proposals[others, 1:]) <= self._reach()
             owners, others = owners[near], others[near]
         adjacent = [set() for _ in range(n)]
         for i, j in zip(owners.tolist(), others.tolist()):
