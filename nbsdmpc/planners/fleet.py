@@ -201,12 +201,14 @@ class Fleet:
         self.stale_scale = 1.0 + faults.stale_margin / (1.0 + settings.margin)
         self.drift = np.zeros((self.n, 3))  # the wind estimate, m/s
         self.dropped = np.zeros(self.n, bool)
+        self._box: tuple[np.ndarray, np.ndarray] | None = None
         self._references: tuple[int, np.ndarray | None] = (-1, None)  # (step, horizon_references of that step)
 
     def begin_step(self, k: int, states: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
         """Shifted predictions and neighbours for step k (as each drone's radio delivered them);
         updates the wind estimate and the dropped drones; starts detours for stuck drones."""
         self.dropped = self.scenario.faults.dropped(k * self.scenario.dt, self.n)
+        self._box = None  # this step's workspace boxes (they follow the committed plans)
         if self.settings.wind_estimate:
             self._estimate_drift(states)
         predictions = self.plans.shifted(states, self.drift if self.settings.wind_estimate else None)
@@ -402,11 +404,13 @@ class Fleet:
         deviation of the motion from the chord between two samples (so the box holds between samples too)
         and the solver's buffer, widened per drone and axis to its committed plan where that plan is outside
         (after wind or a drone starting at the edge), so the committed plan stays a feasible point."""
-        inset = self.delta_m + self.buffer
-        committed = self.plans.committed[1][:, 1:]  # (N, H, 3)
-        lower = np.minimum(np.asarray(self.scenario.workspace_min, float) + inset, committed.min(axis=1))
-        upper = np.maximum(np.asarray(self.scenario.workspace_max, float) - inset, committed.max(axis=1))
-        return lower, upper
+        if self._box is None:  # once per step
+            inset = self.delta_m + self.buffer
+            committed = self.plans.committed[1][:, 1:]  # (N, H, 3)
+            lower = np.minimum(np.asarray(self.scenario.workspace_min, float) + inset, committed.min(axis=1))
+            upper = np.maximum(np.asarray(self.scenario.workspace_max, float) - inset, committed.max(axis=1))
+            self._box = lower, upper
+        return self._box
 
     def _neighbor_table(self, predictions: np.ndarray, neighbors: list[np.ndarray], agents: np.ndarray,
                         true_refs: np.ndarray, biased: bool = True) -> dict[str, np.ndarray]:

@@ -159,6 +159,7 @@ class NBSDMPC:
         self.overrides = overrides
         self.fleet: Fleet | None = None
         self.last_step: StepProfiles | None = None
+        self._gap_memo: tuple[list[LocalSolution], np.ndarray, np.ndarray] | None = None
 
     @staticmethod
     def read_settings(table: dict, where: str) -> tuple[LocalSettings, BargainingSettings]:
@@ -196,6 +197,7 @@ class NBSDMPC:
         failed = 0
         predictions, neighbors = fleet.begin_step(k, states)
         sigma = np.full(n, self.settings.sigma)
+        self._gap_memo = None  # (plans, proposals, gaps) of the last _gaps call of this step
 
         # 1. disagreement point: the decentralized joint profile
         current = fleet.solve(fleet.problems(k, states, u_prev, predictions, neighbors, 1 / sigma, True))
@@ -298,7 +300,20 @@ class NBSDMPC:
     def _gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray],
               agents: np.ndarray) -> np.ndarray:
         """(len(agents),) each of their plans' closest scaled distance to its neighbours' proposals over
-        t = 1..H (inf: none)."""
+        t = 1..H (inf: none). Within a step a gap is measured again only where the plan or one of those
+        proposals changed since the last call (the bargaining moves a few drones per iteration)."""
+        gaps = np.full(len(plans), np.nan)
+        if self._gap_memo is not None:
+            gaps = self._gap_memo[2].copy()
+            gaps[self._changed(plans, proposals, neighbors, self._gap_memo[:2])] = np.nan
+        fresh = agents[np.isnan(gaps[agents])]
+        gaps[fresh] = self._measured_gaps(plans, proposals, neighbors, fresh)
+        self._gap_memo = (list(plans), proposals.copy(), gaps)
+        return gaps[agents]
+
+    def _measured_gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray],
+                       agents: np.ndarray) -> np.ndarray:
+        """`_gaps` measured."""
         rows, _ = pair_slots([len(neighbors[i]) for i in agents])
         others = np.concatenate([*(neighbors[i] for i in agents), np.zeros(0, int)])
         own = np.array([plans[i].positions[1:] for i in agents]).reshape(len(agents), self.fleet.H, 3)[rows]
@@ -309,9 +324,10 @@ class NBSDMPC:
     def _closest(self, own: np.ndarray, others: np.ndarray) -> np.ndarray:
         """(P,) the closest scaled distance over t = 1..H of the pairs of paths own[p], others[p] (P, H, 3);
         a failed plan (NaN) counts as touching: re-solved and re-evaluated."""
-        distance = np.linalg.norm((others - own) * self.fleet.scale, axis=2)
-        distance[np.isnan(distance)] = 0.0
-        return distance.min(axis=1, initial=np.inf)
+        gap = (others - own) * self.fleet.scale
+        squared = np.einsum("phk,phk->ph", gap, gap)
+        squared[np.isnan(squared)] = 0.0
+        return np.sqrt(squared.min(axis=1, initial=np.inf))
 
     def _reach(self) -> float:
         """The scaled distance within which two plans can touch each other's penalty (with a 5 % allowance)."""
@@ -336,6 +352,17 @@ class NBSDMPC:
         again[~again] = self._gaps(plans, proposals, neighbors, quiet) <= self._reach()
         return agents[again]
 
+    @staticmethod
+    def _changed(plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray],
+                 before: tuple[list[LocalSolution], np.ndarray]) -> np.ndarray:
+        """(N,) whether drone i's plan, its proposal or a neighbour's proposal differs from `before` (plans,
+        proposals)."""
+        moved = np.any(proposals != before[1], axis=(1, 2))
+        owners, _ = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        near = np.bincount(owners, weights=moved[others], minlength=len(plans)) > 0
+        return moved | near | np.array([a is not b for a, b in zip(plans, before[0])], bool)
+
     def _joint(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
                last: tuple[np.ndarray, list[LocalSolution]] | None = None) -> list[LocalSolution]:
@@ -346,9 +373,7 @@ class NBSDMPC:
         reach from every neighbour's proposal: its J does not involve the neighbours and its P stays 0."""
         dirty = np.ones(len(plans), bool)
         if last is not None:
-            moved = np.any(proposals != last[0], axis=(1, 2))
-            dirty = np.array([plan is not before or moved[i] or moved[nb].any()
-                              for i, (plan, before, nb) in enumerate(zip(plans, last[1], neighbors))])
+            dirty = self._changed(plans, proposals, neighbors, (last[1], last[0]))
         if not self._neighbors_matter():  # J ignores the neighbours; P = 0 stays 0 beyond the penalty's reach
             reach = self.fleet.scenario.d_safe * (1 + self.fleet.settings.margin)
             quiet = np.flatnonzero(dirty & np.array([s.success and s.P == 0.0 for s in plans]))
