@@ -278,3 +278,21 @@ def test_pattern_moves_keep_limits_and_separation():
     assert np.all(np.abs(np.diff(run.inputs, axis=0)) <= model.du_max + 1e-9)
     assert run.metrics["collision_pairs"] == 0 and run.metrics["min_separation_m"] >= sc.d_safe - 1e-6
     assert sum(i.iterations for i in run.infos) > 120
+
+
+def test_remembered_gaps_equal_measured_ones():
+    """Within a step `_gaps` measures again only where a plan or a neighbour's proposal changed: on every call
+    of a bargaining run (several iterations, colored batches) it returns what measuring all would."""
+
+    class Checked(NBSDMPC):
+        calls = 0
+
+        def _gaps(self, plans, proposals, neighbors, agents):
+            out = super()._gaps(plans, proposals, neighbors, agents)
+            np.testing.assert_array_equal(out, self._measured_gaps(plans, proposals, neighbors, agents))
+            Checked.calls += 1
+            return out
+
+    sc = scenario.load("antipodal_circle", n_agents=6)
+    run = simulate(sc, Checked(mode="colored", workers=1), n_steps=100, progress=False)
+    assert Checked.calls > 200 and max(i.iterations for i in run.infos) >= 5

@@ -313,7 +313,7 @@ class NBSDMPC:
 
     def _measured_gaps(self, plans: list[LocalSolution], proposals: np.ndarray, neighbors: list[np.ndarray],
                        agents: np.ndarray) -> np.ndarray:
-        """`_gaps` measured."""
+        """`_gaps` measured for `agents`, nothing remembered."""
         rows, _ = pair_slots([len(neighbors[i]) for i in agents])
         others = np.concatenate([*(neighbors[i] for i in agents), np.zeros(0, int)])
         own = np.array([plans[i].positions[1:] for i in agents]).reshape(len(agents), self.fleet.H, 3)[rows]
