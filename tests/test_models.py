@@ -224,3 +224,23 @@ def test_unicycle_pursuit_off_the_origin_and_at_its_limits():
     np.testing.assert_allclose(uni.pursuit(np.zeros(3), np.array([13.0, 0.0]), np.array([[100.0, 0.0, 5.0]])), [[10, 0]])
     slow = make_model("unicycle", 0.1, {"n_max": 1.0001})
     np.testing.assert_allclose(slow.pursuit(np.zeros(3), np.array([0.5, 0.0]), np.array([[-100.0, 0.0, 5.0]])), [[0, 1]])
+
+
+@pytest.mark.parametrize("name", ["unicycle", "double_integrator"])
+@pytest.mark.parametrize("with_drift", [False, True])
+def test_rollout_equals_stepping_bit_for_bit(name, with_drift):
+    """rollout (the unicycle's without a loop) gives exactly the states of `step` applied H times, each step
+    carried by the drift on the positions: the bargaining's blended plans stay the plans the loop flew."""
+    model = make_model(name, 0.1, {})
+    rng = np.random.default_rng(3)
+    lb, ub = model.u_bounds
+    x0 = rng.normal(size=(5, model.nx)) * 10
+    inputs = rng.uniform(np.maximum(lb, -5), np.minimum(ub, 5), size=(5, 20, model.nu))
+    drift = rng.normal(size=(5, 3)) if with_drift else None
+    x, expected = x0, [x0]
+    for h in range(20):
+        x = model.step(x, inputs[:, h])
+        if with_drift:
+            x[:, :2 if model.planar else 3] += drift[:, :2 if model.planar else 3] * model.dt
+        expected.append(x)
+    np.testing.assert_array_equal(model.rollout(x0, inputs, drift), np.stack(expected, axis=1))

@@ -120,6 +120,18 @@ class Model(ABC):
     def step(self, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
         """(N, nx) next states; equals `f` row by row."""
 
+    def rollout(self, x0: np.ndarray, inputs: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
+        """(B, H+1, nx) the states of inputs (B, H, nu) flown from x0 (B, nx), each step then carried by
+        drift (B, 3) m/s times dt on the position coordinates (the wind estimate; None: none), as `step`."""
+        rows = [self.state_names.index(a) for a in ("x", "y", "z") if a in self.state_names]
+        x, states = np.asarray(x0, float), [np.asarray(x0, float)]
+        for h in range(inputs.shape[1]):
+            x = self.step(x, inputs[:, h])
+            if drift is not None:
+                x[:, rows] += drift[:, : len(rows)] * self.dt
+            states.append(x)
+        return np.stack(states, axis=1)
+
     @abstractmethod
     def positions(self, states: np.ndarray, altitude: np.ndarray) -> np.ndarray:
         """(N, 3) positions."""

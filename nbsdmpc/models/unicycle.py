@@ -103,6 +103,22 @@ class Unicycle(Model):
             [states[:, 0] + arc * np.cos(mid), states[:, 1] + arc * np.sin(mid), states[:, 2] + 2 * half_turn]
         )
 
+    def rollout(self, x0: np.ndarray, inputs: np.ndarray, drift: np.ndarray | None = None) -> np.ndarray:
+        """`Model.rollout` without a loop over the horizon: the heading and the positions are running sums of
+        the steps' increments (np.cumsum adds in order, so the states equal those of `step`, bit for bit)."""
+        x0 = np.asarray(x0, float)
+        half_turn = inputs[:, :, 1] * self.dt / 2
+        arc = inputs[:, :, 0] * self.dt * _np_sinc(half_turn)
+        heading = np.cumsum(np.concatenate([x0[:, 2:3], 2 * half_turn], axis=1), axis=1)
+        mid = heading[:, :-1] + half_turn
+        columns = []
+        for axis, moved in ((0, arc * np.cos(mid)), (1, arc * np.sin(mid))):
+            parts = [moved] if drift is None else [moved, np.broadcast_to(drift[:, axis:axis + 1] * self.dt,
+                                                                           moved.shape)]
+            steps = np.stack(parts, axis=2).reshape(len(x0), -1)  # each step's move, then its drift carry
+            columns.append(np.cumsum(np.concatenate([x0[:, axis:axis + 1], steps], axis=1), axis=1)[:, :: len(parts)])
+        return np.stack([*columns, heading], axis=2)
+
     def positions(self, states: np.ndarray, altitude: np.ndarray) -> np.ndarray:
         states = np.atleast_2d(states)
         out = np.empty((len(states), 3))

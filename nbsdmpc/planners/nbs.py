@@ -77,7 +77,6 @@ from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
 from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.planners.fleet import Fleet, LocalSettings, pair_slots
-from nbsdmpc.problem.disturbance import drifted
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
@@ -160,6 +159,7 @@ class NBSDMPC:
         self.fleet: Fleet | None = None
         self.last_step: StepProfiles | None = None
         self._gap_memo: tuple[list[LocalSolution], np.ndarray, np.ndarray] | None = None
+        self._near_memo: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @staticmethod
     def read_settings(table: dict, where: str) -> tuple[LocalSettings, BargainingSettings]:
@@ -198,6 +198,7 @@ class NBSDMPC:
         predictions, neighbors = fleet.begin_step(k, states)
         sigma = np.full(n, self.settings.sigma)
         self._gap_memo = None  # (plans, proposals, gaps) of the last _gaps call of this step
+        self._near_memo = None  # (proposals, pairs, near) of the last _near call of this step
 
         # 1. disagreement point: the decentralized joint profile
         current = fleet.solve(fleet.problems(k, states, u_prev, predictions, neighbors, 1 / sigma, True))
@@ -429,11 +430,11 @@ class NBSDMPC:
         trial_proposals = self._proposals(proposals, new)
         trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, (proposals, base))
         change = self._log_gains(d, trial) - self._log_gains(d, base)
-        users = [[i] for i in range(len(plans))]  # users[i]: i and the drones with i among their neighbours
-        for j, nb in enumerate(neighbors):
-            for i in nb:
-                users[i].append(j)
-        kept = [sol if change[users[sol.agent]].sum() >= 0 else base[sol.agent] for sol in new]
+        owners, _ = pair_slots([len(nb) for nb in neighbors])
+        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        # drone i's own change and that of every drone j with i among its neighbours
+        touched = change + np.bincount(others, weights=change[owners], minlength=len(plans))
+        kept = [sol if touched[sol.agent] >= 0 else base[sol.agent] for sol in new]
         return kept, (proposals, base)
 
     def _pattern_move(self, k: int, states: np.ndarray, u_prev: np.ndarray, neighbors: list[np.ndarray],
@@ -478,7 +479,7 @@ class NBSDMPC:
         owners, _ = pair_slots([len(nb) for nb in neighbors])
         others = np.concatenate([*neighbors, np.zeros(0, int)])
         if proposals is not None and not self._neighbors_matter() and len(owners):
-            near = self._closest(proposals[owners, 1:], proposals[others, 1:]) <= self._reach()
+            near = self._near(proposals, owners, others)
             owners, others = owners[near], others[near]
         adjacent = [set() for _ in range(n)]
         for i, j in zip(owners.tolist(), others.tolist()):
@@ -489,6 +490,18 @@ class NBSDMPC:
             taken = {colour[j] for j in adjacent[i] if j < i}
             colour[i] = min(set(range(len(taken) + 1)) - taken)
         return [np.flatnonzero(colour == c) for c in range(colour.max() + 1)]
+
+    def _near(self, proposals: np.ndarray, owners: np.ndarray, others: np.ndarray) -> np.ndarray:
+        """(P,) whether the proposals of the neighbour pairs (owners, others) come within the penalty's reach;
+        within a step measured again only for pairs with a moved proposal."""
+        near, redo = np.zeros(len(owners), bool), np.ones(len(owners), bool)
+        memo = self._near_memo
+        if memo is not None and np.array_equal(memo[1], owners) and np.array_equal(memo[2], others):
+            moved = np.any(proposals != memo[0], axis=(1, 2))
+            near, redo = memo[3].copy(), moved[owners] | moved[others]
+        near[redo] = self._closest(proposals[owners[redo], 1:], proposals[others[redo], 1:]) <= self._reach()
+        self._near_memo = (proposals.copy(), owners, others, near)
+        return near
 
     @staticmethod
     def _rational_profile(jhat: np.ndarray, d: np.ndarray) -> bool:
@@ -544,15 +557,9 @@ class NBSDMPC:
         model, H = self.fleet.model, self.fleet.H
         old_u = np.array([previous[r].inputs for r in blend])
         inputs = model.project_inputs(old_u + fraction * (np.array([new[r].inputs for r in blend]) - old_u))
-        x = np.array([problems[r].x0 for r in blend])
         drift = [problems[r].drift for r in blend]
         drift = None if all(d is None for d in drift) else np.array([np.zeros(3) if d is None else d for d in drift])
-        states = [x]
-        for h in range(H):
-            x = model.step(x, inputs[:, h])
-            states.append(x if drift is None else drifted(model, x, drift))
-            x = states[-1]
-        states = np.stack(states, axis=1)  # (B, H+1, nx)
+        states = model.rollout(np.array([problems[r].x0 for r in blend]), inputs, drift)  # (B, H+1, nx)
         altitude = np.array([problems[r].altitude for r in blend])
         positions = model.positions(states.reshape(-1, model.nx), np.repeat(altitude, H + 1)).reshape(len(blend), H + 1, 3)
         agents = np.array([problems[r].agent for r in blend])
