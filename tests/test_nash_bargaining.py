@@ -296,3 +296,22 @@ def test_remembered_gaps_equal_measured_ones():
     sc = scenario.load("antipodal_circle", n_agents=6)
     run = simulate(sc, Checked(mode="colored", workers=1), n_steps=100, progress=False)
     assert Checked.calls > 200 and max(i.iterations for i in run.infos) >= 5
+
+
+def test_rational_steps_keep_every_drone_at_or_above_its_disagreement_point():
+    """Gauss-Seidel with `ascent` and `rational_steps`: a move is judged with its touched drones exactly, so no
+    bargaining iteration leaves a drone worse off than d (iteration 0 leaves all at d) and nobody falls back;
+    without `rational_steps` some iteration does."""
+    sc = scenario.load("antipodal_circle", n_agents=6)
+    worst = {}
+    for rational in (False, True):
+        run = simulate(sc, NBSDMPC(mode="gauss-seidel", ascent=True, rational_steps=rational, patience=0, workers=1),
+                       n_steps=140, progress=False)
+        logs = np.vstack([i.log for i in run.infos])
+        d, jhat = logs[:, 7], logs[:, 4]
+        worst[rational] = float(np.min((d - jhat) / np.maximum(1.0, np.abs(d))))
+        if rational:
+            assert sum(i.ir_fallbacks for i in run.infos) == 0
+        assert any(i.iterations > 2 for i in run.infos)
+    assert worst[True] >= -IR_TOL
+    assert worst[False] < -1e-6

@@ -43,7 +43,10 @@ Per control step k:
      log-product of the drones whose costs it enters (the weighted problem is the product's tangent, and a
      step along it can overshoot); `pattern` > 0 continues each iteration's joint move by that factor,
      doubled while the product rises (a pattern move, Hooke and Jeeves 1961: best responses move one drone
-     at a time, and where the drones must move together each iteration's step is small).
+     at a time, and where the drones must move together each iteration's step is small); `rational_steps`
+     (with `ascent`) also refuses a move that leaves a drone it touches newly worse off than its disagreement
+     point, so under Gauss-Seidel no iteration has a loser and nobody falls back (but in a knot it can stall
+     at d: every move crowds someone).
      Under the nash rule (`patience` > 0) the bargaining keeps the joint profile with the largest Nash
      log-product of the step (iteration 0 included), stops after `patience` iterations without a better one
      and flies that profile: where relaxed Jacobi keeps moving without settling (a jam) it stops early and
@@ -114,6 +117,7 @@ class BargainingSettings:
     rational_best: bool = False  # nash, patience: where falling back cascades, fly the best profile nobody lost in
     ascent: bool = False  # nash: a drone's new proposal only where it does not lower the product of those it touches
     pattern: float = 0.0  # nash: after each iteration try its move continued by this factor (0 = off), keep if better
+    rational_steps: bool = False  # nash, ascent: nor where it leaves a drone it touches newly worse off than d
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -434,7 +438,13 @@ class NBSDMPC:
         others = np.concatenate([*neighbors, np.zeros(0, int)])
         # drone i's own change and that of every drone j with i among its neighbours
         touched = change + np.bincount(others, weights=change[owners], minlength=len(plans))
-        kept = [sol if touched[sol.agent] >= 0 else base[sol.agent] for sol in new]
+        refused = touched < 0
+        if self.bargain.rational_steps:  # a drone pushed below its disagreement point (further) refuses the move
+            slack = IR_TOL * np.maximum(1.0, np.abs(d))
+            before, after = (d - np.array([s.Jhat for s in plans_]) for plans_ in (base, trial))
+            loses = (after < -slack) & (after < before)
+            refused |= loses | (np.bincount(others, weights=loses[owners], minlength=len(plans)) > 0)
+        kept = [base[sol.agent] if refused[sol.agent] else sol for sol in new]
         return kept, (proposals, base)
 
     def _pattern_move(self, k: int, states: np.ndarray, u_prev: np.ndarray, neighbors: list[np.ndarray],
