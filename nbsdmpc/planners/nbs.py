@@ -89,6 +89,12 @@ MODES = ("jacobi", "gauss-seidel", "colored")
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
 
 
+def _pairs(neighbors: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The neighbour pairs flattened: each pair's drone, its slot in the drone's list, and the neighbour."""
+    owners, slots = pair_slots([len(nb) for nb in neighbors])
+    return owners, slots, np.concatenate([*neighbors, np.zeros(0, int)])
+
+
 @dataclass(frozen=True)
 class StepProfiles:
     """The joint profiles of the last control step, for studies (nbsdmpc.studies.convergence): the neighbour
@@ -363,8 +369,7 @@ class NBSDMPC:
         """(N,) whether drone i's plan, its proposal or a neighbour's proposal differs from `before` (plans,
         proposals)."""
         moved = np.any(proposals != before[1], axis=(1, 2))
-        owners, _ = pair_slots([len(nb) for nb in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        owners, _, others = _pairs(neighbors)
         near = np.bincount(owners, weights=moved[others], minlength=len(plans)) > 0
         return moved | near | np.array([a is not b for a, b in zip(plans, before[0])], bool)
 
@@ -434,8 +439,7 @@ class NBSDMPC:
         trial_proposals = self._proposals(proposals, new)
         trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, (proposals, base))
         change = self._log_gains(d, trial) - self._log_gains(d, base)
-        owners, _ = pair_slots([len(nb) for nb in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        owners, _, others = _pairs(neighbors)
         # drone i's own change and that of every drone j with i among its neighbours
         touched = change + np.bincount(others, weights=change[owners], minlength=len(plans))
         refused = touched < 0
@@ -486,8 +490,7 @@ class NBSDMPC:
             return [np.arange(n)]
         if self.bargain.mode == "gauss-seidel":
             return [np.array([i]) for i in range(n)]
-        owners, _ = pair_slots([len(nb) for nb in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        owners, _, others = _pairs(neighbors)
         if proposals is not None and not self._neighbors_matter() and len(owners):
             near = self._near(proposals, owners, others)
             owners, others = owners[near], others[near]
@@ -532,8 +535,7 @@ class NBSDMPC:
         """(N, M) the nash rule's weights 1 + g_i / g_j on drone i's penalty towards its neighbour in slot s
         (module docstring): gains floored at gain_floor max(|d|, 1), ratios capped at weight_cap."""
         gain = np.maximum(d - jhat, self.bargain.gain_floor * np.maximum(np.abs(d), 1.0))
-        owners, slots = pair_slots([len(nb) for nb in neighbors])
-        others = np.concatenate([*neighbors, np.zeros(0, int)])
+        owners, slots, others = _pairs(neighbors)
         weight = np.ones((self.fleet.n, self.fleet.M))
         weight[owners, slots] = 1.0 + np.minimum(gain[owners] / gain[others], self.bargain.weight_cap)
         return weight
