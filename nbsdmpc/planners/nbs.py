@@ -431,7 +431,8 @@ class NBSDMPC:
         costs its plan enters (itself and those that have it as a neighbour), judged with all of them moved;
         a drone that would lower it keeps its plan. The weighted problem is the product's tangent, and a step
         along a tangent of the concave log can overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5).
-        Also the cache (proposals, plans) of the last joint evaluation."""
+        With `rational_steps` also a drone whose move leaves one of those drones newly worse off than d. Also
+        the cache (proposals, plans) of the last joint evaluation."""
         base = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
         trial = list(base)
         for sol in new:
@@ -441,12 +442,10 @@ class NBSDMPC:
         change = self._log_gains(d, trial) - self._log_gains(d, base)
         owners, _, others = _pairs(neighbors)
         # drone i's own change and that of every drone j with i among its neighbours
-        touched = change + np.bincount(others, weights=change[owners], minlength=len(plans))
-        refused = touched < 0
-        if self.bargain.rational_steps:  # a drone pushed below its disagreement point (further) refuses the move
-            slack = IR_TOL * np.maximum(1.0, np.abs(d))
-            before, after = (d - np.array([s.Jhat for s in plans_]) for plans_ in (base, trial))
-            loses = (after < -slack) & (after < before)
+        refused = change + np.bincount(others, weights=change[owners], minlength=len(plans)) < 0
+        if self.bargain.rational_steps:  # nor where one of them ends (further) below its disagreement point
+            gain_before, gain_after = (d - np.array([s.Jhat for s in profile]) for profile in (base, trial))
+            loses = (gain_after < -IR_TOL * np.maximum(1.0, np.abs(d))) & (gain_after < gain_before)
             refused |= loses | (np.bincount(others, weights=loses[owners], minlength=len(plans)) > 0)
         kept = [base[sol.agent] if refused[sol.agent] else sol for sol in new]
         return kept, (proposals, base)
