@@ -22,7 +22,6 @@ import numpy as np
 
 from nbsdmpc.models import Model
 from nbsdmpc.ocp.local import LocalSolution
-from nbsdmpc.problem.disturbance import drifted
 
 
 class Plans:
@@ -77,13 +76,7 @@ class Plans:
 
     def _flown(self, states: np.ndarray, inputs: np.ndarray, drift: np.ndarray | None) -> np.ndarray:
         """(N, H+1, nx) states of every drone flying its inputs (N, H, nu) from its state."""
-        x, out = np.atleast_2d(states), [np.atleast_2d(states)]
-        for h in range(inputs.shape[1]):
-            x = self.model.step(x, inputs[:, h])
-            if drift is not None:
-                x = drifted(self.model, x, drift)
-            out.append(x)
-        return np.stack(out, axis=1)
+        return self.model.rollout(np.atleast_2d(states), inputs, drift)
 
     def _fallback(self, i: int, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The committed plan, or the previous plan shifted one step and braking once it is used up
