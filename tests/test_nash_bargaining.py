@@ -194,6 +194,7 @@ def test_rational_best_flies_no_worse_than_the_best_profile_nobody_lost_in():
     ("weight_cap", "0.0", "planner.nbs.weight_cap: expected a number > 0"),
     ("solve_iterations", "-1", "planner.nbs.solve_iterations: expected an integer >= 0"),
     ("patience", "-1", "planner.nbs.patience: expected an integer >= 0"),
+    ("backtrack", "-1", "planner.nbs.backtrack: expected an integer >= 0"),
 ])
 def test_bad_rule_settings(tmp_path, key, value, fragment):
     from nbsdmpc.errors import InputError
@@ -315,3 +316,25 @@ def test_rational_steps_keep_every_drone_at_or_above_its_disagreement_point():
         assert any(i.iterations > 2 for i in run.infos)
     assert worst[True] >= -IR_TOL
     assert worst[False] < -1e-6
+
+
+def test_backtracking_halves_refused_moves_and_keeps_the_ascent(tmp_path):
+    """`backtrack`: a move that would lower the product of the drones it touches is halved and judged again;
+    under Gauss-Seidel the product still never falls within a step, and some halved moves are kept."""
+
+    class Counted(NBSDMPC):
+        halved = 0
+
+        def _ascent(self, *args, **kwargs):
+            kept, (proposals, base) = super()._ascent(*args, **kwargs)
+            new = args[9]
+            Counted.halved += sum(s is not n and s is not base[n.agent] for s, n in zip(kept, new))
+            return kept, (proposals, base)
+
+    sc = scenario.load(write(tmp_path, THREE))
+    run = simulate(sc, Counted(mode="gauss-seidel", ascent=True, backtrack=3, patience=0), n_steps=60,
+                   progress=False)
+    for info in run.infos:
+        product = [info.log[info.log[:, 1] == p][0, -1] for p in range(info.iterations)]
+        assert min(np.diff(product), default=0.0) >= -1e-9
+    assert Counted.halved > 0

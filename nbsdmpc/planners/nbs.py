@@ -46,7 +46,8 @@ Per control step k:
      at a time, and where the drones must move together each iteration's step is small); `rational_steps`
      (with `ascent`) also refuses a move that leaves a drone it touches newly worse off than its disagreement
      point, so under Gauss-Seidel no iteration has a loser and nobody falls back (but in a knot it can stall
-     at d: every move crowds someone).
+     at d: every move crowds someone); `backtrack` = n (with `ascent`) halves a refused move and judges it
+     again, up to n times, before the drone keeps its plan (a backtracking line search along the tangent).
      Under the nash rule (`patience` > 0) the bargaining keeps the joint profile with the largest Nash
      log-product of the step (iteration 0 included), stops after `patience` iterations without a better one
      and flies that profile: where relaxed Jacobi keeps moving without settling (a jam) it stops early and
@@ -124,6 +125,7 @@ class BargainingSettings:
     ascent: bool = False  # nash: a drone's new proposal only where it does not lower the product of those it touches
     pattern: float = 0.0  # nash: after each iteration try its move continued by this factor (0 = off), keep if better
     rational_steps: bool = False  # nash, ascent: nor where it leaves a drone it touches newly worse off than d
+    backtrack: int = 0  # nash, ascent: a refused move is halved up to this many times before it is dropped
 
     def check(self, where: str) -> None:
         for key, choices in (("bargaining", RULES), ("mode", MODES), ("sigma_update", SIGMA_UPDATES)):
@@ -138,6 +140,8 @@ class BargainingSettings:
             raise InputError(f"{where}.solve_iterations: expected an integer >= 0, got {self.solve_iterations}")
         if self.max_iterations < 0 or not (self.tolerance > 0 and self.gain_floor > 0 and self.sigma_min > 0):
             raise InputError(f"{where}: expected max_iterations >= 0 and tolerance, gain_floor, sigma_min > 0")
+        if self.backtrack < 0:
+            raise InputError(f"{where}.backtrack: expected an integer >= 0, got {self.backtrack}")
         if not self.weight_cap > 0:
             raise InputError(f"{where}.weight_cap: expected a number > 0, got {self.weight_cap:g}")
 
@@ -249,7 +253,7 @@ class NBSDMPC:
                 relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
                 if nash and self.bargain.ascent:
                     relaxed, last = self._ascent(k, states, u_prev, proposals, neighbors, sigma, current, last,
-                                                 relaxed, d)
+                                                 problems, relaxed, d)
                 for prob, sol in zip(problems, relaxed):
                     current[prob.agent] = sol
                 if self.bargain.mode != "jacobi":
@@ -425,30 +429,46 @@ class NBSDMPC:
 
     def _ascent(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                 neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
-                last: tuple[np.ndarray, list[LocalSolution]], new: list[LocalSolution],
+                last: tuple[np.ndarray, list[LocalSolution]], problems: list[LocalProblem], new: list[LocalSolution],
                 d: np.ndarray) -> tuple[list[LocalSolution], tuple]:
-        """`new` (proposals of some drones) where each does not lower the Nash log-product of the drones whose
-        costs its plan enters (itself and those that have it as a neighbour), judged with all of them moved;
-        a drone that would lower it keeps its plan. The weighted problem is the product's tangent, and a step
-        along a tangent of the concave log can overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5).
-        With `rational_steps` also a drone whose move leaves one of those drones newly worse off than d. Also
-        the cache (proposals, plans) of the last joint evaluation."""
+        """`new` (proposals of some drones, solved in `problems`) where each does not lower the Nash log-product
+        of the drones whose costs its plan enters (itself and those that have it as a neighbour), judged with
+        all of them moved; a drone that would lower it moves half as far, up to `backtrack` times, then keeps its
+        plan. The weighted problem is the product's tangent, and a step along a tangent of the concave log can
+        overshoot (measured in a knot of 20: 36.5, then 3.9, then -38.5). With `rational_steps` also a drone whose move
+        leaves one of those drones newly worse off than d. Also the cache (proposals, plans) of the last joint
+        evaluation."""
         base = self._joint(k, states, u_prev, proposals, neighbors, sigma, plans, last)
-        trial = list(base)
-        for sol in new:
-            trial[sol.agent] = sol
-        trial_proposals = self._proposals(proposals, new)
-        trial = self._joint(k, states, u_prev, trial_proposals, neighbors, sigma, trial, (proposals, base))
+        kept = list(new)
+        for halvings in range(self.bargain.backtrack + 1):
+            trial = list(base)
+            for sol in kept:
+                trial[sol.agent] = sol
+            trial = self._joint(k, states, u_prev, self._proposals(proposals, kept), neighbors, sigma, trial,
+                                (proposals, base))
+            refused = self._refused(d, base, trial, neighbors)
+            again = [r for r, sol in enumerate(kept) if refused[sol.agent]]
+            if not again or halvings == self.bargain.backtrack:
+                break
+            shorter = self._relaxed([problems[r] for r in again], [base[kept[r].agent] for r in again],
+                                    [kept[r] for r in again], 0.5)
+            for r, sol in zip(again, shorter):
+                kept[r] = sol
+        return [base[sol.agent] if refused[sol.agent] else sol for sol in kept], (proposals, base)
+
+    def _refused(self, d: np.ndarray, base: list[LocalSolution], trial: list[LocalSolution],
+                 neighbors: list[np.ndarray]) -> np.ndarray:
+        """(N,) whether drone i's move, base -> trial, lowers the Nash log-product of the drones whose costs its
+        plan enters (its own change and that of every drone j with i among its neighbours); with `rational_steps`
+        also whether it leaves one of them (further) below its disagreement point."""
         change = self._log_gains(d, trial) - self._log_gains(d, base)
         owners, _, others = _pairs(neighbors)
-        # drone i's own change and that of every drone j with i among its neighbours
-        refused = change + np.bincount(others, weights=change[owners], minlength=len(plans)) < 0
-        if self.bargain.rational_steps:  # nor where one of them ends (further) below its disagreement point
+        refused = change + np.bincount(others, weights=change[owners], minlength=len(base)) < 0
+        if self.bargain.rational_steps:
             gain_before, gain_after = (d - np.array([s.Jhat for s in profile]) for profile in (base, trial))
             loses = (gain_after < -IR_TOL * np.maximum(1.0, np.abs(d))) & (gain_after < gain_before)
-            refused |= loses | (np.bincount(others, weights=loses[owners], minlength=len(plans)) > 0)
-        kept = [base[sol.agent] if refused[sol.agent] else sol for sol in new]
-        return kept, (proposals, base)
+            refused |= loses | (np.bincount(others, weights=loses[owners], minlength=len(base)) > 0)
+        return refused
 
     def _pattern_move(self, k: int, states: np.ndarray, u_prev: np.ndarray, neighbors: list[np.ndarray],
                       sigma: np.ndarray, before: list[LocalSolution], after: tuple[np.ndarray, list[LocalSolution]],
