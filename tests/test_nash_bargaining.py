@@ -195,6 +195,8 @@ def test_rational_best_flies_no_worse_than_the_best_profile_nobody_lost_in():
     ("solve_iterations", "-1", "planner.nbs.solve_iterations: expected an integer >= 0"),
     ("patience", "-1", "planner.nbs.patience: expected an integer >= 0"),
     ("backtrack", "-1", "planner.nbs.backtrack: expected an integer >= 0"),
+    ("relaxation", "1.5", "planner.nbs.relaxation: a value above 1 .* needs"),
+    ("relaxation", "2.5", "planner.nbs.relaxation: expected a number > 0 and <= 2"),
 ])
 def test_bad_rule_settings(tmp_path, key, value, fragment):
     from nbsdmpc.errors import InputError
@@ -268,11 +270,13 @@ def test_ascent_never_lowers_the_nash_product_within_a_step(tmp_path):
     assert falls[False] < -1e-3
 
 
-def test_pattern_moves_keep_limits_and_separation():
-    """`pattern` continues the iterations' joint moves: the flown inputs stay in their box and rate limits
-    and the drones stay d_safe apart by the continuous-time checker (the continued plans are checked)."""
+def test_pattern_moves_and_over_relaxation_keep_limits_and_separation():
+    """`pattern` continues the iterations' joint moves and relaxation 1.5 goes past each new solution: the
+    flown inputs stay in their box and rate limits and the drones stay d_safe apart by the continuous-time
+    checker (the extrapolated plans are checked)."""
     sc = scenario.load("antipodal_circle", n_agents=6)
-    run = simulate(sc, NBSDMPC(mode="colored", pattern=1.0, ascent=True, workers=1), n_steps=120, progress=False)
+    run = simulate(sc, NBSDMPC(mode="colored", pattern=1.0, ascent=True, relaxation=1.5, backtrack=2, workers=1),
+                   n_steps=120, progress=False)
     model = sc.make_model()
     lb, ub = model.u_bounds
     assert np.all(run.inputs >= lb - 1e-9) and np.all(run.inputs <= ub + 1e-9)

@@ -24,7 +24,9 @@ Per control step k:
      classes of a greedy colouring of the graph of neighbours whose proposals come within the penalty's
      reach, the drones of a class, no two of them adjacent, at once). Each proposal moves `relaxation`
      of the way from the previous one to the new solution (inputs blended, flown through the model):
-     plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other. The seed
+     plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other; with `ascent`,
+     relaxation in (1, 2] over-relaxes (successive over-relaxation: past the new solution, each extrapolated
+     plan checked against its limits and planes, the overshoot refused or halved by `ascent`/`backtrack`). The seed
      rule's penalty-factor updates (`sigma_update`):
        literal:     log sigma_i^{p+1} = log sigma + sum_{j in N_i} log max(d_j - Jhat_j^p, gain_floor),
                     the seed's sigma * prod_j (d_j - Jhat_j^p) in log space. It has units of cost^|N_i|:
@@ -114,7 +116,7 @@ class BargainingSettings:
     max_iterations: int = 10  # P_max
     tolerance: float = 1e-3  # epsilon, relative
     mode: str = "jacobi"  # or "gauss-seidel" (one drone at a time), "colored" (non-neighbours together)
-    relaxation: float = 0.5  # fraction of the way to each new solution
+    relaxation: float = 0.5  # fraction of the way to each new solution (above 1, up to 2: over-relaxation, with ascent)
     sigma_update: str = "normalized"  # or "literal", "fixed"
     gain_floor: float = 1e-3  # gains d_i - Jhat_i below this count as this (logs, weights, sigma updates)
     sigma_min: float = 1e-3  # penalty weight at most 10x its start (sigma = 0.01): measured 2x faster, no failures
@@ -132,8 +134,11 @@ class BargainingSettings:
             if getattr(self, key) not in choices:
                 raise InputError(f'{where}.{key}: unknown value "{getattr(self, key)}"; expected one of '
                                  f'{", ".join(choices)}')
-        if not 0 < self.relaxation <= 1:
-            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 1, got {self.relaxation:g}")
+        if not 0 < self.relaxation <= 2:
+            raise InputError(f"{where}.relaxation: expected a number > 0 and <= 2, got {self.relaxation:g}")
+        if self.relaxation > 1 and not (self.bargaining == "nash" and self.ascent):
+            raise InputError(f"{where}.relaxation: a value above 1 (over-relaxation) needs bargaining = \"nash\" "
+                             f"and ascent = true, which refuse the overshoot; got {self.relaxation:g}")
         if self.patience < 0:
             raise InputError(f"{where}.patience: expected an integer >= 0, got {self.patience}")
         if self.solve_iterations < 0:
