@@ -163,7 +163,9 @@ def separated(rng, p_i: np.ndarray, p_j: np.ndarray, scale: np.ndarray, required
         mid = (lo + hi) / 2
         lo, hi = (lo, mid) if min_half_gap(p_i, p_j + mid * direction / scale, scale) >= required else (mid, hi)
     extra = rng.choice([0.0, 0.0, rng.uniform(0, 0.1), rng.uniform(0, 3)]) * required
-    return p_j + (hi + extra) * direction / scale
+    farther = p_j + (hi + extra) * direction / scale
+    # the half-gap is not monotone along a rigid shift (each |r(h) + t e| is convex in t, their minimum not)
+    return farther if min_half_gap(p_i, farther, scale) >= required else p_j + hi * direction / scale
 
 
 def candidate(rng, committed: np.ndarray, plane: Planes, lower: np.ndarray, scale: np.ndarray, size: float,
