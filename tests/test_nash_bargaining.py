@@ -251,6 +251,16 @@ def test_only_connectivity_formation_or_links_make_the_neighbours_matter_beyond_
     assert matters(True, 0.0, None) and matters(False, 0.5, None) and matters(False, 0.0, object())
 
 
+def _largest_fall(infos) -> float:
+    """The largest fall (<= 0) of the joint profile's Nash log-product from one bargaining iteration to the
+    next within a step (a step's last rows are the outcome flown, so they are left out)."""
+    worst = 0.0
+    for info in infos:
+        product = [info.log[info.log[:, 1] == p][0, -1] for p in range(info.iterations)]
+        worst = min(worst, min(np.diff(product), default=0.0))
+    return worst
+
+
 def test_ascent_never_lowers_the_nash_product_within_a_step(tmp_path):
     """mode = "gauss-seidel" with `ascent`: each accepted move keeps the Nash log-product of the drones it
     touches, and nobody else's costs change, so the product of the joint profile never falls from one
@@ -259,12 +269,7 @@ def test_ascent_never_lowers_the_nash_product_within_a_step(tmp_path):
     falls = {}
     for ascent in (False, True):
         run = simulate(sc, NBSDMPC(mode="gauss-seidel", ascent=ascent, patience=0), n_steps=60, progress=False)
-        worst = 0.0
-        for info in run.infos:
-            log, last = info.log, info.iterations
-            product = [log[log[:, 1] == p][0, -1] for p in range(last)]  # the last rows: the outcome flown
-            worst = min(worst, min(np.diff(product), default=0.0))
-        falls[ascent] = worst
+        falls[ascent] = _largest_fall(run.infos)
         assert any(i.iterations > 2 for i in run.infos)
     assert falls[True] >= -1e-9
     assert falls[False] < -1e-3
@@ -338,7 +343,5 @@ def test_backtracking_halves_refused_moves_and_keeps_the_ascent(tmp_path):
     sc = scenario.load(write(tmp_path, THREE))
     run = simulate(sc, Counted(mode="gauss-seidel", ascent=True, backtrack=3, patience=0), n_steps=60,
                    progress=False)
-    for info in run.infos:
-        product = [info.log[info.log[:, 1] == p][0, -1] for p in range(info.iterations)]
-        assert min(np.diff(product), default=0.0) >= -1e-9
+    assert _largest_fall(run.infos) >= -1e-9
     assert Counted.halved > 0
