@@ -246,6 +246,49 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
+def _half_width(row: dict, key: str) -> float:
+    """The 95 % t-interval's half-width of a table row's mean of `key`, from its std and runs (nan: below 2)."""
+    runs, std = int(row["runs"]), row.get(f"{key}_std")
+    if runs < 2 or std in ("", None) or math.isnan(float(std)):
+        return float("nan")
+    from scipy.stats import t
+    return float(t.ppf(0.975, runs - 1) * float(std) / math.sqrt(runs))
+
+
+RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC"}
+
+
+def verdicts(table: list[dict], rival: str = "decentral", min_runs: int = 10) -> list[str]:
+    """Where NBS-DMPC wins, ties and loses against `rival`, over the cells (scenario x N) in which both have at
+    least `min_runs` runs: lower (a win) or higher where the two 95 % intervals of the mean lie apart, else a tie
+    (no lines: no such cell). Rows from aggregate() or read back from table.csv."""
+    by = {(r["scenario"], int(r["n_agents"]), r["planner"]): r for r in table}
+    cells = sorted({(s, n) for s, n, v in by if v == "nbs" and (s, n, rival) in by
+                    and min(int(by[s, n, "nbs"]["runs"]), int(by[s, n, rival]["runs"])) >= min_runs})
+    if not cells:
+        return []
+    out = [f"NBS-DMPC against {RIVALS[rival]} in the {len(cells)} cells where both have at least {min_runs} runs "
+           "(lower, tie or higher: the 95 % intervals of the means apart or not):"]
+    for key, label in (("excess_energy_kj", "excess energy"), ("tracking_error_m", "tracking error")):
+        outcome = {"lower": [], "tie": [], "higher": []}
+        for s, n in cells:
+            a, b = by[s, n, "nbs"], by[s, n, rival]
+            ma, mb = float(a[f"{key}_mean"]), float(b[f"{key}_mean"])
+            apart = abs(ma - mb) > _half_width(a, key) + _half_width(b, key)  # nan widths: never apart
+            outcome["tie" if not apart else "lower" if ma < mb else "higher"].append(f"{s} {n}")
+        out.append(f"- {label}: " + "; ".join(f"{w} in {len(c)}" + (f" ({', '.join(c)})" if c else "")
+                                              for w, c in outcome.items()))
+    return out
+
+
+def nbs_collisions(table: list[dict]) -> str:
+    """NBS-DMPC's collisions over all its runs in the table."""
+    runs = [r for r in table if r["planner"] == "nbs"]
+    colliding = [f"{r['scenario']} {r['n_agents']}" for r in runs if float(r["collision_rate_pct_mean"]) > 0]
+    return (f"NBS-DMPC collisions: {'none' if not colliding else 'in ' + ', '.join(colliding)} over "
+            f"{sum(int(r['runs']) for r in runs)} runs in {len(runs)} cells.")
+
+
 def _pm(row: dict, key: str, column: str) -> str:
     """mean ± the 95 % interval's half-width, 3 significant digits."""
     mean, ci = row[column], row["_ci"][key]
@@ -275,6 +318,10 @@ def report(table: list[dict], config: Table1Config, load_start: float | None, lo
              "|---|---|---|---|---|"]
     for v, (e, t, c, s) in SEED003.items():
         lines.append(f"| {v} | {e} | {t} | {c} | {s} |")
+    lines += ["", "## Where NBS-DMPC wins, ties and loses", ""]
+    for rival in RIVALS:
+        lines += [*verdicts(table, rival), ""]
+    lines += [nbs_collisions(table), ""]
     lines += ["", "Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
               "per drone and mean ‖a‖ (docs/usage.md, Metrics).", ""]
