@@ -32,7 +32,8 @@ def test_tiny_grid_aggregates_and_resumes(tmp_path):
         assert int(out["runs"]) == 2
     report = (tmp_path / "t1" / "report.md").read_text()
     assert "## crossing_flows, N = 10" in report and "| decentral | 142.8 | 0.32 | 2.1 | 0.3 |" in report
-    assert "NBS-DMPC collisions: none in 2 runs" in report and (tmp_path / "t1" / "table1.png").stat().st_size > 0
+    assert "NBS-DMPC collisions: none in 2 runs" in report and all(
+        (tmp_path / "t1" / f).stat().st_size > 0 for f in ("table1.png", "table1_bars.png"))
     before = (tmp_path / "t1" / "runs.csv").read_text()
     run(config)  # resume: nothing left to do
     assert (tmp_path / "t1" / "runs.csv").read_text() == before

@@ -8,7 +8,7 @@ of d_safe, drawn from each seed: symmetric scenarios give a different draw per s
 run judged by the continuous-time checker (`nbsdmpc.simulate`, in memory). Rows go to runs.csv as runs
 finish (rewritten atomically); a restarted study skips the runs it holds, so the grid may span sessions.
 table.csv aggregates them (mean, sample std, 95 % t-interval); report.md sets seed 003's Table 1 beside
-ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N.
+ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N, table1_bars.png as bars per planner.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ def _cell(value) -> str:
 
 
 def run(config: Table1Config) -> list[dict]:
-    """Fly the cells runs.csv does not hold yet, then write table.csv, report.md and table1.png."""
+    """Fly the cells runs.csv does not hold yet, then write table.csv, report.md and the figures."""
     from nbsdmpc.io.rundir import load_average
 
     validate(config)
@@ -188,6 +188,7 @@ def run(config: Table1Config) -> list[dict]:
         (out / "report.md").write_text(report(table, config, load_start, load_average()))
         if table:
             plot(table, out / "table1.png")
+            bars(table, out / "table1_bars.png")
     return table
 
 
@@ -312,7 +313,9 @@ def report(table: list[dict], config: Table1Config, load_start: float | None, lo
              f"- machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; Python "
              f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at the start of the "
              f"last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv)",
-             "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in variants), "",
+             "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in variants),
+             "- figures: `table1.png` (excess energy and tracking error against N), `table1_bars.png` (the same as "
+             "bars per planner; hatched: the planner collided in some run of the cell)", "",
              "## Seed 003's Table 1 (N = 50–200, 10 runs; its own set-up, not re-run here)", "",
              "| planner | total energy (kJ) | tracking error (m) | collision rate (%) | s per step |",
              "|---|---|---|---|---|"]
@@ -378,6 +381,9 @@ def _load(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.1f}"
 
 
+COLOURS = {v: f"C{i}" for i, v in enumerate(VARIANTS)}  # one colour a variant in both figures
+
+
 def plot(table: list[dict], path: Path) -> None:
     """Excess energy and tracking error against N per scenario and planner (95 % intervals as error bars)."""
     import matplotlib
@@ -394,12 +400,48 @@ def plot(table: list[dict], path: Path) -> None:
                 pts = sorted((r["n_agents"], r[key], r["_ci"][ci]) for r in table if r["scenario"] == s and r["planner"] == v)
                 if pts:
                     n, y, e = zip(*pts)
-                    ax.errorbar(n, y, yerr=np.nan_to_num(e), marker="o", capsize=3, label=v)
+                    ax.errorbar(n, y, yerr=np.nan_to_num(e), marker="o", capsize=3, label=v, color=COLOURS[v])
             ax.set_xlabel("N")
             ax.set_ylabel(label)
             if row == 0:
                 ax.set_title(s)
     axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bars(table: list[dict], path: Path) -> None:
+    """Excess energy and tracking error as bars per planner, grouped by N, one column per scenario (95 %
+    intervals as error bars; a hatched bar: the planner collided in some run of the cell)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenarios = sorted({r["scenario"] for r in table})
+    from matplotlib.patches import Patch
+    variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
+    width = 0.8 / len(variants)
+    fig, axes = plt.subplots(2, len(scenarios), figsize=(4.5 * len(scenarios), 6), squeeze=False)
+    for col, s in enumerate(scenarios):
+        sizes = sorted({r["n_agents"] for r in table if r["scenario"] == s})
+        for row, (key, ci, label) in enumerate((("excess_energy_kj_mean", "excess_energy_kj", "excess energy (kJ)"),
+                                                ("tracking_error_m_mean", "tracking_error_m", "tracking error (m)"))):
+            ax = axes[row][col]
+            for b, v in enumerate(variants):
+                cells = {r["n_agents"]: r for r in table if r["scenario"] == s and r["planner"] == v}
+                for g, n in enumerate(sizes):
+                    if n in cells:
+                        r = cells[n]
+                        ax.bar(g + (b - (len(variants) - 1) / 2) * width, r[key], width, yerr=np.nan_to_num(r["_ci"][ci]),
+                               capsize=2, color=COLOURS[v], hatch="//" if r["collision_rate_pct_mean"] > 0 else None)
+            ax.set_xticks(range(len(sizes)), [f"N = {n}" for n in sizes])
+            ax.set_ylabel(label)
+            if row == 0:
+                ax.set_title(s)
+    handles = [Patch(color=COLOURS[v], label=v) for v in variants]
+    handles.append(Patch(facecolor="white", edgecolor="black", hatch="//", label="collided in some run"))
+    axes[0][0].legend(handles=handles, fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
