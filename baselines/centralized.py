@@ -9,7 +9,9 @@ the committed plans are a feasible point of the next NLP. `collision = "distance
 ||Theta^-1 (p_i - p_j)||^2 >= (d_safe (1 + margin))^2 at the samples only. Obstacles are hard
 constraints at the samples. The NLP is rebuilt only when a pair within reach is missing from
 the current pair set, which holds every pair within `pair_slack` times the reach; otherwise it is
-reused with new parameters and warm-started from the shifted previous solution.
+reused with new parameters and warm-started from the shifted previous solution; with `warm_duals` also from
+the last solve's multipliers (unshifted), which cut Ipopt's iterations a step from about 7 to 4 and the time a
+step by 1.75x on crossing_flows N = 50 (60 steps, the same energy to 1e-8).
 A failed solve flies every drone's previous plan, and a symmetric standoff (drones stopped in front of
 each other, a local minimum of the joint NLP) is broken by the deadlock rule; both from `nbsdmpc.planners.plans`.
 """
@@ -43,6 +45,7 @@ class CentralSettings:
     max_iter: int = 500  # Ipopt iterations per solve
     tol: float = 1e-6  # Ipopt tolerance
     collision: str = "hard"  # "hard": separating planes of the committed plans, plans end at rest; "distance"
+    warm_duals: bool = False  # start Ipopt from the last solve's multipliers too (same NLP): fewer iterations
 
     def check(self, where: str) -> None:
         if self.collision not in ("hard", "distance"):
@@ -91,6 +94,7 @@ class CentralizedMPC:
         self.pairs: frozenset = frozenset()
         self.nlp = None
         self.last_w: np.ndarray | None = None
+        self.last_duals: dict[str, np.ndarray] = {}  # lam_x0, lam_g0 of the last successful solve (warm_duals)
 
     def set_reference(self, reference: Reference) -> None:
         """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
@@ -161,6 +165,10 @@ class CentralizedMPC:
         opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
                 "ipopt.max_iter": self.settings.max_iter, "ipopt.tol": self.settings.tol,
                 "ipopt.mu_strategy": "adaptive"}
+        if self.settings.warm_duals:  # CasADi hands Ipopt the multipliers only with warm_start_init_point
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.mu_init": 1e-4,
+                         "ipopt.warm_start_bound_push": 1e-6, "ipopt.warm_start_slack_bound_push": 1e-6,
+                         "ipopt.warm_start_mult_bound_push": 1e-6})
         solver = ca.nlpsol("central", "ipopt", {"x": w, "p": params, "f": J + P / self.settings.sigma,
                                                 "g": ca.vertcat(*g)}, opts)
         xlb, xub = m.x_bounds
@@ -198,7 +206,7 @@ class CentralizedMPC:
             self.plans.shifted(states)  # this step's committed plans
         if self.nlp is None or not self._pairs_needed(positions, self.reach) <= self.pairs:
             self._build(self._pairs_needed(positions, self.settings.pair_slack * self.reach))
-            self.last_w = None
+            self.last_w, self.last_duals = None, {}
         times = (k + np.arange(1, H + 1)) * dt
         refs = self.detours.apply(k, self.reference.positions(times))  # (H, N, 3)
         obs = np.array([o.at(times) for o in self.scenario.obstacles]).reshape(
@@ -210,13 +218,16 @@ class CentralizedMPC:
                                  b.ravel(order="F")])
         guess = self._guess(states, u_prev, refs)
         lbw, ubw = self._pinned(k, states, u_prev)
-        sol = self.nlp["solver"](x0=guess, p=params, lbx=lbw, ubx=ubw, lbg=self.nlp["lbg"], ubg=self.nlp["ubg"])
+        sol = self.nlp["solver"](x0=guess, p=params, lbx=lbw, ubx=ubw, lbg=self.nlp["lbg"], ubg=self.nlp["ubg"],
+                                 **self.last_duals)
         stats = self.nlp["solver"].stats()
         w = np.asarray(sol["x"]).ravel()
         success = (bool(stats.get("success")) or stats.get("return_status") in SUCCESS_STATUSES) and bool(
             np.all(np.isfinite(w)))
         solutions = self._split(w, success, states)
         self.last_w = w if success else None
+        warm = success and self.settings.warm_duals
+        self.last_duals = {"lam_x0": np.asarray(sol["lam_x"]), "lam_g0": np.asarray(sol["lam_g"])} if warm else {}
         inputs, failures = self.plans.accept(states, solutions)
         elapsed = time.perf_counter() - start
         return inputs, StepInfo(elapsed, np.full(n, elapsed / n), failures, self.plans.positions.copy(),

@@ -847,3 +847,24 @@ def test_plane_rows_are_reused_only_for_the_same_planes_and_start():
     lower += 20.0  # in place, after the first problem was seen
     rows.set(prob)
     np.testing.assert_array_equal(rows.G, fresh(prob)[0])
+
+
+def test_central_warm_duals_fly_the_same_plans_in_fewer_iterations(tmp_path):
+    """`warm_duals` starts Ipopt from the last solve's multipliers as well: on the four-drone swap through one
+    centre the flown trajectory is the one of the primal warm start (to the solver's tolerance), reached in
+    fewer Ipopt iterations."""
+    text = unicycle_swap(n=4, show_at=2.0).replace("duration = 8.0", "duration = 14.0")
+    sc = scenario.load(write(tmp_path, text))
+    runs, iterations = {}, {}
+    for warm in (False, True):
+        planner, counts = make_planner("central", warm_duals=warm), []
+        solve = planner.step
+
+        def counted(k, states, u_prev, solve=solve, planner=planner, counts=counts):
+            out = solve(k, states, u_prev)
+            counts.append(planner.nlp["solver"].stats()["iter_count"])
+            return out
+        planner.step = counted
+        runs[warm], iterations[warm] = simulate(sc, planner, progress=False), sum(counts)
+    assert np.max(np.abs(runs[True].positions - runs[False].positions)) < 2e-3  # measured 3.4e-4 m
+    assert iterations[True] < 0.9 * iterations[False], iterations  # measured 1046 against 1312

@@ -8,7 +8,8 @@ of d_safe, drawn from each seed: symmetric scenarios give a different draw per s
 run judged by the continuous-time checker (`nbsdmpc.simulate`, in memory). Rows go to runs.csv as runs
 finish (rewritten atomically); a restarted study skips the runs it holds, so the grid may span sessions.
 table.csv aggregates them (mean, sample std, 95 % t-interval); report.md sets seed 003's Table 1 beside
-ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N, table1_bars.png as bars per planner.
+ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N,
+table1_bars.png as bars per planner.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ FAMILY = ("crossing_flows", "line_swap", "antipodal_circle", "star_to_spiral_den
 VARIANTS: dict[str, tuple[str, dict, str]] = {  # name -> (planner, settings overrides, what it is)
     "nbs": ("nbs", {}, "NBS-DMPC (nash rule, hard constraints: the defaults)"),
     "decentral": ("decentral", {}, "decentralized MPC (hard constraints)"),
-    "central": ("central", {}, "centralized MPC"),
+    "central": ("central", {"warm_duals": True}, "centralized MPC (Ipopt warm-started with the last multipliers too)"),
     "nbs-fixed-sigma": ("nbs", {"bargaining": "seed", "sigma_update": "fixed"},
                         "relaxed Jacobi with sigma fixed: iterated best responses, no bargaining update"),
     "nbs-seed-rule": ("nbs", {"bargaining": "seed"}, "NBS-DMPC with seed 003's sigma update"),
@@ -433,8 +434,10 @@ def bars(table: list[dict], path: Path) -> None:
                 for g, n in enumerate(sizes):
                     if n in cells:
                         r = cells[n]
-                        ax.bar(g + (b - (len(variants) - 1) / 2) * width, r[key], width, yerr=np.nan_to_num(r["_ci"][ci]),
-                               capsize=2, color=COLOURS[v], hatch="//" if r["collision_rate_pct_mean"] > 0 else None)
+                        x = g + (b - (len(variants) - 1) / 2) * width
+                        hatch = "//" if r["collision_rate_pct_mean"] > 0 else None
+                        ax.bar(x, r[key], width, yerr=np.nan_to_num(r["_ci"][ci]), capsize=2, color=COLOURS[v],
+                               hatch=hatch)
             ax.set_xticks(range(len(sizes)), [f"N = {n}" for n in sizes])
             ax.set_ylabel(label)
             if row == 0:
