@@ -3,8 +3,8 @@
     python reports/make_readme.py
 
 Reads reports/safety/results.csv, reports/sweep_safety_random_transition/sweep.csv, reports/bench/bench.json,
-the summary.json of reports/convergence_antipodal_circle and reports/convergence_crossing_flows and, once it
-exists, reports/table1/table.csv, and rewrites the block between the README's markers; prints the block.
+the summary.json of reports/convergence_antipodal_circle and reports/convergence_crossing_flows and, once they
+exist, reports/table1/table.csv and runs.csv, and rewrites the block between the README's markers; prints it.
 """
 
 from __future__ import annotations
@@ -110,18 +110,19 @@ def table1_lines() -> list[str]:
     if not path.exists():
         return []
     lines = ["- **Seed 003's Table 1** (`reports/table1/`, `nbsdmpc table1`; mean ± std over the runs of a cell, "
-             "start jitter 0.1 d_safe per seed): excess energy above hover, ∫‖a‖² dt per drone, tracking error, "
-             "collision rate, s per step", "",
+             "start jitter 0.1 d_safe per seed; the ablations are in its report.md): excess energy above hover, "
+             "∫‖a‖² dt per drone, tracking error, collision rate, s per step", "",
              "| scenario, N | planner | runs | excess energy (kJ) | ∫‖a‖² dt | tracking error (m) | collisions (%) | s per step |",
              "|---|---|---|---|---|---|---|---|"]
     table = rows(path)
-    for r in table:
+    for r in (r for r in table if r["planner"] in RIVALS or r["planner"] == "nbs"):
         lines.append(f"| `{r['scenario']}`, {r['n_agents']} | {r['planner']} | {r['runs']} | "
                      f"{float(r['excess_energy_kj_mean']):.2f} ± {_std(r['excess_energy_kj_std'])} | "
                      f"{float(r['accel_sq_mean']):.1f} | {float(r['tracking_error_m_mean']):.4f} ± "
                      f"{_std(r['tracking_error_m_std'], 4)} | {float(r['collision_rate_pct_mean']):.1f} | "
                      f"{float(r['compute_time_per_step_s_mean']):.3f} |")
-    said = [line for rival in RIVALS for line in verdicts(table, rival)] + [nbs_collisions(table)]
+    runs = rows(ROOT / "reports/table1/runs.csv")
+    said = [line for rival in RIVALS for line in verdicts(runs, rival)] + [nbs_collisions(table)]
     return ["", *lines, "", *(f"  {line}" if line.startswith("-") else f"- {line}" for line in said)]
 
 

@@ -79,23 +79,27 @@ def test_an_interrupted_run_is_no_result(monkeypatch):
     assert len(calls) == 3
 
 
-def _row(scenario, n, planner, energy, std, runs=10, collisions=0.0):
-    return {"scenario": scenario, "n_agents": n, "planner": planner, "runs": runs, "excess_energy_kj_mean": energy,
-            "excess_energy_kj_std": std, "tracking_error_m_mean": 1.0, "tracking_error_m_std": 0.1,
-            "collision_rate_pct_mean": collisions}
+def _runs(scenario, variant, energies, collisions=0.0):
+    return [{"scenario": scenario, "n_agents": "50", "variant": variant, "seed": str(seed), "error": "",
+             "excess_energy_kj": e, "tracking_error_m": 1.0, "collision_rate_pct": collisions}
+            for seed, e in enumerate(energies)]
 
 
-def test_verdicts_call_a_difference_only_where_the_intervals_lie_apart():
-    """Half-width t(0.975, 9) x std / sqrt(10) = 0.715 std: means 10 and 12 with std 1 lie apart (0.72 + 0.72
-    < 2), with std 2 they do not; a cell with fewer than 10 runs of one planner is left out."""
+def test_verdicts_pair_the_runs_by_seed():
+    """The seeds pair the runs (same start jitter): a difference that holds seed by seed is a win or a loss
+    however large the spread across seeds; one that changes sign is a tie; a cell with fewer than 10 common
+    seeds is left out."""
     from nbsdmpc.studies.table1 import nbs_collisions, verdicts
-    table = [_row("a", 50, "nbs", 10.0, 1.0), _row("a", 50, "decentral", 12.0, 1.0),
-             _row("b", 50, "nbs", 10.0, 2.0), _row("b", 50, "decentral", 12.0, 2.0),
-             _row("c", 50, "nbs", 14.0, 1.0, collisions=0.5), _row("c", 50, "decentral", 12.0, 1.0),
-             _row("d", 50, "nbs", 1.0, 0.1), _row("d", 50, "decentral", 9.0, 0.1, runs=3)]
-    lines = verdicts(table)
+    base = np.linspace(10.0, 30.0, 10)  # a spread across seeds far larger than the differences
+    runs = (_runs("a", "nbs", base - 1.0 + 0.01 * np.arange(10)) + _runs("a", "decentral", base)
+            + _runs("b", "nbs", base + np.tile([1.0, -1.0], 5)) + _runs("b", "decentral", base)
+            + _runs("c", "nbs", base + 0.5, collisions=0.5) + _runs("c", "decentral", base)
+            + _runs("d", "nbs", base[:3] - 5.0) + _runs("d", "decentral", base[:3]))
+    lines = verdicts(runs)
     assert lines[0].startswith("NBS-DMPC against decentralized MPC in the 3 cells")
     assert lines[1] == "- excess energy: lower in 1 (a 50); tie in 1 (b 50); higher in 1 (c 50)"
     assert lines[2] == "- tracking error: lower in 0; tie in 3 (a 50, b 50, c 50); higher in 0"
-    assert verdicts(table, "central") == []
-    assert nbs_collisions(table) == "NBS-DMPC collisions: in c 50 over 40 runs in 4 cells."
+    assert verdicts(runs, "central") == []
+    table = [{"scenario": s, "n_agents": 50, "planner": "nbs", "runs": 10, "collision_rate_pct_mean": c}
+             for s, c in (("a", 0.0), ("c", 0.5))]
+    assert nbs_collisions(table) == "NBS-DMPC collisions: in c 50 over 20 runs in 2 cells."

@@ -186,7 +186,7 @@ def run(config: Table1Config) -> list[dict]:
     finally:
         table = aggregate(rows)
         write_rows(out / "table.csv", table, TABLE_COLUMNS)
-        (out / "report.md").write_text(report(table, config, load_start, load_average()))
+        (out / "report.md").write_text(report(table, rows, config, load_start, load_average()))
         if table:
             plot(table, out / "table1.png")
             bars(table, out / "table1_bars.png")
@@ -248,36 +248,30 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
-def _half_width(row: dict, key: str) -> float:
-    """The 95 % t-interval's half-width of a table row's mean of `key`, from its std and runs (nan: below 2)."""
-    runs, std = int(row["runs"]), row.get(f"{key}_std")
-    if runs < 2 or std in ("", None) or math.isnan(float(std)):
-        return float("nan")
-    from scipy.stats import t
-    return float(t.ppf(0.975, runs - 1) * float(std) / math.sqrt(runs))
-
-
 RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC"}
 
 
-def verdicts(table: list[dict], rival: str = "decentral", min_runs: int = 10) -> list[str]:
-    """Where NBS-DMPC wins, ties and loses against `rival`, over the cells (scenario x N) in which both have at
-    least `min_runs` runs: lower (a win) or higher where the two 95 % intervals of the mean lie apart, else a tie
-    (no lines: no such cell). Rows from aggregate() or read back from table.csv."""
-    by = {(r["scenario"], int(r["n_agents"]), r["planner"]): r for r in table}
-    cells = sorted({(s, n) for s, n, v in by if v == "nbs" and (s, n, rival) in by
-                    and min(int(by[s, n, "nbs"]["runs"]), int(by[s, n, rival]["runs"])) >= min_runs})
+def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10) -> list[str]:
+    """Where NBS-DMPC wins, ties and loses against `rival`, over the cells (scenario x N) in which both flew the
+    same at least `min_runs` seeds (runs.csv rows): a seed fixes the start jitter, so the runs pair up, and the
+    difference NBS-DMPC - rival is lower (a win) or higher where its 95 % t-interval over the seeds excludes 0,
+    else a tie (no lines: no such cell)."""
+    flown = {(r["scenario"], int(r["n_agents"]), r["variant"], int(r["seed"])): r for r in runs if not r["error"]}
+    cells = {}
+    for s, n, v, seed in flown:
+        if v == "nbs" and (s, n, rival, seed) in flown:
+            cells.setdefault((s, n), []).append(seed)
+    cells = {c: seeds for c, seeds in sorted(cells.items()) if len(seeds) >= min_runs}
     if not cells:
         return []
-    out = [f"NBS-DMPC against {RIVALS[rival]} in the {len(cells)} cells where both have at least {min_runs} runs "
-           "(lower, tie or higher: the 95 % intervals of the means apart or not):"]
+    out = [f"NBS-DMPC against {RIVALS[rival]} in the {len(cells)} cells where both flew the same {min_runs} or more "
+           "seeds (the difference per seed; lower or higher where its 95 % interval excludes 0, else a tie):"]
     for key, label in (("excess_energy_kj", "excess energy"), ("tracking_error_m", "tracking error")):
         outcome = {"lower": [], "tie": [], "higher": []}
-        for s, n in cells:
-            a, b = by[s, n, "nbs"], by[s, n, rival]
-            ma, mb = float(a[f"{key}_mean"]), float(b[f"{key}_mean"])
-            apart = abs(ma - mb) > _half_width(a, key) + _half_width(b, key)  # nan widths: never apart
-            outcome["tie" if not apart else "lower" if ma < mb else "higher"].append(f"{s} {n}")
+        for (s, n), seeds in cells.items():
+            diff = np.array([float(flown[s, n, "nbs", x][key]) - float(flown[s, n, rival, x][key]) for x in seeds])
+            apart = abs(diff.mean()) > interval(diff)
+            outcome["tie" if not apart else "lower" if diff.mean() < 0 else "higher"].append(f"{s} {n}")
         out.append(f"- {label}: " + "; ".join(f"{w} in {len(c)}" + (f" ({', '.join(c)})" if c else "")
                                               for w, c in outcome.items()))
     return out
@@ -297,8 +291,10 @@ def _pm(row: dict, key: str, column: str) -> str:
     return f"{mean:.3g}" + ("" if math.isnan(ci) else f" ± {ci:.2g}")
 
 
-def report(table: list[dict], config: Table1Config, load_start: float | None, load_end: float | None) -> str:
-    """report.md: what ran, seed 003's Table 1, ours per scenario and N, and what the numbers say."""
+def report(table: list[dict], runs: list[dict], config: Table1Config, load_start: float | None,
+           load_end: float | None) -> str:
+    """report.md: what ran, seed 003's Table 1, ours per scenario and N (`table`, aggregated from the `runs`), and
+    what the numbers say."""
     from nbsdmpc.version import __version__
     scenarios = list(dict.fromkeys(r["scenario"] for r in table))  # every cell runs.csv holds, not only this grid's
     agents = sorted({r["n_agents"] for r in table})
@@ -324,7 +320,7 @@ def report(table: list[dict], config: Table1Config, load_start: float | None, lo
         lines.append(f"| {v} | {e} | {t} | {c} | {s} |")
     lines += ["", "## Where NBS-DMPC wins, ties and loses", ""]
     for rival in RIVALS:
-        lines += [*verdicts(table, rival), ""]
+        lines += [*verdicts(runs, rival), ""]
     lines += [nbs_collisions(table), ""]
     lines += ["", "Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
