@@ -33,7 +33,7 @@ FAMILY = ("crossing_flows", "line_swap", "antipodal_circle", "star_to_spiral_den
 VARIANTS: dict[str, tuple[str, dict, str]] = {  # name -> (planner, settings overrides, what it is)
     "nbs": ("nbs", {}, "NBS-DMPC (nash rule, hard constraints: the defaults)"),
     "decentral": ("decentral", {}, "decentralized MPC (hard constraints)"),
-    "central": ("central", {"warm_duals": True}, "centralized MPC (Ipopt warm-started with the last multipliers too)"),
+    "central": ("central", {"warm_duals": True}, "centralized MPC (Ipopt also started from the last multipliers)"),
     "nbs-fixed-sigma": ("nbs", {"bargaining": "seed", "sigma_update": "fixed"},
                         "relaxed Jacobi with sigma fixed: iterated best responses, no bargaining update"),
     "nbs-seed-rule": ("nbs", {"bargaining": "seed"}, "NBS-DMPC with seed 003's sigma update"),
@@ -279,10 +279,10 @@ def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10) -> 
 
 def nbs_collisions(table: list[dict]) -> str:
     """NBS-DMPC's collisions over all its runs in the table."""
-    runs = [r for r in table if r["planner"] == "nbs"]
-    colliding = [f"{r['scenario']} {r['n_agents']}" for r in runs if float(r["collision_rate_pct_mean"]) > 0]
+    cells = [r for r in table if r["planner"] == "nbs"]
+    colliding = [f"{r['scenario']} {r['n_agents']}" for r in cells if float(r["collision_rate_pct_mean"]) > 0]
     return (f"NBS-DMPC collisions: {'none' if not colliding else 'in ' + ', '.join(colliding)} over "
-            f"{sum(int(r['runs']) for r in runs)} runs in {len(runs)} cells.")
+            f"{sum(int(r['runs']) for r in cells)} runs in {len(cells)} cells.")
 
 
 def _pm(row: dict, key: str, column: str) -> str:
@@ -414,9 +414,9 @@ def bars(table: list[dict], path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Patch
 
     scenarios = sorted({r["scenario"] for r in table})
-    from matplotlib.patches import Patch
     variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
     width = 0.8 / len(variants)
     fig, axes = plt.subplots(2, len(scenarios), figsize=(4.5 * len(scenarios), 6), squeeze=False)
