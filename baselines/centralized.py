@@ -37,8 +37,8 @@ from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
 
-METIS = 5  # MUMPS's fill-reducing ordering: METIS; than its automatic choice 2.5x faster a step on crossing_flows
-# at N = 50, 1.6x at N = 100 (the flights equal to round-off)
+METIS = 5  # MUMPS's fill-reducing ordering METIS: a step 2.5x faster than its automatic choice on crossing_flows
+# at N = 50, 1.6x at N = 100 (the same flights to round-off)
 
 
 @dataclass(frozen=True)
