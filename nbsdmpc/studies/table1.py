@@ -322,7 +322,7 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
     for rival in RIVALS:
         lines += [*verdicts(runs, rival), ""]
     lines += [nbs_collisions(table), ""]
-    lines += ["", "Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
+    lines += ["Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
               "per drone and mean ‖a‖ (docs/usage.md, Metrics).", ""]
     for s in scenarios:
@@ -379,6 +379,8 @@ def _load(value: float | None) -> str:
 
 
 COLOURS = {v: f"C{i}" for i, v in enumerate(VARIANTS)}  # one colour a variant in both figures
+FIGURE_METRICS = (("excess_energy_kj_mean", "excess_energy_kj", "excess energy (kJ)"),  # (column, interval, label)
+                  ("tracking_error_m_mean", "tracking_error_m", "tracking error (m)"))
 
 
 def plot(table: list[dict], path: Path) -> None:
@@ -390,8 +392,7 @@ def plot(table: list[dict], path: Path) -> None:
     scenarios = sorted({r["scenario"] for r in table})
     fig, axes = plt.subplots(2, len(scenarios), figsize=(4 * len(scenarios), 6), squeeze=False)
     for col, s in enumerate(scenarios):
-        for row, (key, ci, label) in enumerate((("excess_energy_kj_mean", "excess_energy_kj", "excess energy (kJ)"),
-                                                ("tracking_error_m_mean", "tracking_error_m", "tracking error (m)"))):
+        for row, (key, ci, label) in enumerate(FIGURE_METRICS):
             ax = axes[row][col]
             for v in VARIANTS:
                 pts = sorted((r["n_agents"], r[key], r["_ci"][ci]) for r in table if r["scenario"] == s and r["planner"] == v)
@@ -422,8 +423,7 @@ def bars(table: list[dict], path: Path) -> None:
     fig, axes = plt.subplots(2, len(scenarios), figsize=(4.5 * len(scenarios), 6), squeeze=False)
     for col, s in enumerate(scenarios):
         sizes = sorted({r["n_agents"] for r in table if r["scenario"] == s})
-        for row, (key, ci, label) in enumerate((("excess_energy_kj_mean", "excess_energy_kj", "excess energy (kJ)"),
-                                                ("tracking_error_m_mean", "tracking_error_m", "tracking error (m)"))):
+        for row, (key, ci, label) in enumerate(FIGURE_METRICS):
             ax = axes[row][col]
             for b, v in enumerate(variants):
                 cells = {r["n_agents"]: r for r in table if r["scenario"] == s and r["planner"] == v}
