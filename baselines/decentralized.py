@@ -9,18 +9,14 @@ import time
 import numpy as np
 
 from nbsdmpc.planners.base import StepInfo
-from nbsdmpc.planners.fleet import Fleet, LocalSettings
+from nbsdmpc.planners.fleet import Fleet, FleetPlanner, LocalSettings
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
 
-class DecentralizedMPC:
+class DecentralizedMPC(FleetPlanner):
     name = "decentral"
     settings_tables = (LocalSettings,)
-
-    def __init__(self, **overrides):
-        self.overrides = overrides
-        self.fleet: Fleet | None = None
 
     @staticmethod
     def read_settings(table: dict, where: str) -> LocalSettings:
@@ -47,12 +43,3 @@ class DecentralizedMPC:
                                 failed_solves=failures - rejected, detours=fleet.detouring(k),
                                 info_age=fleet.info_age(), infeasible=fleet.slack[0], slack_m=fleet.slack[1],
                                 rejected=rejected)
-
-    def set_reference(self, reference: Reference) -> None:
-        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
-        self.fleet.set_reference(reference)
-
-    def close(self) -> None:
-        if self.fleet is not None:
-            self.fleet.close()
-            self.fleet = None

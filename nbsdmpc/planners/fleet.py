@@ -475,3 +475,20 @@ class Fleet:
             rejected = int(np.sum(~safe))
         inputs, failures = self.plans.accept(states, solutions)
         return inputs, failures, rejected
+
+
+class FleetPlanner:
+    """What the planners built on a Fleet share: their overrides, following a new reference, closing."""
+
+    def __init__(self, **overrides):
+        self.overrides = overrides
+        self.fleet: Fleet | None = None
+
+    def set_reference(self, reference: Reference) -> None:
+        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
+        self.fleet.set_reference(reference)
+
+    def close(self) -> None:
+        if self.fleet is not None:
+            self.fleet.close()
+            self.fleet = None

@@ -82,7 +82,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
 from nbsdmpc.planners.base import StepInfo
-from nbsdmpc.planners.fleet import Fleet, LocalSettings, pair_slots
+from nbsdmpc.planners.fleet import Fleet, FleetPlanner, LocalSettings, pair_slots
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
@@ -167,15 +167,14 @@ class Best:
         return self
 
 
-class NBSDMPC:
+class NBSDMPC(FleetPlanner):
     """The planner `nbs`."""
 
     name = "nbs"
     settings_tables = (LocalSettings, BargainingSettings)  # the keys of [planner.nbs] (problem/settings.py)
 
     def __init__(self, **overrides):
-        self.overrides = overrides
-        self.fleet: Fleet | None = None
+        super().__init__(**overrides)
         self.last_step: StepProfiles | None = None
         self._gap_memo: tuple[list[LocalSolution], np.ndarray, np.ndarray] | None = None
         self._near_memo: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -198,15 +197,6 @@ class NBSDMPC:
         self.close()
         self.fleet = Fleet(scenario, reference, self.settings)
         self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
-
-    def set_reference(self, reference: Reference) -> None:
-        """Follow `reference` from now on (a re-assignment after a dropout, faults.py)."""
-        self.fleet.set_reference(reference)
-
-    def close(self) -> None:
-        if self.fleet is not None:
-            self.fleet.close()
-            self.fleet = None
 
     def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
         fleet, n = self.fleet, self.fleet.n
