@@ -89,7 +89,7 @@ def test_verdicts_pair_the_runs_by_seed():
     """The seeds pair the runs (same start jitter): a difference that holds seed by seed is a win or a loss
     however large the spread across seeds; one that changes sign is a tie; a cell with fewer than 10 common
     seeds is left out."""
-    from nbsdmpc.studies.table1 import nbs_collisions, verdicts
+    from nbsdmpc.studies.table1 import collisions, verdicts
     base = np.linspace(10.0, 30.0, 10)  # a spread across seeds far larger than the differences
     runs = (_runs("a", "nbs", base - 1.0 + 0.01 * np.arange(10)) + _runs("a", "decentral", base)
             + _runs("b", "nbs", base + np.tile([1.0, -1.0], 5)) + _runs("b", "decentral", base)
@@ -102,4 +102,11 @@ def test_verdicts_pair_the_runs_by_seed():
     assert verdicts(runs, "central") == []
     table = [{"scenario": s, "n_agents": 50, "planner": "nbs", "runs": 10, "collision_rate_pct_mean": c}
              for s, c in (("a", 0.0), ("c", 0.5))]
-    assert nbs_collisions(table) == "NBS-DMPC collisions: in c 50 over 20 runs in 2 cells."
+    assert collisions(table) == "NBS-DMPC collisions: in c 50 over 20 runs in 2 cells."
+    from nbsdmpc.studies.table1 import ablations  # each ablation against NBS-DMPC, the same way
+    runs += _runs("a", "nbs-penalty", base + 1.0, collisions=2.0)
+    table.append({"scenario": "a", "n_agents": 50, "planner": "nbs-penalty", "runs": 10, "collision_rate_pct_mean": 2.0})
+    said = ablations(runs, table)
+    assert said[0].startswith("- `nbs-penalty` against NBS-DMPC in the 1 cells")
+    assert said[1] == "  - excess energy: lower in 0; tie in 0; higher in 1 (a 50)"
+    assert said[-1] == "  - `nbs-penalty` collisions: in a 50 over 10 runs in 1 cells."

@@ -248,28 +248,35 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
-RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC"}
+RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC"}  # NBS-DMPC's rivals in the verdicts
+ABLATIONS = {v: v.split("-")[0] for v in VARIANTS if "-" in v}  # ablation -> the planner it ablates
 
 
-def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10) -> list[str]:
-    """Where NBS-DMPC wins, ties and loses against `rival`, over the cells (scenario x N) in which both flew the
-    same at least `min_runs` seeds (runs.csv rows): a seed fixes the start jitter, so the runs pair up, and the
-    difference NBS-DMPC - rival is lower (a win) or higher where its 95 % t-interval over the seeds excludes 0,
-    else a tie (no lines: no such cell)."""
+def _name(variant: str) -> str:
+    return "NBS-DMPC" if variant == "nbs" else RIVALS.get(variant, f"`{variant}`")
+
+
+def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10, subject: str = "nbs",
+             explain: bool = True) -> list[str]:
+    """Where `subject` (NBS-DMPC) wins, ties and loses against `rival`, over the cells (scenario x N) in which both
+    flew the same at least `min_runs` seeds (runs.csv rows): a seed fixes the start jitter, so the runs pair up,
+    and the difference subject - rival is lower (a win) or higher where its 95 % t-interval over the seeds
+    excludes 0, else a tie (no lines: no such cell)."""
     flown = {(r["scenario"], int(r["n_agents"]), r["variant"], int(r["seed"])): r for r in runs if not r["error"]}
     cells = {}
     for s, n, v, seed in flown:
-        if v == "nbs" and (s, n, rival, seed) in flown:
+        if v == subject and (s, n, rival, seed) in flown:
             cells.setdefault((s, n), []).append(seed)
     cells = {c: seeds for c, seeds in sorted(cells.items()) if len(seeds) >= min_runs}
     if not cells:
         return []
-    out = [f"NBS-DMPC against {RIVALS[rival]} in the {len(cells)} cells where both flew the same {min_runs} or more "
-           "seeds (the difference per seed; lower or higher where its 95 % interval excludes 0, else a tie):"]
+    out = [f"{_name(subject)} against {_name(rival)} in the {len(cells)} cells where both flew the same {min_runs} "
+           "or more seeds" + (" (the difference per seed; lower or higher where its 95 % interval excludes 0, else a "
+                              "tie):" if explain else ":")]
     for key, label in (("excess_energy_kj", "excess energy"), ("tracking_error_m", "tracking error")):
         outcome = {"lower": [], "tie": [], "higher": []}
         for (s, n), seeds in cells.items():
-            diff = np.array([float(flown[s, n, "nbs", x][key]) - float(flown[s, n, rival, x][key]) for x in seeds])
+            diff = np.array([float(flown[s, n, subject, x][key]) - float(flown[s, n, rival, x][key]) for x in seeds])
             apart = abs(diff.mean()) > interval(diff)
             outcome["tie" if not apart else "lower" if diff.mean() < 0 else "higher"].append(f"{s} {n}")
         out.append(f"- {label}: " + "; ".join(f"{w} in {len(c)}" + (f" ({', '.join(c)})" if c else "")
@@ -277,12 +284,23 @@ def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10) -> 
     return out
 
 
-def nbs_collisions(table: list[dict]) -> str:
-    """NBS-DMPC's collisions over all its runs in the table."""
-    cells = [r for r in table if r["planner"] == "nbs"]
+def collisions(table: list[dict], variant: str = "nbs") -> str:
+    """The cells in which `variant` collided, over all its runs in the table."""
+    cells = [r for r in table if r["planner"] == variant]
     colliding = [f"{r['scenario']} {r['n_agents']}" for r in cells if float(r["collision_rate_pct_mean"]) > 0]
-    return (f"NBS-DMPC collisions: {'none' if not colliding else 'in ' + ', '.join(colliding)} over "
+    return (f"{_name(variant)} collisions: {'none' if not colliding else 'in ' + ', '.join(colliding)} over "
             f"{sum(int(r['runs']) for r in cells)} runs in {len(cells)} cells.")
+
+
+def ablations(runs: list[dict], table: list[dict]) -> list[str]:
+    """What each ablation changes against the planner it ablates, seed by seed, and where it collides."""
+    out = []
+    for v, planner in ABLATIONS.items():
+        said = verdicts(runs, planner, subject=v, explain=False)
+        if said:
+            out += ["- " + said[0], *("  " + s for s in said[1:]),
+                    "  - " + collisions(table, v)]
+    return out
 
 
 def _pm(row: dict, key: str, column: str) -> str:
@@ -321,10 +339,14 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
     lines += ["", "## Where NBS-DMPC wins, ties and loses", ""]
     for rival in RIVALS:
         lines += [*verdicts(runs, rival), ""]
-    lines += [nbs_collisions(table), ""]
+    lines += [collisions(table), ""]
     lines += ["Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
               "per drone and mean ‖a‖ (docs/usage.md, Metrics).", ""]
+    if said := ablations(runs, table):
+        lines += ["## What each ablation contributes", "",
+                  "Each ablation against the planner it ablates, seed by seed as above (lower: the ablation has less):", "",
+                  *said, ""]
     for s in scenarios:
         for n in agents:
             cell = [r for r in table if r["scenario"] == s and r["n_agents"] == n]
