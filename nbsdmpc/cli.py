@@ -102,6 +102,8 @@ def _list(item):
             raise argparse.ArgumentTypeError(f"expected distinct comma-separated values, got {text!r}")
         return values
     return parse
+
+
 def _sizes(text: str) -> tuple[int, ...]:
     """An argparse type: comma-separated fleet sizes >= 1."""
     try:
@@ -235,6 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument("--steps", type=_integer(1), help="simulate only this many control steps per run")
     table1.add_argument("--workers", type=_integer(0), default=0, help="parallel runs (0 = one per core)")
     table1.add_argument("--out", type=Path, default=Path("reports/table1"), help="study directory")
+    table1.add_argument("--merge", type=_list(Path), default=(),
+                        help="comma-separated runs.csv of other studies: add the runs this one lacks")
+    table1.add_argument("--report-only", action="store_true",
+                        help="fly nothing: rewrite table.csv, report.md and the figures from runs.csv")
 
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
@@ -347,7 +353,8 @@ def cmd_table1(args) -> int:
     from nbsdmpc.studies.table1 import FAMILY, VARIANTS, Table1Config, run
 
     config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
-                          args.central_max_agents, args.jitter, args.steps, args.workers, args.out)
+                          args.central_max_agents, args.jitter, args.steps, args.workers, args.out,
+                          merge=args.merge, fly=not args.report_only)
     if not _resumable(lambda: run(config), f"{args.out}/runs.csv holds the finished runs"):
         return EXIT_FAILED
     print(f"wrote {args.out}/report.md, table.csv, runs.csv, table1.png")

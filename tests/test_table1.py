@@ -110,3 +110,42 @@ def test_verdicts_pair_the_runs_by_seed():
     assert said[0].startswith("- `nbs-penalty` against NBS-DMPC in the 1 cells")
     assert said[1] == "  - excess energy: lower in 0; tie in 0; higher in 1 (a 50)"
     assert said[-1] == "  - `nbs-penalty` collisions: in a 50 over 10 runs in 1 cells."
+
+
+def _row(n, variant, seed, wall, error="", energy=1.0):
+    from nbsdmpc.studies.table1 import RUN_COLUMNS
+    return {**dict.fromkeys(RUN_COLUMNS, ""), "scenario": "line_swap", "n_agents": n, "variant": variant, "seed": seed,
+            "excess_energy_kj": energy, "tracking_error_m": 0.1, "collision_rate_pct": 0.0, "min_separation_m": 6.0,
+            "compute_time_per_step_s": 0.1, "success": True, "wall_time_s": wall, "error": error}
+
+
+def test_merge_report_only_and_still_to_fly(tmp_path, capsys):
+    """--merge adds the runs a study lacks (a finished run is kept, one that ended in an error is replaced),
+    --report-only flies nothing, a missing file fails before anything is written, and the report's
+    'Still to fly' counts the grid's missing runs with their hours from the measured wall times (a cell
+    without a run scaled from a smaller N as N^2)."""
+    from dataclasses import replace
+
+    from nbsdmpc.studies.table1 import RUN_COLUMNS, read_runs, write_rows
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    write_rows(a / "runs.csv", [_row(20, "nbs", 0, 3600.0), _row(20, "nbs", 1, 10.0, error="boom")], RUN_COLUMNS)
+    write_rows(b / "runs.csv", [_row(20, "nbs", 0, 1.0, energy=9.0), _row(20, "nbs", 1, 3600.0)], RUN_COLUMNS)
+    before = (a / "runs.csv").read_text()
+    assert main(["table1", "--report-only", "--merge", f"{b / 'runs.csv'},{tmp_path / 'c.csv'}", "--out", str(a)]) == 2
+    assert "c.csv: --merge: no such runs.csv" in capsys.readouterr().err
+    assert (a / "runs.csv").read_text() == before and not (a / "report.md").exists()
+    config = Table1Config(scenarios=("line_swap",), agents=(20, 40), seeds=3, variants=("nbs", "decentral"), out=a,
+                          progress=False, merge=(b / "runs.csv",), fly=False)
+    run(config)
+    runs = read_runs(a / "runs.csv")
+    assert [(r["seed"], r["wall_time_s"], r["excess_energy_kj"], r["error"]) for r in runs] == [
+        (0, "3600", "1", ""), (1, "3600", "1", "")]
+    report = (a / "report.md").read_text()
+    assert ("10 runs of this invocation's grid are not in runs.csv yet; by the wall times measured so far they take "
+            "about 13 run-hours, plus 6 runs with no measured time") in report
+    assert "| line_swap | 20 | nbs | 2 | 1 | 1.0 |" in report
+    assert "| line_swap | 40 | nbs | 0 | 3 | 12.0 (from N = 20) |" in report
+    assert "| line_swap | 40 | decentral | 0 | 3 | no run yet |" in report
+    run(replace(config, merge=(), seeds=2, variants=("nbs",), agents=(20,)))
+    assert "## Still to fly" not in (a / "report.md").read_text()  # that grid is complete

@@ -6,7 +6,8 @@ spacing and speed, `scenario.scaled_table`) x seeds (the start jitter of `agents
 of d_safe, drawn from each seed: symmetric scenarios give a different draw per seed) x planner variants
 (`VARIANTS`: NBS-DMPC, decentralized and centralized MPC, and the ablations). Every cell is one closed-loop
 run judged by the continuous-time checker (`nbsdmpc.simulate`, in memory). Rows go to runs.csv as runs
-finish (rewritten atomically); a restarted study skips the runs it holds, so the grid may span sessions.
+finish (rewritten atomically); a restarted study skips the runs it holds, so the grid may span sessions, and
+`merge` takes the runs of studies flown elsewhere (other machines or checkouts).
 table.csv aggregates them (mean, sample std, 95 % t-interval); report.md sets seed 003's Table 1 beside
 ours and states, from the numbers, where NBS-DMPC lands; table1.png plots the main metrics against N,
 table1_bars.png as bars per planner.
@@ -76,6 +77,8 @@ class Table1Config:
     workers: int = 0  # parallel runs (0 = one per core)
     out: Path = Path("reports/table1")
     progress: bool | None = None
+    merge: tuple[Path, ...] = ()  # runs.csv files of other studies (machines, worktrees) to take runs from
+    fly: bool = True  # False: only rewrite the tables, report and figures from runs.csv
 
 
 def load(cell: Cell):
@@ -135,8 +138,11 @@ def validate(config: Table1Config) -> None:
             load(Cell(s, n, config.variants[0], 0, config.jitter))
 
 
-def read_runs(path: Path) -> list[dict]:
+def read_runs(path: Path, must_exist: bool = False) -> list[dict]:
+    """The runs of a runs.csv (none when it does not exist, unless `must_exist`)."""
     if not path.exists():
+        if must_exist:
+            raise InputError(f"{path}: --merge: no such runs.csv")
         return []
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
@@ -162,26 +168,29 @@ def _cell(value) -> str:
 
 
 def run(config: Table1Config) -> list[dict]:
-    """Fly the cells runs.csv does not hold yet, then write table.csv, report.md and the figures."""
+    """Take the `merge` files' runs the study lacks, fly the cells runs.csv does not hold yet (none unless
+    `fly`), then write table.csv, report.md and the figures."""
     from nbsdmpc.io.rundir import load_average
 
     validate(config)
+    others = [read_runs(Path(p), must_exist=True) for p in config.merge]  # all read before anything is written
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "runs.csv"
     rows = read_runs(path)
-    done = {(r["scenario"], r["n_agents"], r["variant"], r["seed"]) for r in rows}
-    todo = [c for c in cells(config) if (c.scenario, c.n_agents, c.variant, c.seed) not in done]
+    if others:
+        rows = merged(rows, others)
+        write_rows(path, sorted(rows, key=_order), RUN_COLUMNS)
+    done = {_key(r) for r in rows}
+    todo = [c for c in cells(config) if (c.scenario, c.n_agents, c.variant, c.seed) not in done] if config.fly else []
     load_start = load_average()
     workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
     show = sys.stderr.isatty() if config.progress is None else config.progress
-    order = {name: i for i, name in enumerate(VARIANTS)}
-    key = lambda r: (r["scenario"], int(r["n_agents"]), order.get(r["variant"], 99), int(r["seed"]))  # noqa: E731
     try:
         with tqdm(total=len(todo), desc="table1", unit="run", disable=not show) as bar:
             for row in _runs(todo, workers):
                 rows.append(row)
-                write_rows(path, sorted(rows, key=key), RUN_COLUMNS)
+                write_rows(path, sorted(rows, key=_order), RUN_COLUMNS)
                 bar.update()
     finally:
         table = aggregate(rows)
@@ -191,6 +200,28 @@ def run(config: Table1Config) -> list[dict]:
             plot(table, out / "table1.png")
             bars(table, out / "table1_bars.png")
     return table
+
+
+def _key(row: dict) -> tuple:
+    return row["scenario"], int(row["n_agents"]), row["variant"], int(row["seed"])
+
+
+def _order(row: dict) -> tuple:
+    """runs.csv's order: scenario, N, variant as in VARIANTS, seed."""
+    return row["scenario"], int(row["n_agents"]), list(VARIANTS).index(row["variant"]) if row["variant"] in VARIANTS \
+        else len(VARIANTS), int(row["seed"])
+
+
+def merged(rows: list[dict], others: list[list[dict]]) -> list[dict]:
+    """The study's runs plus those of `others` it lacks. A finished run is never replaced; a run that ended
+    in an error is, by a finished run of the same cell and seed."""
+    out = {_key(r): r for r in rows}
+    for other in others:
+        for r in other:
+            held = out.get(_key(r))
+            if held is None or (held["error"] and not r["error"]):
+                out[_key(r)] = r
+    return list(out.values())
 
 
 def _runs(todo: list[Cell], workers: int):
@@ -303,6 +334,39 @@ def ablations(runs: list[dict], table: list[dict]) -> list[str]:
     return out
 
 
+def still_to_fly(runs: list[dict], config: Table1Config) -> list[str]:
+    """The runs of the invocation's grid that runs.csv does not hold, per cell, with the hours they should
+    take: the mean wall time of the cell's runs, or, for a cell without one, of the same scenario and
+    variant at the largest smaller N times (N / N')^2 (a run has ~N steps of ~N drones' solves)."""
+    done = {_key(r) for r in runs}
+    missing: dict[tuple, int] = {}
+    for c in cells(config):
+        if (c.scenario, c.n_agents, c.variant, c.seed) not in done:
+            missing[(c.scenario, c.n_agents, c.variant)] = missing.get((c.scenario, c.n_agents, c.variant), 0) + 1
+    if not missing:
+        return []
+    walls: dict[tuple, list[float]] = {}
+    for r in runs:
+        if not r["error"] and r["wall_time_s"] not in ("", None):
+            walls.setdefault((r["scenario"], int(r["n_agents"]), r["variant"]), []).append(float(r["wall_time_s"]))
+    lines = ["| scenario | N | variant | runs held | to fly | hours (estimate) |", "|---|---|---|---|---|---|"]
+    total, unknown = 0.0, 0
+    for (s, n, v), count in sorted(missing.items(), key=lambda kv: (kv[0][:2], list(VARIANTS).index(kv[0][2]))):
+        known = sorted(m for (s2, m, v2) in walls if s2 == s and v2 == v and m <= n)
+        if known:
+            hours = count * float(np.mean(walls[(s, known[-1], v)])) * (n / known[-1]) ** 2 / 3600
+            total += hours
+            text = f"{hours:.1f}" + ("" if known[-1] == n else f" (from N = {known[-1]})")
+        else:
+            unknown, text = unknown + count, "no run yet"
+        lines.append(f"| {s} | {n} | {v} | {len(walls.get((s, n, v), []))} | {count} | {text} |")
+    runs_left = sum(missing.values())
+    head = (f"{runs_left} runs of this invocation's grid are not in runs.csv yet; by the wall times measured so far "
+            f"they take about {total:.0f} run-hours" + (f", plus {unknown} runs with no measured time" if unknown else "")
+            + " (a cell without a run of its own is scaled from the same scenario and variant at a smaller N as N²).")
+    return ["## Still to fly", "", head, "", *lines, ""]
+
+
 def _pm(row: dict, key: str, column: str) -> str:
     """mean ± the 95 % interval's half-width, 3 significant digits."""
     mean, ci = row[column], row["_ci"][key]
@@ -319,7 +383,8 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
     variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
     lines = ["# Seed 003's Table 1, measured where drones interact", "",
              "Regenerate: `nbsdmpc table1` (resumable: runs.csv holds the finished runs; the full grid takes days",
-             "on 2 cores, so it spans sessions). Every cell is one closed-loop run judged by the continuous-time",
+             "on 2 cores, so it spans sessions; `--merge` takes the runs of studies flown elsewhere, `--report-only`",
+             "rewrites this report without flying). Every cell is one closed-loop run judged by the continuous-time",
              "checker; ± is the 95 % t-interval of the mean over the runs of the cell.", "",
              f"- runs held (runs.csv, from every invocation so far): scenarios {', '.join(scenarios)}; "
              f"N = {', '.join(map(str, agents))} (each grown at constant slot spacing and speed); variants "
@@ -347,6 +412,7 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
         lines += ["## What each ablation contributes", "",
                   "Each ablation against the planner it ablates, seed by seed as above (lower: the ablation has less):", "",
                   *said, ""]
+    lines += still_to_fly(runs, config)
     for s in scenarios:
         for n in agents:
             cell = [r for r in table if r["scenario"] == s and r["n_agents"] == n]
