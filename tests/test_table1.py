@@ -32,6 +32,7 @@ def test_tiny_grid_aggregates_and_resumes(tmp_path):
         assert int(out["runs"]) == 2
     report = (tmp_path / "t1" / "report.md").read_text()
     assert "## crossing_flows, N = 10" in report and "| decentral | 142.8 | 0.32 | 2.1 | 0.3 |" in report
+    assert f"numpy {np.__version__}, " in report and "casadi " in report  # the versions that flew the runs
     assert "NBS-DMPC collisions: none in 2 runs" in report and all(
         (tmp_path / "t1" / f).stat().st_size > 0 for f in ("table1.png", "table1_bars.png"))
     before = (tmp_path / "t1" / "runs.csv").read_text()

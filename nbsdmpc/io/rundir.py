@@ -30,10 +30,16 @@ def write_json(path: Path, obj) -> None:
 
 def versions() -> dict:
     """Library and machine versions recorded with every result."""
+    from importlib.metadata import PackageNotFoundError, version
+
     import casadi
     import scipy
+    try:
+        daqp = version("daqp")
+    except PackageNotFoundError:
+        daqp = None
     return {"nbsdmpc": __version__, "python": platform.python_version(), "numpy": np.__version__,
-            "scipy": scipy.__version__, "casadi": casadi.__version__, "platform": platform.platform(),
+            "scipy": scipy.__version__, "casadi": casadi.__version__, "daqp": daqp, "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count()}
 
 

@@ -377,7 +377,9 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
            load_end: float | None) -> str:
     """report.md: what ran, seed 003's Table 1, ours per scenario and N (`table`, aggregated from the `runs`), and
     what the numbers say."""
+    from nbsdmpc.io.rundir import versions
     from nbsdmpc.version import __version__
+    libraries = ", ".join(f"{k} {v}" for k, v in versions().items() if k in ("numpy", "scipy", "casadi", "daqp"))
     scenarios = list(dict.fromkeys(r["scenario"] for r in table))  # every cell runs.csv holds, not only this grid's
     agents = sorted({r["n_agents"] for r in table})
     variants = [v for v in VARIANTS if any(r["planner"] == v for r in table)]
@@ -391,8 +393,9 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
              f"{', '.join(variants)}; seeds 0, 1, … per cell (the runs column counts them) with start jitter "
              f"{config.jitter:g} d_safe",
              f"- machine: {platform.machine()}, {os.cpu_count()} cores, {platform.platform()}; Python "
-             f"{platform.python_version()}, nbsdmpc {__version__}; 1-min load {_load(load_start)} at the start of the "
-             f"last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv)",
+             f"{platform.python_version()}, nbsdmpc {__version__}, {libraries}; 1-min load {_load(load_start)} at the "
+             f"start of the last invocation, {_load(load_end)} at its end (each run's wall time is in runs.csv; earlier "
+             "invocations may have had other library versions or CPUs: docs/studies.md, reproducibility)",
              "- variants: " + "; ".join(f"`{v}`: {VARIANTS[v][2]}" for v in variants),
              "- figures: `table1.png` (excess energy and tracking error against N), `table1_bars.png` (the same as "
              "bars per planner; hatched: the planner collided in some run of the cell)", "",
