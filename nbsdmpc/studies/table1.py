@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import Counter
 import os
 import platform
 import sys
@@ -206,10 +207,14 @@ def _key(row: dict) -> tuple:
     return row["scenario"], int(row["n_agents"]), row["variant"], int(row["seed"])
 
 
+def _rank(variant: str) -> int:
+    """A variant's place in VARIANTS (the order of every table; unknown ones last)."""
+    return list(VARIANTS).index(variant) if variant in VARIANTS else len(VARIANTS)
+
+
 def _order(row: dict) -> tuple:
-    """runs.csv's order: scenario, N, variant as in VARIANTS, seed."""
-    return row["scenario"], int(row["n_agents"]), list(VARIANTS).index(row["variant"]) if row["variant"] in VARIANTS \
-        else len(VARIANTS), int(row["seed"])
+    """runs.csv's order: scenario, N, variant, seed."""
+    return row["scenario"], int(row["n_agents"]), _rank(row["variant"]), int(row["seed"])
 
 
 def merged(rows: list[dict], others: list[list[dict]]) -> list[dict]:
@@ -259,9 +264,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
     for r in rows:
         if not r["error"]:
             groups.setdefault((r["scenario"], int(r["n_agents"]), r["variant"]), []).append(r)
-    order = {name: i for i, name in enumerate(VARIANTS)}
     out = []
-    for (s, n, v), group in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order.get(kv[0][2], 99))):
+    for (s, n, v), group in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], _rank(kv[0][2]))):
         stat = {k: _floats(group, k) for k in METRICS if k != "success"}
         mean = lambda k: float(stat[k].mean()) if len(stat[k]) else float("nan")  # noqa: E731
         std = lambda k: float(stat[k].std(ddof=1)) if len(stat[k]) > 1 else float("nan")  # noqa: E731
@@ -339,10 +343,8 @@ def still_to_fly(runs: list[dict], config: Table1Config) -> list[str]:
     take: the mean wall time of the cell's runs, or, for a cell without one, of the same scenario and
     variant at the largest smaller N times (N / N')^2 (a run has ~N steps of ~N drones' solves)."""
     done = {_key(r) for r in runs}
-    missing: dict[tuple, int] = {}
-    for c in cells(config):
-        if (c.scenario, c.n_agents, c.variant, c.seed) not in done:
-            missing[(c.scenario, c.n_agents, c.variant)] = missing.get((c.scenario, c.n_agents, c.variant), 0) + 1
+    missing = Counter((c.scenario, c.n_agents, c.variant) for c in cells(config)
+                      if (c.scenario, c.n_agents, c.variant, c.seed) not in done)
     if not missing:
         return []
     walls: dict[tuple, list[float]] = {}
@@ -351,7 +353,7 @@ def still_to_fly(runs: list[dict], config: Table1Config) -> list[str]:
             walls.setdefault((r["scenario"], int(r["n_agents"]), r["variant"]), []).append(float(r["wall_time_s"]))
     lines = ["| scenario | N | variant | runs held | to fly | hours (estimate) |", "|---|---|---|---|---|---|"]
     total, unknown = 0.0, 0
-    for (s, n, v), count in sorted(missing.items(), key=lambda kv: (kv[0][:2], list(VARIANTS).index(kv[0][2]))):
+    for (s, n, v), count in sorted(missing.items(), key=lambda kv: (kv[0][:2], _rank(kv[0][2]))):
         known = sorted(m for (s2, m, v2) in walls if s2 == s and v2 == v and m <= n)
         if known:
             hours = count * float(np.mean(walls[(s, known[-1], v)])) * (n / known[-1]) ** 2 / 3600
