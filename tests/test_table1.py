@@ -143,8 +143,8 @@ def test_merge_report_only_and_still_to_fly(tmp_path, capsys):
     assert [(r["seed"], r["wall_time_s"], r["excess_energy_kj"], r["error"]) for r in runs] == [
         (0, "3600", "1", ""), (1, "3600", "1", "")]
     report = (a / "report.md").read_text()
-    assert ("10 runs of this invocation's grid are not in runs.csv yet; by the wall times measured so far they take "
-            "about 13 run-hours, plus 6 runs with no measured time") in report
+    assert ("0 of the 4 cells of this invocation's grid hold all their runs; 10 runs are not in runs.csv yet; by the "
+            "wall times measured so far they take about 13 run-hours, plus 6 runs with no measured time") in report
     assert "| line_swap | 20 | nbs | 2 | 1 | 1.0 |" in report
     assert "| line_swap | 40 | nbs | 0 | 3 | 12.0 (from N = 20) |" in report
     assert "| line_swap | 40 | decentral | 0 | 3 | no run yet |" in report

@@ -362,8 +362,9 @@ def still_to_fly(runs: list[dict], config: Table1Config) -> list[str]:
         else:
             unknown, text = unknown + count, "no run yet"
         lines.append(f"| {s} | {n} | {v} | {len(walls.get((s, n, v), []))} | {count} | {text} |")
-    runs_left = sum(missing.values())
-    head = (f"{runs_left} runs of this invocation's grid are not in runs.csv yet; by the wall times measured so far "
+    runs_left, grid = sum(missing.values()), {(c.scenario, c.n_agents, c.variant) for c in cells(config)}
+    head = (f"{len(grid) - len(missing)} of the {len(grid)} cells of this invocation's grid hold all their runs; "
+            f"{runs_left} runs are not in runs.csv yet; by the wall times measured so far "
             f"they take about {total:.0f} run-hours" + (f", plus {unknown} runs with no measured time" if unknown else "")
             + " (a cell without a run of its own is scaled from the same scenario and variant at a smaller N as N²).")
     return ["## Still to fly", "", head, "", *lines, ""]
