@@ -182,8 +182,7 @@ def run(config: Table1Config) -> list[dict]:
     if others:
         rows = merged(rows, others)
         write_rows(path, sorted(rows, key=_order), RUN_COLUMNS)
-    done = {_key(r) for r in rows}
-    todo = [c for c in cells(config) if (c.scenario, c.n_agents, c.variant, c.seed) not in done] if config.fly else []
+    todo = unflown(config, rows) if config.fly else []
     load_start = load_average()
     workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
     show = sys.stderr.isatty() if config.progress is None else config.progress
@@ -205,6 +204,12 @@ def run(config: Table1Config) -> list[dict]:
 
 def _key(row: dict) -> tuple:
     return row["scenario"], int(row["n_agents"]), row["variant"], int(row["seed"])
+
+
+def unflown(config: Table1Config, rows: list[dict]) -> list[Cell]:
+    """The cells of the grid that `rows` hold no run of."""
+    done = {_key(r) for r in rows}
+    return [c for c in cells(config) if (c.scenario, c.n_agents, c.variant, c.seed) not in done]
 
 
 def _rank(variant: str) -> int:
@@ -342,9 +347,7 @@ def still_to_fly(runs: list[dict], config: Table1Config) -> list[str]:
     """The runs of the invocation's grid that runs.csv does not hold, per cell, with the hours they should
     take: the mean wall time of the cell's runs, or, for a cell without one, of the same scenario and
     variant at the largest smaller N times (N / N')^2 (a run has ~N steps of ~N drones' solves)."""
-    done = {_key(r) for r in runs}
-    missing = Counter((c.scenario, c.n_agents, c.variant) for c in cells(config)
-                      if (c.scenario, c.n_agents, c.variant, c.seed) not in done)
+    missing = Counter((c.scenario, c.n_agents, c.variant) for c in unflown(config, runs))
     if not missing:
         return []
     walls: dict[tuple, list[float]] = {}
