@@ -185,12 +185,14 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--steps", type=_integer(1), default=300,
                       help="closed-loop steps per run (default 300, capped at the scenario's duration)")
     conv.add_argument("--sensitivity-agents", type=_integer(2), help="N of the sensitivity runs (default: the smallest N whose base run had a conflict step)")
-    conv.add_argument("--samples", type=_integer(1), default=5, help="sampled steps for figures and optimality")
+    conv.add_argument("--samples", type=_integer(1), default=5, help="sampled steps for the figures")
     conv.add_argument("--rules", type=_list(_rule), default="nash,seed", help="bargaining rules of the scaling runs")
     conv.add_argument("--scaled", action="store_true",
                       help="grow the show with N at constant slot spacing (N-scaling at constant density)")
     conv.add_argument("--optimality-max-agents", type=_integer(2), default=10,
                       help="largest N compared with the centralized NBS (default 10)")
+    conv.add_argument("--optimality-samples", type=_integer(1), default=20,
+                      help="sampled conflict steps compared with the centralized NBS (default 20)")
     conv.add_argument("--out", type=Path, help="report directory (default reports/convergence_<scenario>)")
     conv.add_argument("--seed", type=_seed, help="override the scenario's seed")
     conv.add_argument("--workers", type=_integer(0), default=0, help="runs at once (0 = one per core)")
@@ -320,7 +322,8 @@ def cmd_convergence(args) -> int:
         scenario=args.scenario, agents=agents, sigmas=args.sigma, tolerances=args.tolerance,
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
         sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed, rules=args.rules,
-        optimality_max_agents=args.optimality_max_agents, scaled=args.scaled,
+        optimality_max_agents=args.optimality_max_agents, optimality_samples=args.optimality_samples,
+        scaled=args.scaled,
         workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
     with _stoppable(signal.SIGTERM):
         result = convergence.run(study, out)

@@ -35,7 +35,7 @@ def test_study_end_to_end_on_tiny_scenario(tmp_path):
     path = write(tmp_path, TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n")
     out = tmp_path / "study"
     code = main(["convergence", str(path), "--steps", "40", "--sigma", "0.01,0.03", "--tolerance", "1e-3",
-                 "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--out", str(out),
+                 "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--optimality-samples", "3", "--out", str(out),
                  "--workers", "2"])
     assert code == 0
     text = (out / "convergence.md").read_text()
@@ -121,7 +121,7 @@ def test_study_without_sensitivity_agents_runs_it_after_the_scaling_runs(tmp_pat
     path = write(tmp_path, LANES)
     study = convergence.Study(scenario=str(path), agents=(2,), sigmas=(0.01, 0.03), tolerances=(1e-3,),
                               max_iterations=(10,), modes=("jacobi",), steps=20, sensitivity_agents=None,
-                              samples=2, workers=2, rules=("nash",))
+                              samples=2, optimality_samples=2, workers=2, rules=("nash",))
     out = tmp_path / "study"
     convergence.run(study, out, progress=False)
     summary = read(out / "summary.csv")

@@ -88,8 +88,9 @@ class Study:
     modes: tuple[str, ...]
     steps: int | None  # closed-loop steps per run (None: the scenario's duration)
     sensitivity_agents: int | None  # None: the smallest N of `agents` whose scaling run had a conflict step
-    samples: int = 5  # sampled steps for the figures and the optimality comparison
+    samples: int = 5  # sampled steps for the figures
     optimality_max_agents: int = 10
+    optimality_samples: int = 20  # sampled conflict steps compared with the centralized NBS (5 are one draw)
     rules: tuple[str, ...] = ("nash", "seed")  # bargaining rules of the scaling runs
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
@@ -190,7 +191,7 @@ def run_config(study: Study, config: Config, out: Path) -> RunOutput:
     times = np.array([i.compute_time_s for i in result.infos])
     steps = step_rows(log, times, config, planner.bargain.gain_floor)
     sampled = sample_steps(steps, study.samples)
-    optimality = compare_optimality(sc, planner, study.samples, config.label) if planner.records else []
+    optimality = compare_optimality(sc, planner, study.optimality_samples, config.label) if planner.records else []
     summary = summarize(steps, values, config, len(result.infos), optimality,
                         sigma_floor_share(log, planner.bargain.sigma_min))
     return RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
@@ -605,7 +606,7 @@ def _section_bargain(scaling: list[RunOutput], study: Study) -> list[str]:
              _f(s["iterations_median_conflict"], "{:g}"), _f(s["last_change_rel_median_conflict"], "{:.2g}")]
             for r in scaling for s in [r.summary]]
     return ["## The bargaining against the centralized NBS", "",
-            f"Per run: Nash log-product gap = log NP(centralized NBS) − log NP(distributed) at up to {study.samples} "
+            f"Per run: Nash log-product gap = log NP(centralized NBS) − log NP(distributed) at up to {study.optimality_samples} "
             f"sampled conflict steps (N ≤ {study.optimality_max_agents}) where some player can gain more than "
             f"{BARGAIN_REL:g} of its disagreement cost (0: the outcome is the NBS; 0.1: its product is 90 % of the "
             "NBS's; ∞: a player did not gain); dominated = the centralized NBS leaves no player worse off and "
