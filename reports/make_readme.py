@@ -94,7 +94,8 @@ def convergence_table() -> list[str]:
     for name, summaries in runs.items():
         for rule in dict.fromkeys(s["bargaining"] for s in summaries):
             cells = {s["n_agents"]: s for s in summaries if s["bargaining"] == rule}
-            out = [f"{_gap(cells[n]['nbs_gap_median'])}, IR {100 * cells[n]['players_rational_share']:.0f} %"
+            out = [f"{_gap(cells[n]['nbs_gap_median'])} ({cells[n]['nbs_steps_compared']} steps), "
+                   f"IR {100 * cells[n]['players_rational_share']:.0f} %"
                    if n in cells else "–" for n in sizes]
             lines.append(f"| `{name}`, {rule} rule | " + " | ".join(out) + " |")
     return lines
@@ -135,7 +136,7 @@ def block() -> str:
              "safe and arrived, unsafe trials, mean planner compute per transition):", "", *sweep_table(), "",
              *bench_lines(), "",
              "- **Bargaining** (`reports/convergence_*/`, `nbsdmpc convergence`): Nash log-product gap to the "
-             "centralized NBS (median over sampled conflict steps; 0.1 = 90 % of the NBS's product) and the share "
+             "centralized NBS (median over the conflict steps compared, evenly spread over each run; 0.1 = 90 % of the NBS's product) and the share "
              "of players no worse off than their disagreement point", "", *convergence_table(), *table1_lines()]
     return "\n".join(lines)
 
