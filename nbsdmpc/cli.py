@@ -323,8 +323,7 @@ def cmd_convergence(args) -> int:
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
         sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed, rules=args.rules,
         optimality_max_agents=args.optimality_max_agents, optimality_samples=args.optimality_samples,
-        scaled=args.scaled,
-        workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
+        scaled=args.scaled, workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
     with _stoppable(signal.SIGTERM):
         result = convergence.run(study, out)
     print(f"wrote {out}/convergence.md ({result['wall_s'] / 60:.1f} min)")

@@ -136,7 +136,8 @@ def block() -> str:
              "safe and arrived, unsafe trials, mean planner compute per transition):", "", *sweep_table(), "",
              *bench_lines(), "",
              "- **Bargaining** (`reports/convergence_*/`, `nbsdmpc convergence`): Nash log-product gap to the "
-             "centralized NBS (median over the conflict steps compared, evenly spread over each run; 0.1 = 90 % of the NBS's product) and the share "
+             "centralized NBS (median over the conflict steps compared, evenly spread over each run; 0.1 = 90 % of "
+             "the NBS's product) and the share "
              "of players no worse off than their disagreement point", "", *convergence_table(), *table1_lines()]
     return "\n".join(lines)
 

@@ -35,8 +35,8 @@ def test_study_end_to_end_on_tiny_scenario(tmp_path):
     path = write(tmp_path, TINY_UNICYCLE + "\n[planner.nbs]\nworkers = 1\n")
     out = tmp_path / "study"
     code = main(["convergence", str(path), "--steps", "40", "--sigma", "0.01,0.03", "--tolerance", "1e-3",
-                 "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--optimality-samples", "3", "--out", str(out),
-                 "--workers", "2"])
+                 "--max-iterations", "10", "--mode", "jacobi,gauss-seidel", "--samples", "2", "--optimality-samples", "3",
+                 "--out", str(out), "--workers", "2"])
     assert code == 0
     text = (out / "convergence.md").read_text()
     for heading in ("Iterations to converge", "monotonically non-increasing", "individual rationality",

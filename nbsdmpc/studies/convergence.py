@@ -606,8 +606,9 @@ def _section_bargain(scaling: list[RunOutput], study: Study) -> list[str]:
              _f(s["iterations_median_conflict"], "{:g}"), _f(s["last_change_rel_median_conflict"], "{:.2g}")]
             for r in scaling for s in [r.summary]]
     return ["## The bargaining against the centralized NBS", "",
-            f"Per run: Nash log-product gap = log NP(centralized NBS) − log NP(distributed) at up to {study.optimality_samples} "
-            f"sampled conflict steps (N ≤ {study.optimality_max_agents}) where some player can gain more than "
+            "Per run: Nash log-product gap = log NP(centralized NBS) − log NP(distributed) at up to "
+            f"{study.optimality_samples} sampled conflict steps (N ≤ {study.optimality_max_agents}) where some "
+            "player can gain more than "
             f"{BARGAIN_REL:g} of its disagreement cost (0: the outcome is the NBS; 0.1: its product is 90 % of the "
             "NBS's; ∞: a player did not gain); dominated = the centralized NBS leaves no player worse off and "
             "one better; IR = players with Ĵ_i ≤ d_i at the end (conflict steps); fallbacks = drone-steps that "
