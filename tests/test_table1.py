@@ -150,3 +150,13 @@ def test_merge_report_only_and_still_to_fly(tmp_path, capsys):
     assert "| line_swap | 40 | decentral | 0 | 3 | no run yet |" in report
     run(replace(config, merge=(), seeds=2, variants=("nbs",), agents=(20,)))
     assert "## Still to fly" not in (a / "report.md").read_text()  # that grid is complete
+
+
+def test_a_log_gets_one_line_per_run(tmp_path, capsys):
+    """Without a terminal (nohup, CI) there is no progress bar: each finished run is one line of stderr."""
+    run(Table1Config(scenarios=("line_swap",), agents=(10,), seeds=2, variants=("decentral",), steps=2,
+                     workers=1, out=tmp_path / "t1"))
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("table1: ")]
+    assert [line.split(" s, ")[0].rsplit(": ", 1)[0] for line in lines] == [
+        "table1: 1/2 line_swap N = 10 decentral seed 0", "table1: 2/2 line_swap N = 10 decentral seed 1"]
+    assert all(line.endswith(" m") and "% collided, closest" in line for line in lines)

@@ -186,12 +186,15 @@ def run(config: Table1Config) -> list[dict]:
     load_start = load_average()
     workers = min(config.workers or os.cpu_count() or 1, max(len(todo), 1))
     show = sys.stderr.isatty() if config.progress is None else config.progress
+    lines = config.progress is None and not show  # a log (nohup, CI): one line per finished run instead
     try:
         with tqdm(total=len(todo), desc="table1", unit="run", disable=not show) as bar:
-            for row in _runs(todo, workers):
+            for done, row in enumerate(_runs(todo, workers), 1):
                 rows.append(row)
                 write_rows(path, sorted(rows, key=_order), RUN_COLUMNS)
                 bar.update()
+                if lines:
+                    print(f"table1: {done}/{len(todo)} {finished(row)}", file=sys.stderr, flush=True)
     finally:
         table = aggregate(rows)
         write_rows(out / "table.csv", table, TABLE_COLUMNS)
@@ -200,6 +203,14 @@ def run(config: Table1Config) -> list[dict]:
             plot(table, out / "table1.png")
             bars(table, out / "table1_bars.png")
     return table
+
+
+def finished(row: dict) -> str:
+    """One run's line for a log: its cell, seed, wall time and outcome."""
+    outcome = row["error"] or (f"{float(row['collision_rate_pct']):g} % collided, closest "
+                               f"{float(row['min_separation_m']):.2f} m")
+    return (f"{row['scenario']} N = {row['n_agents']} {row['variant']} seed {row['seed']}: "
+            f"{float(row['wall_time_s']):.0f} s, {outcome}")
 
 
 def _key(row: dict) -> tuple:
