@@ -206,11 +206,13 @@ def run(config: Table1Config) -> list[dict]:
 
 
 def finished(row: dict) -> str:
-    """One run's line for a log: its cell, seed, wall time and outcome."""
-    outcome = row["error"] or (f"{float(row['collision_rate_pct']):g} % collided, closest "
-                               f"{float(row['min_separation_m']):.2f} m")
-    return (f"{row['scenario']} N = {row['n_agents']} {row['variant']} seed {row['seed']}: "
-            f"{float(row['wall_time_s']):.0f} s, {outcome}")
+    """One run's line for a log: its cell, seed, and its wall time and outcome or its error (a row of a
+    worker that died has no metrics nor wall time)."""
+    cell = f"{row['scenario']} N = {row['n_agents']} {row['variant']} seed {row['seed']}"
+    if row["error"]:
+        return f"{cell}: {row['error']}"
+    return (f"{cell}: {float(row['wall_time_s']):.0f} s, {float(row['collision_rate_pct']):g} % collided, "
+            f"closest {float(row['min_separation_m']):.2f} m")
 
 
 def _key(row: dict) -> tuple:
