@@ -31,6 +31,33 @@ max = [{half}, {half}, 200.0]
 """
 
 
+def double_integrator_header(name: str, duration: float,
+                             box: tuple = ((-2.0, -2.0, 0.0), (2.0, 2.0, 3.0))) -> str:
+    """The TOML of a double-integrator show (d_safe 0.35 m, downwash 2) in `box`, up to [agents]."""
+    return f"""\
+name = "{name}"
+model = "double_integrator"
+dt = 0.2
+horizon = 15
+duration = {duration}
+seed = 5
+goal_tolerance = 0.05
+
+[limits]
+v_max = 2.0
+a_max = 1.0
+
+[safety]
+d_safe = 0.35
+downwash = 2.0
+
+[workspace]
+min = {list(box[0])}
+max = {list(box[1])}
+
+"""
+
+
 TINY_UNICYCLE = unicycle_header("tiny", 20, 12.0, 3) + """\
 [agents]
 count = 2
@@ -47,27 +74,7 @@ method = "fixed"
 workers = 1
 """
 
-TINY_DI = """\
-name = "tiny_di"
-model = "double_integrator"
-dt = 0.2
-horizon = 15
-duration = 10.0
-seed = 5
-goal_tolerance = 0.05
-
-[limits]
-v_max = 2.0
-a_max = 1.0
-
-[safety]
-d_safe = 0.35
-downwash = 2.0
-
-[workspace]
-min = [-2.0, -2.0, 0.0]
-max = [2.0, 2.0, 3.0]
-
+TINY_DI = double_integrator_header("tiny_di", 10.0) + """\
 [agents]
 count = 4
 start = { pattern = "random", separation = 0.75 }

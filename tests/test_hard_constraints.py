@@ -21,7 +21,7 @@ from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem import scenario
 from nbsdmpc.sim.closed_loop import simulate
 
-from .conftest import TINY_DI, unicycle_header, write
+from .conftest import TINY_DI, double_integrator_header, unicycle_header, write
 
 DENSE = np.linspace(0.0, 1.0, 50)  # points per interval at which the chords are checked
 
@@ -72,27 +72,7 @@ def di_swap(extra: str = "", starts=None, ends=None, show_at: float = 3.0, durat
         angles = np.arange(6) * np.pi / 3
         starts = [[np.cos(a), np.sin(a), 1.5 + 0.1 * (-1) ** i] for i, a in enumerate(angles)]
         ends = [starts[(i + 3) % 6] for i in range(6)]
-    return f"""\
-name = "swap{len(starts)}"
-model = "double_integrator"
-dt = 0.2
-horizon = 15
-duration = {duration}
-seed = 5
-goal_tolerance = 0.05
-
-[limits]
-v_max = 2.0
-a_max = 1.0
-
-[safety]
-d_safe = 0.35
-downwash = 2.0
-
-[workspace]
-min = {list(box[0])}
-max = {list(box[1])}
-
+    return double_integrator_header(f"swap{len(starts)}", duration, box) + f"""\
 [agents]
 count = {len(starts)}
 start = {{ pattern = "points", positions = {_points(starts)} }}
