@@ -21,51 +21,33 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{self.prog}: {message}")
 
 
-def _integer(low: int):
-    """An argparse type: an integer >= low."""
-    def parse(text: str) -> int:
+def _checked(convert, ok, expected: str):
+    """An argparse type: `convert(text)` if it succeeds and passes `ok`, else 'expected <expected>, got ...'."""
+    def parse(text: str):
         try:
-            value = int(text)
+            value = convert(text)
         except ValueError:
             value = None
-        if value is None or value < low:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {low}, got {text!r}")
+        if value is None or not ok(value):
+            raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
         return value
     return parse
 
 
-def _positive(text: str) -> float:
-    """An argparse type: a finite number > 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
+def _integer(low: int):
+    """An argparse type: an integer >= low."""
+    return _checked(int, lambda v: v >= low, f"an integer >= {low}")
+
+
+_positive = _checked(float, lambda v: math.isfinite(v) and v > 0, "a positive number")
+_seed = _checked(int, lambda v: 0 <= v < 2**32, "an integer seed in [0, 2^32)")
 
 
 def _numbers(count: int):
     """An argparse type: `count` comma-separated finite numbers."""
-    def parse(text: str) -> tuple[float, ...]:
-        try:
-            values = tuple(float(v) for v in text.split(","))
-        except ValueError:
-            values = ()
-        if len(values) != count or not all(math.isfinite(v) for v in values):
-            raise argparse.ArgumentTypeError(f"expected {count} comma-separated numbers, got {text!r}")
-        return values
-    return parse
-
-
-def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0, got {text!r}") from None
-    if not 0 <= value < 2**32:
-        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^32), got {text!r}")
-    return value
+    return _checked(lambda text: tuple(float(v) for v in text.split(",")),
+                    lambda vs: len(vs) == count and all(math.isfinite(v) for v in vs),
+                    f"{count} comma-separated numbers")
 
 
 def _limits(text: str) -> dict[str, float]:
@@ -104,15 +86,8 @@ def _list(item):
     return parse
 
 
-def _sizes(text: str) -> tuple[int, ...]:
-    """An argparse type: comma-separated fleet sizes >= 1."""
-    try:
-        sizes = tuple(int(part) for part in text.split(",") if part.strip())
-    except ValueError:
-        sizes = ()
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers >= 1, got {text!r}")
-    return sizes
+_sizes = _checked(lambda text: tuple(int(part) for part in text.split(",") if part.strip()),
+                  lambda sizes: bool(sizes) and min(sizes) >= 1, "comma-separated integers >= 1")
 
 
 def _executor_arguments(parser: argparse.ArgumentParser) -> None:
