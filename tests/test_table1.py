@@ -108,9 +108,9 @@ def test_verdicts_pair_the_runs_by_seed():
     runs += _runs("a", "nbs-penalty", base + 1.0, collisions=2.0)
     table.append({"scenario": "a", "n_agents": 50, "planner": "nbs-penalty", "runs": 10, "collision_rate_pct_mean": 2.0})
     said = ablations(runs, table)
-    assert said[0].startswith("- `nbs-penalty` against NBS-DMPC in the 1 cells")
+    assert said[0].startswith("- `nbs-penalty` against NBS-DMPC in the 1 cell where")
     assert said[1] == "  - excess energy: lower in 0; tie in 0; higher in 1 (a 50)"
-    assert said[-1] == "  - `nbs-penalty` collisions: in a 50 over 10 runs in 1 cells."
+    assert said[-1] == "  - `nbs-penalty` collisions: in a 50 over 10 runs in 1 cell."
 
 
 def _row(n, variant, seed, wall, error="", energy=1.0):

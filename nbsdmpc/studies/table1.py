@@ -309,6 +309,11 @@ def _name(variant: str) -> str:
     return "NBS-DMPC" if variant == "nbs" else RIVALS.get(variant, f"`{variant}`")
 
 
+def _count(n: int, noun: str) -> str:
+    """'1 cell', '3 cells'."""
+    return f"{n} {noun}{'' if n == 1 else 's'}"
+
+
 def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10, subject: str = "nbs",
              explain: bool = True) -> list[str]:
     """Where `subject` (NBS-DMPC) wins, ties and loses against `rival`, over the cells (scenario x N) in which both
@@ -323,7 +328,7 @@ def verdicts(runs: list[dict], rival: str = "decentral", min_runs: int = 10, sub
     cells = {c: seeds for c, seeds in sorted(cells.items()) if len(seeds) >= min_runs}
     if not cells:
         return []
-    out = [f"{_name(subject)} against {_name(rival)} in the {len(cells)} cells where both flew the same {min_runs} "
+    out = [f"{_name(subject)} against {_name(rival)} in the {_count(len(cells), 'cell')} where both flew the same {min_runs} "
            "or more seeds" + (" (the difference per seed; lower or higher where its 95 % interval excludes 0, else a "
                               "tie):" if explain else ":")]
     for key, label in (("excess_energy_kj", "excess energy"), ("tracking_error_m", "tracking error")):
@@ -342,7 +347,7 @@ def collisions(table: list[dict], variant: str = "nbs") -> str:
     cells = [r for r in table if r["planner"] == variant]
     colliding = [f"{r['scenario']} {r['n_agents']}" for r in cells if float(r["collision_rate_pct_mean"]) > 0]
     return (f"{_name(variant)} collisions: {'none' if not colliding else 'in ' + ', '.join(colliding)} over "
-            f"{sum(int(r['runs']) for r in cells)} runs in {len(cells)} cells.")
+            f"{_count(sum(int(r['runs']) for r in cells), 'run')} in {_count(len(cells), 'cell')}.")
 
 
 def ablations(runs: list[dict], table: list[dict]) -> list[str]:
