@@ -163,6 +163,22 @@ def test_an_iteration_budget_returns_the_best_feasible_iterate():
     assert full.Jhat <= cut.Jhat + 1e-9
 
 
+def test_an_infeasible_qp_is_a_failed_solve_not_an_exception():
+    """The QP solver raises when it fails (so that its stats are read only then): a plane no plan can reach
+    within the horizon gives a failed solve with the QP's status, and a reachable one a converged solve."""
+    model = make_model("unicycle", 0.1, {})
+    shape = unicycle_shape(solver="gn-sqp", hard=True, plane_slots=1)
+    normal = np.zeros((1, H, 3))
+    normal[0, :, 0] = 1.0  # n . q >= lower: x >= lower
+    prob = replace(problem(model, shape, [0.0, 0.0, 0.0], np.tile([0.0, 0.0, 100.0], (H, 1)), []),
+                   plane_normal=normal, plane_lower=np.full((1, H, 2), 50.0))
+    solver = GaussNewtonSQP(model, shape)
+    failed = solver.solve(prob)
+    assert not failed.success and failed.status.startswith("QP failed"), failed.status
+    reachable = solver.solve(replace(prob, plane_lower=np.full((1, H, 2), -50.0)))
+    assert reachable.success and reachable.status == "converged", reachable.status
+
+
 def test_stall_rule_is_shared_with_ipopt():
     """A unicycle at rest facing across a far reference, warm-started at rest: V = 0 is stationary (no
     gradient for the heading); the stall rule's retry from the pursuit guess turns it and moves on."""

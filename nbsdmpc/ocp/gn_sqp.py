@@ -226,7 +226,7 @@ class GaussNewtonSQP(WarmStartedOCP):
         names = ("J", "P", "violation", "w", "q")
         self.evaluate = Buffered(build(ca.Function("gn_evaluate", [U, p], [pieces[n] for n in names], ["U", "p"],
                                                    names)))
-        opts = {"error_on_fail": False, "verbose": False}
+        opts = {"error_on_fail": True, "verbose": False}
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
         self.n_fixed = len(self.lbc)
@@ -280,8 +280,12 @@ class GaussNewtonSQP(WarmStartedOCP):
             qp.lba[nf:k], qp.uba[nf:k] = -room[planes], np.inf
         qp.A[k:], qp.lba[k:], qp.uba[k:] = 0.0, -np.inf, np.inf
         lbx, ubx = self.lbu - U, self.ubu - U
-        out = qp.solver(h=data["H"].ravel(), g=data["g"], a=qp.A.ravel(order="F"), lbx=lbx, ubx=ubx, lba=qp.lba, uba=qp.uba)
-        return out["x"].copy(), qp.solver.stats(), out["lam_a"]
+        try:  # the solver raises when it fails (error_on_fail): reading its stats every solve cost ~4 % of a run
+            out = qp.solver(h=data["H"].ravel(), g=data["g"], a=qp.A.ravel(order="F"), lbx=lbx, ubx=ubx,
+                            lba=qp.lba, uba=qp.uba)
+        except RuntimeError:
+            return np.zeros(self.nU), qp.solver.stats(), np.zeros(k)
+        return out["x"].copy(), {"success": True}, out["lam_a"]
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,
              guess: dict[str, np.ndarray]) -> tuple[LocalSolution, dict[str, np.ndarray]]:
