@@ -1,6 +1,7 @@
 """nbsdmpc sweep: identical rows across executors, resume, failed trials recorded, bad input."""
 
 import csv
+import subprocess
 import sys
 
 import pytest
@@ -133,3 +134,22 @@ def test_sweep_command_succeeds_and_writes_its_report(tiny_di, tmp_path, capsys)
     rows = rows_of(out / "sweep.csv")
     assert [(r["n_agents"], r["trial"]) for r in rows] == [("2", "0"), ("2", "1")] and all(r["success"] == "true" for r in rows)
     assert (out / "sweep.md").is_file() and str(out) in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("first", [True, False], ids=["before-ipopt", "after-ipopt"])
+def test_study_workers_run_one_blas_thread(first):
+    """The study workers' single_threaded_blas reaches the OpenBLAS that Ipopt's MUMPS loads (CasADi's own
+    copy), called before or after Ipopt first ran: one thread, however many cores (a fresh process)."""
+    call = "from nbsdmpc.ocp.parallel import single_threaded_blas; single_threaded_blas()"
+    code = f"""
+import ctypes, casadi
+{call if first else ""}
+x = casadi.MX.sym("x")
+casadi.nlpsol("s", "ipopt", {{"x": x, "f": (x - 1) ** 2}}, {{"print_time": 0, "ipopt.print_level": 0}})(x0=0)
+{"" if first else call}
+print(ctypes.CDLL("libcasadi-tp-openblas.so.0").openblas_get_num_threads())  # by soname: the copy MUMPS uses
+"""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("CasADi's bundled OpenBLAS is checked by its Linux soname")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split()[-1] == "1"

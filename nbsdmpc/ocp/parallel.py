@@ -8,6 +8,7 @@ the same warm starts and gives the same results. Ray is optional and imported on
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import multiprocessing as mp
 import os
@@ -41,6 +42,18 @@ class SolverSpec:
         """Compile the generated code once (codegen), before worker processes start and load it."""
         if self.shape.codegen:
             self.build()
+
+
+def single_threaded_blas() -> None:
+    """One BLAS thread in this process, for processes that share the cores with others (study workers).
+    CasADi's bundled OpenBLAS, which MUMPS factorizes with inside Ipopt, starts a thread per core and
+    spin-waits for it: two centralized-MPC runs at a time on 2 cores took 16–20 % longer a step than with one
+    thread each (docs/performance.md). The same results either way."""
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"  # for an OpenBLAS loaded after this
+    import casadi
+    path = Path(casadi.__file__).parent / "libcasadi-tp-openblas.so.0"  # the file MUMPS links to (Linux wheels)
+    if path.exists():  # loaded already or now (then under the variable above): set it at run time as well
+        ctypes.CDLL(str(path)).openblas_set_num_threads(1)
 
 
 class SerialExecutor:

@@ -38,6 +38,7 @@ from tqdm import tqdm
 
 from nbsdmpc.io import rundir
 from nbsdmpc.io.files import atomic_open
+from nbsdmpc.ocp.parallel import single_threaded_blas
 from nbsdmpc.planners import nash
 from nbsdmpc.io.bargaining_log import COLUMNS
 from nbsdmpc.planners.nbs import NBSDMPC, StepProfiles
@@ -461,9 +462,11 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
 
 
 def _ignore_signals() -> None:
-    """Workers leave SIGINT / SIGTERM to the parent, which terminates them."""
+    """Workers leave SIGINT / SIGTERM to the parent, which terminates them. Several run at once: one BLAS
+    thread each (parallel.single_threaded_blas)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    single_threaded_blas()
 
 
 def _run_all(pool, study: Study, configs: list[Config], out: Path, bar) -> dict[Config, RunOutput]:

@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from nbsdmpc.errors import InputError, did_you_mean
 from nbsdmpc.io.files import atomic_open
-from nbsdmpc.ocp.parallel import import_ray, start_ray
+from nbsdmpc.ocp.parallel import import_ray, single_threaded_blas, start_ray
 from nbsdmpc.problem.assignment import METHODS as ASSIGNMENT_METHODS
 
 EXECUTORS = ("process", "serial", "ray")
@@ -197,9 +197,11 @@ def _process(specs: list, workers: int, address: str | None, run=None, crashed=N
 
 
 def _worker_init() -> None:
-    """Workers leave Ctrl-C and SIGTERM to the parent, which stops them (the CLI's handlers are inherited)."""
+    """Workers leave Ctrl-C and SIGTERM to the parent, which stops them (the CLI's handlers are inherited).
+    Several run at once: one BLAS thread each (parallel.single_threaded_blas)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    single_threaded_blas()
 
 
 def _ray(specs: list[TrialSpec], workers: int, address: str | None):
