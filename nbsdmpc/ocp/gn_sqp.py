@@ -284,7 +284,10 @@ class GaussNewtonSQP(WarmStartedOCP):
             out = qp.solver(h=data["H"].ravel(), g=data["g"], a=qp.A.ravel(order="F"), lbx=lbx, ubx=ubx,
                             lba=qp.lba, uba=qp.uba)
         except RuntimeError:
-            return np.zeros(self.nU), qp.solver.stats(), np.zeros(k)
+            stats = qp.solver.stats()
+            if stats.get("success", True):  # not the QP's failure: CasADi could not run it (a failed solve, _run)
+                raise
+            return np.zeros(self.nU), stats, np.zeros(k)
         return out["x"].copy(), {"success": True}, out["lam_a"]
 
     def _run(self, prob: LocalProblem, pvec: np.ndarray,
