@@ -100,7 +100,7 @@ def test_compare_of_a_transition_sets_nbs_beside_the_qp_dmpc_and_seed_004(tmp_pa
 
 def test_reports_say_what_ran_and_explain_counted_failures(tmp_path):
     """A fleet size other than the file's is said beside the file's description, and a report's reading
-    explains the solver failures its table counts."""
+    explains the solver failures its table counts and says when a run was stopped before its end."""
     import nbsdmpc
     from nbsdmpc.studies.compare import _reading
 
@@ -113,3 +113,8 @@ def test_reports_say_what_ran_and_explain_counted_failures(tmp_path):
     row["solver_failures"] = 4
     text = " ".join(_reading(tiny, {"central": row}))
     assert "Centralized MPC had 4 solver failures in 20 drone-steps (20.00 %)" in text and "fallback" in text
+    assert "stopped" not in text
+    row["complete"] = False  # interrupted (Ctrl-C, SIGTERM): the report says so instead of "did not arrive"
+    text = " ".join(_reading(tiny, {"central": row}))
+    assert f"Centralized MPC was stopped after 10 of {tiny.n_steps} control steps" in text
+    assert "did not succeed (stopped before the end" in text

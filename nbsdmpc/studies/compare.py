@@ -205,10 +205,15 @@ def _reading(s: Scenario, rows: dict) -> list[str]:
         r = ok[n]
         text.append(f"- {LABELS.get(n, n)} collided: {r['collision_rate_pct']:.1f} % of the drones came closer "
                     f"than d_safe = {s.d_safe:g} m (closest {r['min_separation_m']:.2f} m).")
+    for n, r in ok.items():
+        if not r.get("complete", True):
+            text.append(f"- {LABELS.get(n, n)} was stopped after {r['steps']} of {s.n_steps} control steps: its "
+                        "numbers cover only the part it flew.")
     failed = [n for n, r in ok.items() if not r["success"]]
     for n in failed:
         r = ok[n]
-        why = "collisions or limit violations" if r["safety_violations"] else "drones did not all arrive"
+        why = ("collisions or limit violations" if r["safety_violations"] else
+               "stopped before the end" if not r.get("complete", True) else "drones did not all arrive")
         text.append(f"- {LABELS.get(n, n)} did not succeed ({why}; final worst tracking error "
                     f"{r['final_tracking_error_max_m']:.2f} m, goal tolerance {s.goal_tolerance:g} m).")
     for n, r in ok.items():
