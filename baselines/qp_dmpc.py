@@ -289,6 +289,11 @@ class LocalQP:
         self.QtLam = self.Qt @ pred.Lam
         self.daqp: daqp.Model | None = None  # DAQP's workspace, set up at the first solve
 
+    def __getstate__(self) -> dict:
+        """A checkpoint leaves DAQP's workspace out (a C object it cannot pickle): every solve starts cold from
+        the problem's own data, and the next one sets the workspace up again."""
+        return {**self.__dict__, "daqp": None}
+
     def linear_terms(self, problems: list[QPProblem], free: np.ndarray) -> np.ndarray:
         """(P, nz) g of the cost ½ zᵀ H z + gᵀ z of each drone's problem (the constant is left out), from the
         positions without input `free` (P, 3K)."""

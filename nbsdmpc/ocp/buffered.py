@@ -20,6 +20,12 @@ class Buffered:
         for i, a in enumerate(self.res.values()):
             self.buffer.set_res(i, memoryview(a))
 
+    def __getstate__(self) -> dict:  # the buffer is a C++ object: a checkpoint keeps the Function only
+        return {"function": self.function}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["function"])
+
     def __call__(self, **args: np.ndarray) -> dict[str, np.ndarray]:
         for name, value in args.items():
             self.args[name][:] = value

@@ -12,11 +12,14 @@ import ctypes
 import logging
 import multiprocessing as mp
 import os
+import pickle
 import socket
 import traceback
 from dataclasses import dataclass
 from importlib.util import find_spec
 from pathlib import Path
+
+import casadi as ca
 
 from nbsdmpc.errors import InputError, did_you_mean
 from nbsdmpc.models import make_model
@@ -84,14 +87,29 @@ def gather(problems: list, answers: list[list]) -> list:
     return [by_agent[p.agent] for p in problems]
 
 
-def _worker(spec: SolverSpec, conn) -> None:
-    solver = SerialExecutor(spec)
+SNAPSHOT = "snapshot"  # a worker's message: send back your solver, pickled (a checkpoint, nbsdmpc.sim.checkpoint)
+
+
+def dumps(obj) -> bytes:
+    """`obj` pickled with its CasADi Functions (CasADi's pickle context, which does not nest: never call
+    this while pickling something else)."""
+    with ca.global_pickle_context():
+        return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def loads(data: bytes):
+    with ca.global_unpickle_context():
+        return pickle.loads(data)
+
+
+def _worker(spec: SolverSpec, conn, saved: bytes | None = None) -> None:
+    solver = loads(saved) if saved is not None else SerialExecutor(spec)
     while True:
         batch = conn.recv()
         if batch is None:
             break
         try:
-            conn.send(solver.solve(batch))
+            conn.send(dumps(solver) if batch == SNAPSHOT else solver.solve(batch))
         except Exception:  # report to the parent, which raises; never hang it
             conn.send(RuntimeError(traceback.format_exc()))
     conn.close()
@@ -100,23 +118,40 @@ def _worker(spec: SolverSpec, conn) -> None:
 class ProcessExecutor:
     """`workers` ranks, each owning the agents i with i % workers == rank: rank 0 solves in this process
     while ranks 1.. solve in persistent worker processes (so no core idles while this one waits, and a
-    rank's problems and solutions cross no pipe)."""
+    rank's problems and solutions cross no pipe). Pickling it (a checkpoint) gathers the workers' solvers
+    with their warm starts; unpickling starts workers from them."""
 
     def __init__(self, spec: SolverSpec, workers: int):
+        self._start(spec, workers, [None] * (workers - 1))
+        self.own = SerialExecutor(spec)
+
+    def _start(self, spec: SolverSpec, workers: int, saved: list[bytes | None]) -> None:
         # fork where the OS has it: workers then need no re-import of the user's __main__ (a script
         # without an `if __name__ == "__main__"` guard works); spawn elsewhere. The workers start before
         # this process builds its own solver, so no solver state is shared through the fork.
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        self.workers = workers
+        self.spec, self.workers = spec, workers
         self.conns, self.procs = [], []
-        for _ in range(workers - 1):
+        for rank in saved:
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(spec, child), daemon=True)
+            proc = ctx.Process(target=_worker, args=(spec, child, rank), daemon=True)
             proc.start()
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
-        self.own = SerialExecutor(spec)
+
+    def __getstate__(self) -> dict:
+        for conn in self.conns:
+            conn.send(SNAPSHOT)
+        ranks = [conn.recv() for conn in self.conns]
+        for rank in ranks:
+            if isinstance(rank, Exception):
+                raise rank
+        return {"spec": self.spec, "workers": self.workers, "ranks": ranks, "own": self.own}
+
+    def __setstate__(self, state: dict) -> None:
+        self._start(state["spec"], state["workers"], state["ranks"])
+        self.own = state["own"]
 
     def solve(self, problems: list[LocalProblem]) -> list[LocalSolution]:
         batches = shard(problems, self.workers)
@@ -156,6 +191,10 @@ class RayExecutor:
         actor = ray.remote(num_cpus=1)(SerialExecutor).options(scheduling_strategy="SPREAD")
         self.actors = [actor.remote(spec) for _ in range(workers)]
         self.shutdown = shutdown  # we started this Ray: shut it down on close
+
+    def __getstate__(self):
+        raise TypeError("a run on Ray actors cannot be checkpointed (its warm starts live in the actors); "
+                        'use executor = "local"')
 
     def solve(self, problems: list) -> list:
         """One remote call per actor with its whole batch, then all answers at once."""

@@ -5,7 +5,9 @@ drones that dropped out (`faults.py`) fly the model's braking input whatever the
 are replaced by the model's braking input and counted as solver failures; finite inputs are clipped to
 the input box. With `[faults] reassign = true` the reference is rebuilt at each dropout step
 (`reference.reassign`) and handed to the planner through its `set_reference`.
-SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept.
+SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept. With a
+`Checkpointing`, the loop saves itself every `every_s` seconds and at such a stop, resumes from a valid
+checkpoint instead of starting over, and deletes it once the run is complete (`checkpoint.py`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -26,6 +29,8 @@ from nbsdmpc.problem import reference as reference_mod
 from nbsdmpc.problem.faults import hover_point
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
+from nbsdmpc.sim import checkpoint as checkpoint_mod
+from nbsdmpc.sim.checkpoint import Checkpointing
 from nbsdmpc.sim.plant import Plant, initial_conditions
 
 
@@ -56,6 +61,8 @@ class Result:
     invalid_inputs: int  # planner outputs replaced because they were not finite
     winds: np.ndarray | None = None  # (K, N, 3) wind over each step (None: calm)
     active: np.ndarray | None = None  # (K+1, N) drones still in the show (None: all, no dropout)
+    resumed_at: tuple[int, ...] = ()  # steps at which the run went on from a checkpoint
+    earlier_wall_s: float = 0.0  # wall time of the run's sessions before the last resume (s)
 
     @cached_property
     def safety(self):
@@ -81,47 +88,85 @@ class Result:
 
 
 def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = None,
-             n_steps: int | None = None) -> Result:
-    """Run `planner` in closed loop for the scenario's duration (or `n_steps`)."""
+             n_steps: int | None = None, checkpoint: Checkpointing | None = None) -> Result:
+    """Run `planner` in closed loop for the scenario's duration (or `n_steps`), resuming `checkpoint`'s run."""
     model = scenario.make_model()
-    reference = reference_mod.build(scenario)
     n_steps = scenario.n_steps if n_steps is None else n_steps
-    x, u_prev = initial_conditions(scenario, model, reference)
-    states, inputs, infos, invalid, winds = [x], [], [], 0, []
-    plant = Plant(scenario, model)
     reassigning = scenario.faults.reassign and bool(scenario.faults.dropouts)
     if reassigning and not hasattr(planner, "set_reference"):
         raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
                          "reference; expected reassign = false")
-    planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
-    out, hover = np.zeros(scenario.n_agents, bool), np.zeros((scenario.n_agents, 3))
+    key = checkpoint_mod.run_key((scenario, n_steps), planner) if checkpoint else ""
+    loop = checkpoint_mod.load(checkpoint.path, key) if checkpoint else None
+    if loop is None:
+        loop = _start(scenario, model, planner)
+    else:
+        loop["resumed_at"] = (*loop["resumed_at"], loop["k"])
+    planner = loop["planner"]
     show = sys.stderr.isatty() if progress is None else progress
     complete = True
     _stop["requested"] = False
+    started, saved = time.perf_counter(), time.perf_counter()
+    earlier = loop["wall_s"]
+
+    def save() -> None:
+        loop["wall_s"] = earlier + time.perf_counter() - started
+        try:
+            checkpoint_mod.save(checkpoint.path, key, loop)
+        except Exception as exc:  # a planner that cannot be pickled (e.g. on Ray): the run goes on
+            print(f"{checkpoint.path}: checkpoint not written: {type(exc).__name__}: {exc}", file=sys.stderr)
+
     try:
-        for k in tqdm(range(n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
-                      unit="step", leave=False):
-            if reassigning:
-                before = reference
-                reference, out = reassigned(scenario, model, reference, k, x, u_prev, out, hover)
-                if reference is not before:
-                    planner.set_reference(reference)
-            u, info = planner.step(k, x, u_prev)
+        for k in tqdm(range(loop["k"], n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
+                      unit="step", leave=False, initial=loop["k"], total=n_steps):
+            _advance(scenario, model, loop, k, reassigning)
             if _stop["requested"]:
                 raise KeyboardInterrupt
-            x, u, bad, wind = plant.step(x, u_prev, u, scenario.faults.dropped(k * scenario.dt, scenario.n_agents))
-            invalid += bad
-            if wind is not None:
-                winds.append(wind)
-            states.append(x)
-            inputs.append(u)
-            infos.append(info)
-            u_prev = u
+            if checkpoint and time.perf_counter() - saved >= checkpoint.every_s and k + 1 < n_steps:
+                save()
+                saved = time.perf_counter()
     except KeyboardInterrupt:
         complete = False
+        if checkpoint:
+            save()
     finally:
         planner.close()
-    return _result(scenario, planner.name, reference, model, states, inputs, infos, complete, invalid, winds)
+    if complete and checkpoint:
+        checkpoint.path.unlink(missing_ok=True)
+    return _result(scenario, planner.name, loop["reference"], model, loop["states"], loop["inputs"], loop["infos"],
+                   complete, loop["invalid"], loop["winds"], loop["resumed_at"], earlier)
+
+
+def _start(scenario: Scenario, model, planner: Planner) -> dict:
+    """The loop's variables before step 0 (all a checkpoint holds), the planner reset for the run."""
+    reference = reference_mod.build(scenario)
+    x, u_prev = initial_conditions(scenario, model, reference)
+    planner.reset(scenario, reference, np.random.default_rng(scenario.seed))
+    return {"k": 0, "x": x, "u_prev": u_prev, "states": [x], "inputs": [], "infos": [], "invalid": 0, "winds": [],
+            "plant": Plant(scenario, model), "planner": planner, "reference": reference,
+            "out": np.zeros(scenario.n_agents, bool), "hover": np.zeros((scenario.n_agents, 3)),
+            "resumed_at": (), "wall_s": 0.0}
+
+
+def _advance(scenario: Scenario, model, loop: dict, k: int, reassigning: bool) -> None:
+    """Control step k: plan, fly the plant, log (the loop's variables updated in place)."""
+    planner, x, u_prev = loop["planner"], loop["x"], loop["u_prev"]
+    if reassigning:
+        before = loop["reference"]
+        loop["reference"], loop["out"] = reassigned(scenario, model, before, k, x, u_prev, loop["out"], loop["hover"])
+        if loop["reference"] is not before:
+            planner.set_reference(loop["reference"])
+    u, info = planner.step(k, x, u_prev)
+    if _stop["requested"]:
+        return
+    x, u, bad, wind = loop["plant"].step(x, u_prev, u, scenario.faults.dropped(k * scenario.dt, scenario.n_agents))
+    loop["invalid"] += bad
+    if wind is not None:
+        loop["winds"].append(wind)
+    loop["states"].append(x)
+    loop["inputs"].append(u)
+    loop["infos"].append(info)
+    loop.update(k=k + 1, x=x, u_prev=u)
 
 
 def reassigned(scenario: Scenario, model, reference: Reference, k: int, x: np.ndarray, u_prev: np.ndarray,
@@ -139,7 +184,8 @@ def reassigned(scenario: Scenario, model, reference: Reference, k: int, x: np.nd
     return reference, now
 
 
-def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid, winds) -> Result:
+def _result(scenario, name, reference, model, states, inputs, infos, complete, invalid, winds, resumed_at=(),
+            earlier_wall_s=0.0) -> Result:
     states = np.asarray(states)
     inputs = np.asarray(inputs).reshape(len(states) - 1, scenario.n_agents, model.nu)
     altitude = scenario.starts[:, 2]
@@ -156,4 +202,5 @@ def _result(scenario, name, reference, model, states, inputs, infos, complete, i
         velocities=velocities, references=reference.positions(t), infos=tuple(infos), complete=complete,
         invalid_inputs=invalid, winds=wind,
         active=scenario.faults.active(t, scenario.n_agents) if scenario.faults.dropouts else None,
+        resumed_at=tuple(resumed_at), earlier_wall_s=earlier_wall_s,
     )

@@ -1,0 +1,96 @@
+"""Checkpoints of closed-loop runs: a run stopped and resumed flies bit for bit what it flies uninterrupted."""
+
+import numpy as np
+import pytest
+
+from nbsdmpc.planners.base import make_planner
+from nbsdmpc.problem import scenario
+from nbsdmpc.sim import closed_loop
+from nbsdmpc.sim.checkpoint import Checkpointing
+from nbsdmpc.sim.closed_loop import simulate
+from tests.conftest import TINY_DI, write
+from tests.test_reassign import SHOW
+from tests.test_robustness import THREE, WINDY
+
+STEPS, STOP = 12, 5
+DROPOUT = SHOW + "\n[faults]\nreassign = true\ndropout = [{ agent = 1, at = 0.3 }]\n"  # re-assigned before the stop
+CASES = [  # (planner, options, scenario text)
+    ("nbs", {}, THREE), ("nbs", {"bargaining": "seed", "sigma_update": "fixed"}, THREE),
+    ("nbs", {"solver": "ipopt"}, THREE), ("nbs", {"codegen": "on"}, THREE), ("nbs", {"workers": 2}, THREE),
+    ("nbs", {"collision": "penalty"}, WINDY), ("nbs", {}, DROPOUT),
+    ("decentral", {}, THREE), ("central", {"warm_duals": True}, THREE),
+    ("qp-dmpc", {}, TINY_DI), ("qp-dmpc-hard", {}, TINY_DI), ("bvc", {}, TINY_DI), ("scp", {}, TINY_DI),
+    ("dec-scp", {}, TINY_DI),
+]
+
+
+def _fly(sc, name, options, checkpoint=None):
+    return simulate(sc, make_planner(name, **{"workers": 1, **options}), progress=False, n_steps=STEPS,
+                    checkpoint=checkpoint)
+
+
+def _stop_after(monkeypatch, step: int) -> None:
+    """The next run stops (as on SIGTERM) once `step` steps are flown."""
+    advance = closed_loop._advance
+
+    def stopping(scenario, model, loop, k, reassigning):
+        advance(scenario, model, loop, k, reassigning)
+        if k + 1 == step:
+            closed_loop.request_stop()
+
+    monkeypatch.setattr(closed_loop, "_advance", stopping)
+
+
+@pytest.mark.parametrize("name, options, text", CASES,
+                         ids=[f"{n}-{'-'.join(f'{k}={v}' for k, v in o.items()) or 'default'}-{i}"
+                              for i, (n, o, _) in enumerate(CASES)])
+def test_a_stopped_run_resumes_bit_for_bit(tmp_path, monkeypatch, name, options, text):
+    sc = scenario.load(write(tmp_path, text))
+    whole = _fly(sc, name, options)
+    assert whole.complete and whole.resumed_at == ()
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=3600.0)
+    _stop_after(monkeypatch, STOP)
+    stopped = _fly(sc, name, options, checkpoint)
+    assert not stopped.complete and len(stopped.inputs) == STOP and checkpoint.path.exists()
+    monkeypatch.undo()
+    resumed = _fly(sc, name, options, checkpoint)
+    assert resumed.complete and resumed.resumed_at == (STOP,) and resumed.earlier_wall_s > 0
+    np.testing.assert_array_equal(resumed.states, whole.states)
+    np.testing.assert_array_equal(resumed.inputs, whole.inputs)
+    np.testing.assert_array_equal(np.array([i.predictions for i in resumed.infos]),
+                                  np.array([i.predictions for i in whole.infos]))
+    assert not checkpoint.path.exists()  # a complete run leaves none behind
+
+
+def test_periodic_checkpoints_change_nothing_and_resume_from_the_last(tmp_path, monkeypatch):
+    sc = scenario.load(write(tmp_path, THREE))
+    whole = _fly(sc, "nbs", {})
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)  # after every step
+    saved = []
+    save = closed_loop.checkpoint_mod.save
+    monkeypatch.setattr(closed_loop.checkpoint_mod, "save",
+                        lambda path, key, loop: (saved.append(loop["k"]), save(path, key, loop)))
+    again = _fly(sc, "nbs", {}, checkpoint)
+    assert saved == list(range(1, STEPS))  # none after the last step: the run is complete, the file deleted
+    np.testing.assert_array_equal(again.states, whole.states)
+    assert not checkpoint.path.exists()
+
+
+def test_a_checkpoint_of_another_run_is_not_resumed(tmp_path, monkeypatch, capsys):
+    sc = scenario.load(write(tmp_path, THREE))
+    checkpoint = Checkpointing(tmp_path / "run.pkl")
+    _stop_after(monkeypatch, STOP)
+    _fly(sc, "nbs", {}, checkpoint)
+    monkeypatch.undo()
+    other = _fly(sc, "nbs", {"sigma": 0.02}, checkpoint)  # another setting: flown from the start
+    assert other.complete and other.resumed_at == ()
+    assert "checkpoint not resumed: it belongs to another scenario or planner setting" in capsys.readouterr().err
+
+
+def test_an_unreadable_checkpoint_is_flown_from_the_start(tmp_path, capsys):
+    sc = scenario.load(write(tmp_path, THREE))
+    checkpoint = Checkpointing(tmp_path / "run.pkl")
+    checkpoint.path.write_bytes(b"not a pickle")
+    result = _fly(sc, "decentral", {}, checkpoint)
+    assert result.complete and result.resumed_at == ()
+    assert "checkpoint not resumed: it cannot be read" in capsys.readouterr().err
