@@ -40,6 +40,7 @@ def _integer(low: int):
 
 
 _positive = _checked(float, lambda v: math.isfinite(v) and v > 0, "a positive number")
+_seconds = _checked(float, lambda v: math.isfinite(v) and v >= 0, "a number of seconds >= 0")
 _seed = _checked(int, lambda v: 0 <= v < 2**32, "an integer seed in [0, 2^32)")
 
 
@@ -119,6 +120,10 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--workers", type=_integer(0),
                      help="worker processes for local solves (0 = one per core, 1 = serial; Ray actors with --executor ray)")
     _executor_arguments(run)
+    run.add_argument("--checkpoint", type=Path,
+                     help="keep the run's checkpoint in this file and resume from it (deleted once the run is complete)")
+    run.add_argument("--checkpoint-every", type=_seconds, default=300.0,
+                     help="seconds of wall time between checkpoints (default 300)")
 
     compare = sub.add_parser("compare", help="run several planners on one scenario and write a report")
     compare.add_argument("scenario", help="a scenario file or the name of a built-in scenario")
@@ -216,6 +221,9 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument("--out", type=Path, default=Path("reports/table1"), help="study directory")
     table1.add_argument("--merge", type=_list(Path), default=(),
                         help="comma-separated runs.csv of other studies: add the runs this one lacks")
+    table1.add_argument("--checkpoint-every", type=_seconds, default=300.0,
+                        help="seconds between checkpoints of each run in OUT/checkpoints/, resumed by a restart "
+                             "(default 300; 0 = none)")
     table1.add_argument("--report-only", action="store_true",
                         help="fly nothing: rewrite table.csv, report.md and the figures from runs.csv")
 
@@ -239,18 +247,25 @@ def cmd_run(args) -> int:
     from nbsdmpc.io import rundir
     from nbsdmpc.planners.base import make_planner
     from nbsdmpc.problem import scenario
+    from nbsdmpc.sim.checkpoint import Checkpointing
     from nbsdmpc.sim.closed_loop import simulate
 
     sc = scenario.load(args.scenario, n_agents=args.agents, seed=args.seed)
     planner = make_planner(args.planner, **_executor_options(args))
     out = args.out or Path("runs") / f"{sc.name}-{args.planner}"
     _require_dir(out)
+    if args.checkpoint and args.checkpoint.is_dir():
+        raise InputError(f"--checkpoint: {args.checkpoint} is a directory; expected a file name")
+    checkpoint = Checkpointing(args.checkpoint, args.checkpoint_every) if args.checkpoint else None
     with _stoppable(signal.SIGTERM, signal.SIGINT):
-        result = simulate(sc, planner, n_steps=args.steps)
+        result = simulate(sc, planner, n_steps=args.steps, checkpoint=checkpoint)
     values, report = rundir.write(result, out)
     _print_metrics(values, out)
+    if result.resumed_at:
+        print(f"resumed from {args.checkpoint} at step {result.resumed_at[-1]}", file=sys.stderr)
     if not result.complete:
-        print(f"interrupted after {values['steps']} steps; {out} holds them", file=sys.stderr)
+        kept = f"; {args.checkpoint} resumes it" if checkpoint and args.checkpoint.exists() else ""
+        print(f"interrupted after {values['steps']} steps; {out} holds them{kept}", file=sys.stderr)
     for violation in report.violations[:5]:
         print(f"  {violation.describe()}")
     return EXIT_OK if values["success"] else EXIT_FAILED
@@ -331,7 +346,7 @@ def cmd_table1(args) -> int:
 
     config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
                           args.central_max_agents, args.jitter, args.steps, args.workers, args.out,
-                          merge=args.merge, fly=not args.report_only)
+                          merge=args.merge, fly=not args.report_only, checkpoint_every_s=args.checkpoint_every)
     if not _resumable(lambda: run(config), f"{args.out}/runs.csv holds the finished runs"):
         return EXIT_FAILED
     print(f"wrote {args.out}/report.md, table.csv, runs.csv, table1.png")

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from nbsdmpc.cli import main
 from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem import scenario
 from nbsdmpc.sim import closed_loop
@@ -48,13 +49,13 @@ def test_a_stopped_run_resumes_bit_for_bit(tmp_path, monkeypatch, name, options,
     sc = scenario.load(write(tmp_path, text))
     whole = _fly(sc, name, options)
     assert whole.complete and whole.resumed_at == ()
-    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=3600.0)
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)  # after every step
     _stop_after(monkeypatch, STOP)
     stopped = _fly(sc, name, options, checkpoint)
     assert not stopped.complete and len(stopped.inputs) == STOP and checkpoint.path.exists()
     monkeypatch.undo()
-    resumed = _fly(sc, name, options, checkpoint)
-    assert resumed.complete and resumed.resumed_at == (STOP,) and resumed.earlier_wall_s > 0
+    resumed = _fly(sc, name, options, checkpoint)  # from the last checkpoint, written before the stop's step
+    assert resumed.complete and resumed.resumed_at == (STOP - 1,) and resumed.earlier_wall_s > 0
     np.testing.assert_array_equal(resumed.states, whole.states)
     np.testing.assert_array_equal(resumed.inputs, whole.inputs)
     np.testing.assert_array_equal(np.array([i.predictions for i in resumed.infos]),
@@ -78,7 +79,7 @@ def test_periodic_checkpoints_change_nothing_and_resume_from_the_last(tmp_path, 
 
 def test_a_checkpoint_of_another_run_is_not_resumed(tmp_path, monkeypatch, capsys):
     sc = scenario.load(write(tmp_path, THREE))
-    checkpoint = Checkpointing(tmp_path / "run.pkl")
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
     _stop_after(monkeypatch, STOP)
     _fly(sc, "nbs", {}, checkpoint)
     monkeypatch.undo()
@@ -94,3 +95,19 @@ def test_an_unreadable_checkpoint_is_flown_from_the_start(tmp_path, capsys):
     result = _fly(sc, "decentral", {}, checkpoint)
     assert result.complete and result.resumed_at == ()
     assert "checkpoint not resumed: it cannot be read" in capsys.readouterr().err
+
+
+def test_nbsdmpc_run_resumes_its_checkpoint(tmp_path, monkeypatch, capsys):
+    path = str(write(tmp_path, THREE))
+    args = ["run", path, "--planner", "decentral", "--workers", "1", "--steps", str(STEPS)]
+    code = main([*args, "--out", str(tmp_path / "whole")])  # 1: 12 steps do not finish the show
+    checkpoint = tmp_path / "run.pkl"
+    _stop_after(monkeypatch, STOP)
+    main([*args, "--out", str(tmp_path / "stopped"), "--checkpoint", str(checkpoint), "--checkpoint-every", "0"])
+    assert f"{checkpoint} resumes it" in capsys.readouterr().err
+    monkeypatch.undo()
+    assert main([*args, "--out", str(tmp_path / "resumed"), "--checkpoint", str(checkpoint)]) == code
+    assert f"resumed from {checkpoint} at step {STOP - 1}" in capsys.readouterr().err and not checkpoint.exists()
+    assert (tmp_path / "resumed" / "trajectory.csv").read_text() == (tmp_path / "whole" / "trajectory.csv").read_text()
+    assert main([*args, "--out", str(tmp_path / "bad"), "--checkpoint", str(tmp_path)]) == 2
+    assert "--checkpoint: " in capsys.readouterr().err and not (tmp_path / "bad").exists()

@@ -80,6 +80,34 @@ def test_an_interrupted_run_is_no_result(monkeypatch):
     assert len(calls) == 3
 
 
+def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
+    """Stopped in its third step, the run has left the checkpoint written after its second; the restart flies on from it, to the same
+    metrics as a run never stopped, and counts the wall time of both sessions."""
+    from nbsdmpc.planners.fleet import Fleet
+    from nbsdmpc.studies.table1 import METRICS, checkpoint_path, run_cell
+
+    cell = Cell("crossing_flows", 10, "decentral", 0, 0.1, steps=5)
+    whole = run_cell(cell)
+    accept, calls = Fleet.accept, []
+
+    def interrupted(self, *args):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return accept(self, *args)
+
+    monkeypatch.setattr(Fleet, "accept", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_cell(cell, tmp_path, every_s=1e-9)  # after every step
+    monkeypatch.undo()
+    assert checkpoint_path(tmp_path, cell).exists()
+    resumed = run_cell(cell, tmp_path)
+    assert not checkpoint_path(tmp_path, cell).exists()
+    assert {k: resumed[k] for k in METRICS if k != "compute_time_per_step_s"} == {
+        k: whole[k] for k in METRICS if k != "compute_time_per_step_s"}
+    assert resumed["error"] == "" and resumed["wall_time_s"] > 0
+
+
 def _runs(scenario, variant, energies, collisions=0.0):
     return [{"scenario": scenario, "n_agents": "50", "variant": variant, "seed": str(seed), "error": "",
              "excess_energy_kj": e, "tracking_error_m": 1.0, "collision_rate_pct": collisions}

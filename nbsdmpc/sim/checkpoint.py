@@ -2,7 +2,8 @@
 
 A checkpoint pickles the whole loop: the step reached, the plant (its wind's random stream), the planner
 with its solvers and warm starts (CasADi Functions pickle in CasADi's pickle context), and every step logged
-so far. It is written atomically (a stop mid-write keeps the previous one) and is valid only for the code,
+so far. It is written between two steps, never at a stop (which may come mid-step), and atomically (a stop
+mid-write keeps the previous one) and is valid only for the code,
 scenario and planner options it was made with: anything else is flown from the start, with a warning.
 Saving never changes what the run computes (tests/test_checkpoint.py resumes each planner bit for bit).
 """
@@ -25,7 +26,7 @@ class Checkpointing:
     """Where a run keeps its checkpoint and how often it writes one (seconds of wall time)."""
 
     path: Path
-    every_s: float = 600.0
+    every_s: float = 300.0
 
 
 @lru_cache(maxsize=1)

@@ -6,8 +6,9 @@ are replaced by the model's braking input and counted as solver failures; finite
 the input box. With `[faults] reassign = true` the reference is rebuilt at each dropout step
 (`reference.reassign`) and handed to the planner through its `set_reference`.
 SIGINT/SIGTERM (KeyboardInterrupt) end the loop cleanly and the finished steps are kept. With a
-`Checkpointing`, the loop saves itself every `every_s` seconds and at such a stop, resumes from a valid
-checkpoint instead of starting over, and deletes it once the run is complete (`checkpoint.py`).
+`Checkpointing`, the loop saves itself between two steps every `every_s` seconds (a stop loses at most
+that), resumes from a valid checkpoint instead of starting over, and deletes it once the run is complete
+(`checkpoint.py`).
 """
 
 from __future__ import annotations
@@ -125,10 +126,8 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
             if checkpoint and time.perf_counter() - saved >= checkpoint.every_s and k + 1 < n_steps:
                 save()
                 saved = time.perf_counter()
-    except KeyboardInterrupt:
+    except KeyboardInterrupt:  # no checkpoint now: the stop may have come mid-step, in the planner's update
         complete = False
-        if checkpoint:
-            save()
     finally:
         planner.close()
     if complete and checkpoint:

@@ -23,6 +23,7 @@ import platform
 import sys
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +81,7 @@ class Table1Config:
     progress: bool | None = None
     merge: tuple[Path, ...] = ()  # runs.csv files of other studies (machines, worktrees) to take runs from
     fly: bool = True  # False: only rewrite the tables, report and figures from runs.csv
+    checkpoint_every_s: float = 300.0  # each run saves itself to out/checkpoints/ this often (0: never)
 
 
 def load(cell: Cell):
@@ -95,24 +97,35 @@ def load(cell: Cell):
                                                 sc.d_safe, sc.downwash, sc.workspace_min, sc.workspace_max))
 
 
-def run_cell(cell: Cell) -> dict:
-    """Fly one cell; any exception becomes a row carrying the error (the study goes on). A run cut short by
-    Ctrl-C or SIGTERM (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and
-    a restart flies the cell again."""
-    from nbsdmpc import simulate
+def checkpoint_path(out: Path, cell: Cell) -> Path:
+    """Where the run of `cell` keeps its checkpoint while it flies."""
+    return Path(out) / "checkpoints" / f"{cell.scenario}_{cell.n_agents}_{cell.variant}_seed{cell.seed}.pkl"
 
-    start = time.perf_counter()
+
+def run_cell(cell: Cell, checkpoints: Path | None = None, every_s: float = 300.0) -> dict:
+    """Fly one cell (resuming its checkpoint in `checkpoints`, if any; its wall time counts every session's);
+    any exception becomes a row carrying the error (the study goes on). A run cut short by Ctrl-C or SIGTERM
+    (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and a restart flies
+    the cell again, from its checkpoint."""
+    from nbsdmpc.planners.base import make_planner
+    from nbsdmpc.sim.checkpoint import Checkpointing
+    from nbsdmpc.sim.closed_loop import simulate
+
+    start, earlier = time.perf_counter(), 0.0
     row = {"scenario": cell.scenario, "n_agents": cell.n_agents, "variant": cell.variant, "seed": cell.seed}
+    checkpoint = Checkpointing(checkpoint_path(checkpoints, cell), every_s) if checkpoints and every_s > 0 else None
     try:
         planner, overrides, _ = VARIANTS[cell.variant]
-        result = simulate(load(cell), planner, steps=cell.steps, workers=1, **overrides)
+        result = simulate(load(cell), make_planner(planner, workers=1, **overrides), progress=False,
+                          n_steps=cell.steps, checkpoint=checkpoint)
         if not result.complete:
             raise KeyboardInterrupt
+        earlier = result.earlier_wall_s
         metrics = result.metrics
         row.update({k: metrics.get(k, "") for k in METRICS}, error="")
     except Exception as exc:  # recorded, never lost
         row.update(error=f"{type(exc).__name__}: {exc}".replace("\n", " "))
-    row["wall_time_s"] = time.perf_counter() - start
+    row["wall_time_s"] = earlier + time.perf_counter() - start
     return {c: row.get(c, "") for c in RUN_COLUMNS}
 
 
@@ -189,7 +202,7 @@ def run(config: Table1Config) -> list[dict]:
     lines = config.progress is None and not show  # a log (nohup, CI): one line per finished run instead
     try:
         with tqdm(total=len(todo), desc="table1", unit="run", disable=not show) as bar:
-            for done, row in enumerate(_runs(todo, workers), 1):
+            for done, row in enumerate(_runs(todo, workers, out, config.checkpoint_every_s), 1):
                 rows.append(row)
                 write_rows(path, sorted(rows, key=_order), RUN_COLUMNS)
                 bar.update()
@@ -247,14 +260,15 @@ def merged(rows: list[dict], others: list[list[dict]]) -> list[dict]:
     return list(out.values())
 
 
-def _runs(todo: list[Cell], workers: int):
+def _runs(todo: list[Cell], workers: int, out: Path, every_s: float):
     """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt),
-    stopped at once on Ctrl-C or SIGTERM (the sweep's pool)."""
+    stopped at once on Ctrl-C or SIGTERM (the sweep's pool; those runs resume from their last checkpoint)."""
+    run = partial(run_cell, checkpoints=out / "checkpoints", every_s=every_s)
     if workers <= 1:
-        yield from map(run_cell, todo)
+        yield from map(run, todo)
         return
     from nbsdmpc.studies.sweep import _process
-    yield from _process(todo, workers, None, run=run_cell, crashed=_crashed)
+    yield from _process(todo, workers, None, run=run, crashed=_crashed)
 
 
 def _crashed(cell: Cell, exc: BaseException) -> dict:
