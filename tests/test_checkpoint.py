@@ -111,3 +111,31 @@ def test_nbsdmpc_run_resumes_its_checkpoint(tmp_path, monkeypatch, capsys):
     assert (tmp_path / "resumed" / "trajectory.csv").read_text() == (tmp_path / "whole" / "trajectory.csv").read_text()
     assert main([*args, "--out", str(tmp_path / "bad"), "--checkpoint", str(tmp_path)]) == 2
     assert "--checkpoint: " in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_a_checkpoint_of_other_code_is_not_resumed(tmp_path, monkeypatch, capsys):
+    from nbsdmpc.sim import checkpoint as checkpoint_mod
+
+    sc = scenario.load(write(tmp_path, THREE))
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
+    _stop_after(monkeypatch, STOP)
+    _fly(sc, "decentral", {}, checkpoint)
+    monkeypatch.undo()
+    monkeypatch.setattr(checkpoint_mod, "code_fingerprint", lambda packages: "an edited source tree")
+    result = _fly(sc, "decentral", {}, checkpoint)
+    assert result.complete and result.resumed_at == ()
+    assert "checkpoint not resumed: it was written by other code" in capsys.readouterr().err
+
+
+def test_the_code_fingerprint_covers_a_plug_in_planners_package(tmp_path, monkeypatch):
+    from nbsdmpc.sim.checkpoint import code_fingerprint, packages_of
+
+    (tmp_path / "myplanner").mkdir()
+    (tmp_path / "myplanner" / "__init__.py").write_text("class Mine:\n    pass\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import myplanner
+    assert packages_of(myplanner.Mine()) == ("nbsdmpc", "baselines", "myplanner")
+    before = code_fingerprint(("myplanner",))
+    (tmp_path / "myplanner" / "rules.py").write_text("X = 1\n")
+    code_fingerprint.cache_clear()
+    assert code_fingerprint(("myplanner",)) != before and code_fingerprint(("no_such_package",)) != before

@@ -14,6 +14,7 @@ import hashlib
 import sys
 from dataclasses import dataclass
 from functools import lru_cache
+from importlib.util import find_spec
 from pathlib import Path
 
 from nbsdmpc.ocp.parallel import dumps, loads
@@ -29,18 +30,35 @@ class Checkpointing:
     every_s: float = 300.0
 
 
-@lru_cache(maxsize=1)
-def code_fingerprint() -> str:
-    """sha256 of the Python sources of nbsdmpc and baselines: a checkpoint resumes only under its own code."""
-    import baselines
-    import nbsdmpc
+@lru_cache(maxsize=8)
+def code_fingerprint(packages: tuple[str, ...] = ("nbsdmpc", "baselines")) -> str:
+    """sha256 of the Python sources of `packages` (found, not imported): a checkpoint resumes only under its
+    own code."""
     digest = hashlib.sha256()
-    for package in (nbsdmpc, baselines):
-        root = Path(package.__file__).parent
-        for path in sorted(root.rglob("*.py")):
-            digest.update(str(path.relative_to(root)).encode())
+    for package in packages:
+        for name, path in _sources(package):
+            digest.update(f"{package}/{name}".encode())
             digest.update(path.read_bytes())
     return digest.hexdigest()
+
+
+def _sources(package: str) -> list[tuple[str, Path]]:
+    """The .py files of a package (or the file of a module), by name within it; none if it is not found."""
+    try:
+        spec = find_spec(package)
+    except (ImportError, ValueError):  # e.g. __main__ of an interactive session
+        spec = None
+    if spec is None:
+        return []
+    if spec.submodule_search_locations:
+        return [(str(p.relative_to(root)), p) for root in map(Path, spec.submodule_search_locations)
+                for p in sorted(root.rglob("*.py"))]
+    return [(Path(spec.origin).name, Path(spec.origin))] if spec.origin and spec.origin.endswith(".py") else []
+
+
+def packages_of(planner) -> tuple[str, ...]:
+    """The packages whose code a run of `planner` depends on: ours, and a plug-in planner's own."""
+    return tuple(dict.fromkeys(("nbsdmpc", "baselines", type(planner).__module__.split(".")[0])))
 
 
 def run_key(scenario, planner) -> str:
@@ -51,14 +69,15 @@ def run_key(scenario, planner) -> str:
 def save(path: Path, key: str, state: dict) -> None:
     """Write `state` (the loop's variables, planner included) as the checkpoint of the run `key`."""
     from nbsdmpc.io.files import atomic_open
-    data = dumps({"format": FORMAT, "code": code_fingerprint(), "key": key, "state": state})
+    code = code_fingerprint(packages_of(state["planner"]))
+    data = dumps({"format": FORMAT, "code": code, "key": key, "state": state})
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_open(path, "wb") as fh:
         fh.write(data)
 
 
-def load(path: Path, key: str) -> dict | None:
-    """The loop state saved at `path` for the run `key`, or None (no file; or one of other code, another
+def load(path: Path, key: str, packages: tuple[str, ...] = ("nbsdmpc", "baselines")) -> dict | None:
+    """The loop state saved at `path` for the run `key` under the code of `packages`, or None (no file; or one of other code, another
     run or unreadable: said on stderr, and the run starts over)."""
     if not path.exists():
         return None
@@ -66,7 +85,7 @@ def load(path: Path, key: str) -> dict | None:
         saved = loads(path.read_bytes())
     except Exception as exc:  # truncated, or classes that changed shape: fly from the start
         return _ignored(path, f"it cannot be read ({type(exc).__name__}: {exc})")
-    if saved.get("format") != FORMAT or saved.get("code") != code_fingerprint():
+    if saved.get("format") != FORMAT or saved.get("code") != code_fingerprint(packages):
         return _ignored(path, "it was written by other code")
     if saved.get("key") != key:
         return _ignored(path, "it belongs to another scenario or planner setting")

@@ -98,7 +98,7 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
         raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
                          "reference; expected reassign = false")
     key = checkpoint_mod.run_key((scenario, n_steps), planner) if checkpoint else ""
-    loop = checkpoint_mod.load(checkpoint.path, key) if checkpoint else None
+    loop = checkpoint_mod.load(checkpoint.path, key, checkpoint_mod.packages_of(planner)) if checkpoint else None
     if loop is None:
         loop = _start(scenario, model, planner)
     else:
