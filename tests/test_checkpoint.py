@@ -139,3 +139,26 @@ def test_the_code_fingerprint_covers_a_plug_in_planners_package(tmp_path, monkey
     (tmp_path / "myplanner" / "rules.py").write_text("X = 1\n")
     code_fingerprint.cache_clear()
     assert code_fingerprint(("myplanner",)) != before and code_fingerprint(("no_such_package",)) != before
+
+
+def test_a_planner_that_cannot_be_pickled_flies_without_checkpoints(tmp_path, monkeypatch, capsys):
+    sc = scenario.load(write(tmp_path, THREE))
+    whole = _fly(sc, "decentral", {})
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
+    start = closed_loop._start
+
+    def unpicklable_after_reset(*args):  # like a planner on Ray actors: fine until reset
+        loop = start(*args)
+        loop["planner"].hook = lambda: None
+        return loop
+
+    monkeypatch.setattr(closed_loop, "_start", unpicklable_after_reset)
+    result = _fly(sc, "decentral", {}, checkpoint)
+    err = capsys.readouterr().err
+    assert result.complete and not checkpoint.path.exists() and err.count("checkpoint not written, none will be") == 1
+    np.testing.assert_array_equal(result.states, whole.states)
+    monkeypatch.undo()
+    planner = make_planner("decentral", workers=1)
+    planner.hook = lambda: None  # unpicklable from the start: no checkpoint is even tried
+    assert simulate(sc, planner, progress=False, n_steps=STEPS, checkpoint=checkpoint).complete
+    assert "checkpoints off: the planner cannot be pickled" in capsys.readouterr().err

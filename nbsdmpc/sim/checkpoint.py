@@ -2,16 +2,17 @@
 
 A checkpoint pickles the whole loop: the step reached, the plant (its wind's random stream), the planner
 with its solvers and warm starts (CasADi Functions pickle in CasADi's pickle context), and every step logged
-so far. It is written between two steps, never at a stop (which may come mid-step), and atomically (a stop
-mid-write keeps the previous one) and is valid only for the code,
-scenario and planner options it was made with: anything else is flown from the start, with a warning.
-Saving never changes what the run computes (tests/test_checkpoint.py resumes each planner bit for bit).
+so far. It is written between two steps, never at a stop (which may come mid-step, in the planner's
+update), and atomically (a stop mid-write keeps the previous one). It is valid only for the code, scenario
+and planner options it was made with: anything else is flown from the start, with a warning. Saving never
+changes what the run computes (tests/test_checkpoint.py resumes each planner bit for bit).
 """
 
 from __future__ import annotations
 
 import hashlib
 import sys
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 from importlib.util import find_spec
@@ -61,9 +62,14 @@ def packages_of(planner) -> tuple[str, ...]:
     return tuple(dict.fromkeys(("nbsdmpc", "baselines", type(planner).__module__.split(".")[0])))
 
 
-def run_key(scenario, planner) -> str:
-    """What a checkpoint must match: the scenario and the planner as built, before `reset`."""
-    return hashlib.sha256(dumps((scenario, planner))).hexdigest()
+def run_key(scenario, n_steps: int, planner) -> str | None:
+    """What a checkpoint must match: the scenario, the steps to fly and the planner as built, before `reset`
+    (None, said on stderr, for a planner that cannot be pickled: the run flies without checkpoints)."""
+    try:
+        return hashlib.sha256(dumps((scenario, n_steps, planner))).hexdigest()
+    except Exception as exc:
+        print(f"checkpoints off: the planner cannot be pickled: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return None
 
 
 def save(path: Path, key: str, state: dict) -> None:
@@ -77,8 +83,8 @@ def save(path: Path, key: str, state: dict) -> None:
 
 
 def load(path: Path, key: str, packages: tuple[str, ...] = ("nbsdmpc", "baselines")) -> dict | None:
-    """The loop state saved at `path` for the run `key` under the code of `packages`, or None (no file; or one of other code, another
-    run or unreadable: said on stderr, and the run starts over)."""
+    """The loop state saved at `path` for the run `key` under the code of `packages`, or None (no file; or
+    one of other code, of another run or unreadable: said on stderr, and the run starts over)."""
     if not path.exists():
         return None
     try:
@@ -90,6 +96,30 @@ def load(path: Path, key: str, packages: tuple[str, ...] = ("nbsdmpc", "baseline
     if saved.get("key") != key:
         return _ignored(path, "it belongs to another scenario or planner setting")
     return saved["state"]
+
+
+class Saver:
+    """Saves a run's loop every `every_s` seconds of wall time; a save that fails (a planner on Ray actors
+    cannot be pickled) is said once on stderr, and the run flies on without checkpoints."""
+
+    def __init__(self, checkpointing: Checkpointing, key: str, earlier_wall_s: float):
+        self.path, self.every_s, self.key = checkpointing.path, checkpointing.every_s, key
+        self.started = self.last = time.perf_counter()
+        self.earlier_wall_s = earlier_wall_s  # wall time of the run's sessions before this one
+        self.failed = False
+
+    def due(self) -> bool:
+        return not self.failed and time.perf_counter() - self.last >= self.every_s
+
+    def save(self, loop: dict) -> None:
+        loop["wall_s"] = self.earlier_wall_s + time.perf_counter() - self.started
+        try:
+            save(self.path, self.key, loop)
+        except Exception as exc:
+            self.failed = True
+            print(f"{self.path}: checkpoint not written, none will be: {type(exc).__name__}: {exc}",
+                  file=sys.stderr, flush=True)
+        self.last = time.perf_counter()
 
 
 def _ignored(path: Path, why: str) -> None:

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import os
 import sys
-import time
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -97,35 +96,26 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     if reassigning and not hasattr(planner, "set_reference"):
         raise InputError(f"{scenario.source}: faults.reassign: planner {planner.name} cannot follow a re-assigned "
                          "reference; expected reassign = false")
-    key = checkpoint_mod.run_key((scenario, n_steps), planner) if checkpoint else ""
+    key = checkpoint_mod.run_key(scenario, n_steps, planner) if checkpoint else None
+    checkpoint = checkpoint if key else None
     loop = checkpoint_mod.load(checkpoint.path, key, checkpoint_mod.packages_of(planner)) if checkpoint else None
     if loop is None:
         loop = _start(scenario, model, planner)
     else:
         loop["resumed_at"] = (*loop["resumed_at"], loop["k"])
-    planner = loop["planner"]
+    planner, earlier = loop["planner"], loop["wall_s"]
+    saver = checkpoint_mod.Saver(checkpoint, key, earlier) if checkpoint else None
     show = sys.stderr.isatty() if progress is None else progress
     complete = True
     _stop["requested"] = False
-    started, saved = time.perf_counter(), time.perf_counter()
-    earlier = loop["wall_s"]
-
-    def save() -> None:
-        loop["wall_s"] = earlier + time.perf_counter() - started
-        try:
-            checkpoint_mod.save(checkpoint.path, key, loop)
-        except Exception as exc:  # a planner that cannot be pickled (e.g. on Ray): the run goes on
-            print(f"{checkpoint.path}: checkpoint not written: {type(exc).__name__}: {exc}", file=sys.stderr)
-
     try:
         for k in tqdm(range(loop["k"], n_steps), desc=f"{scenario.name} [{planner.name}]", disable=not show,
                       unit="step", leave=False, initial=loop["k"], total=n_steps):
             _advance(scenario, model, loop, k, reassigning)
             if _stop["requested"]:
                 raise KeyboardInterrupt
-            if checkpoint and time.perf_counter() - saved >= checkpoint.every_s and k + 1 < n_steps:
-                save()
-                saved = time.perf_counter()
+            if saver and saver.due() and k + 1 < n_steps:
+                saver.save(loop)
     except KeyboardInterrupt:  # no checkpoint now: the stop may have come mid-step, in the planner's update
         complete = False
     finally:
