@@ -30,6 +30,15 @@ def _fly(sc, name, options, checkpoint=None):
                     checkpoint=checkpoint)
 
 
+def _stopped(tmp_path, monkeypatch, sc, name: str) -> Checkpointing:
+    """The checkpoint a run of `name` left, saved after every step and stopped after STOP steps."""
+    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
+    _stop_after(monkeypatch, STOP)
+    _fly(sc, name, {}, checkpoint)
+    monkeypatch.undo()
+    return checkpoint
+
+
 def _stop_after(monkeypatch, step: int) -> None:
     """The next run stops (as on SIGTERM) once `step` steps are flown."""
     advance = closed_loop._advance
@@ -79,10 +88,7 @@ def test_periodic_checkpoints_change_nothing_and_resume_from_the_last(tmp_path, 
 
 def test_a_checkpoint_of_another_run_is_not_resumed(tmp_path, monkeypatch, capsys):
     sc = scenario.load(write(tmp_path, THREE))
-    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
-    _stop_after(monkeypatch, STOP)
-    _fly(sc, "nbs", {}, checkpoint)
-    monkeypatch.undo()
+    checkpoint = _stopped(tmp_path, monkeypatch, sc, "nbs")
     other = _fly(sc, "nbs", {"sigma": 0.02}, checkpoint)  # another setting: flown from the start
     assert other.complete and other.resumed_at == ()
     assert "checkpoint not resumed: it belongs to another scenario or planner setting" in capsys.readouterr().err
@@ -117,10 +123,7 @@ def test_a_checkpoint_of_other_code_is_not_resumed(tmp_path, monkeypatch, capsys
     from nbsdmpc.sim import checkpoint as checkpoint_mod
 
     sc = scenario.load(write(tmp_path, THREE))
-    checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)
-    _stop_after(monkeypatch, STOP)
-    _fly(sc, "decentral", {}, checkpoint)
-    monkeypatch.undo()
+    checkpoint = _stopped(tmp_path, monkeypatch, sc, "decentral")
     monkeypatch.setattr(checkpoint_mod, "code_fingerprint", lambda packages: "an edited source tree")
     result = _fly(sc, "decentral", {}, checkpoint)
     assert result.complete and result.resumed_at == ()

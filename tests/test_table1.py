@@ -60,11 +60,9 @@ def test_bad_input_is_exit_2(tmp_path, capsys):
         run(Table1Config(agents=(0,), out=tmp_path / "y"))
 
 
-def test_an_interrupted_run_is_no_result(monkeypatch):
-    """Ctrl-C arriving during the third control step: the closed loop ends the run cleanly, and run_cell
-    refuses to record the partial run as the cell's result (the study stops; a restart flies it again)."""
+def _interrupt_third_step(monkeypatch) -> list:
+    """Ctrl-C arrives during the next run's third control step (in the fleet's accept); the calls so far."""
     from nbsdmpc.planners.fleet import Fleet
-    from nbsdmpc.studies.table1 import run_cell
 
     accept, calls = Fleet.accept, []
 
@@ -75,36 +73,36 @@ def test_an_interrupted_run_is_no_result(monkeypatch):
         return accept(self, *args)
 
     monkeypatch.setattr(Fleet, "accept", interrupted)
+    return calls
+
+
+def test_an_interrupted_run_is_no_result(monkeypatch):
+    """Ctrl-C arriving during the third control step: the closed loop ends the run cleanly, and run_cell
+    refuses to record the partial run as the cell's result (the study stops; a restart flies it again)."""
+    from nbsdmpc.studies.table1 import run_cell
+
+    calls = _interrupt_third_step(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         run_cell(Cell("crossing_flows", 10, "decentral", 0, 0.1, steps=5))
     assert len(calls) == 3
 
 
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
-    """Stopped in its third step, the run has left the checkpoint written after its second; the restart flies on from it, to the same
-    metrics as a run never stopped, and counts the wall time of both sessions."""
-    from nbsdmpc.planners.fleet import Fleet
+    """Stopped in its third step, the run has left the checkpoint written after its second; the restart
+    flies on from it, to the same metrics as a run never stopped, and counts the wall time of both sessions."""
     from nbsdmpc.studies.table1 import METRICS, checkpoint_path, run_cell
 
     cell = Cell("crossing_flows", 10, "decentral", 0, 0.1, steps=5)
     whole = run_cell(cell)
-    accept, calls = Fleet.accept, []
-
-    def interrupted(self, *args):
-        calls.append(1)
-        if len(calls) == 3:
-            raise KeyboardInterrupt
-        return accept(self, *args)
-
-    monkeypatch.setattr(Fleet, "accept", interrupted)
+    _interrupt_third_step(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         run_cell(cell, tmp_path, every_s=1e-9)  # after every step
     monkeypatch.undo()
     assert checkpoint_path(tmp_path, cell).exists()
     resumed = run_cell(cell, tmp_path)
     assert not checkpoint_path(tmp_path, cell).exists()
-    assert {k: resumed[k] for k in METRICS if k != "compute_time_per_step_s"} == {
-        k: whole[k] for k in METRICS if k != "compute_time_per_step_s"}
+    same = [k for k in METRICS if k != "compute_time_per_step_s"]
+    assert {k: resumed[k] for k in same} == {k: whole[k] for k in same}
     assert resumed["error"] == "" and resumed["wall_time_s"] > 0
 
 
