@@ -90,20 +90,25 @@ def test_an_interrupted_run_is_no_result(monkeypatch):
 def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     """Stopped in its third step, the run has left the checkpoint written after its second; the restart
     flies on from it, to the same metrics as a run never stopped, and counts the wall time of both sessions."""
-    from nbsdmpc.studies.table1 import METRICS, checkpoint_path, run_cell
+    from nbsdmpc.studies.table1 import METRICS, checkpoint_path
 
     cell = Cell("crossing_flows", 10, "decentral", 0, 0.1, steps=5)
-    whole = run_cell(cell)
+    config = Table1Config(scenarios=("crossing_flows",), agents=(10,), seeds=1, variants=("decentral",), steps=5,
+                          workers=1, out=tmp_path, progress=False, checkpoint_every_s=1e-9)  # after every step
+    run(Table1Config(**{**config.__dict__, "out": tmp_path / "whole", "checkpoint_every_s": 0.0}))
+    whole, = rows_of(tmp_path / "whole" / "runs.csv")
     _interrupt_third_step(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
-        run_cell(cell, tmp_path, every_s=1e-9)  # after every step
+        run(config)
     monkeypatch.undo()
-    assert checkpoint_path(tmp_path, cell).exists()
-    resumed = run_cell(cell, tmp_path)
+    assert checkpoint_path(tmp_path, cell) == tmp_path / "checkpoints" / "crossing_flows_10_decentral_seed0.pkl"
+    assert checkpoint_path(tmp_path, cell).exists() and not (tmp_path / "runs.csv").exists()
+    run(config)
     assert not checkpoint_path(tmp_path, cell).exists()
+    resumed, = rows_of(tmp_path / "runs.csv")
     same = [k for k in METRICS if k != "compute_time_per_step_s"]
     assert {k: resumed[k] for k in same} == {k: whole[k] for k in same}
-    assert resumed["error"] == "" and resumed["wall_time_s"] > 0
+    assert resumed["error"] == "" and float(resumed["wall_time_s"]) > 0
 
 
 def _runs(scenario, variant, energies, collisions=0.0):

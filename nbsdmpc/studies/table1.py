@@ -102,8 +102,9 @@ def checkpoint_path(out: Path, cell: Cell) -> Path:
     return Path(out) / "checkpoints" / f"{cell.scenario}_{cell.n_agents}_{cell.variant}_seed{cell.seed}.pkl"
 
 
-def run_cell(cell: Cell, checkpoints: Path | None = None, every_s: float = 300.0) -> dict:
-    """Fly one cell (resuming its checkpoint in `checkpoints`, if any; its wall time counts every session's);
+def run_cell(cell: Cell, study: Path | None = None, every_s: float = 300.0) -> dict:
+    """Fly one cell (resuming its checkpoint in the `study` directory, if any, and keeping one there every
+    `every_s` seconds; its wall time counts every session's);
     any exception becomes a row carrying the error (the study goes on). A run cut short by Ctrl-C or SIGTERM
     (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and a restart flies
     the cell again, from its checkpoint."""
@@ -113,7 +114,7 @@ def run_cell(cell: Cell, checkpoints: Path | None = None, every_s: float = 300.0
 
     start, earlier = time.perf_counter(), 0.0
     row = {"scenario": cell.scenario, "n_agents": cell.n_agents, "variant": cell.variant, "seed": cell.seed}
-    checkpoint = Checkpointing(checkpoint_path(checkpoints, cell), every_s) if checkpoints and every_s > 0 else None
+    checkpoint = Checkpointing(checkpoint_path(study, cell), every_s) if study and every_s > 0 else None
     try:
         planner, overrides, _ = VARIANTS[cell.variant]
         result = simulate(load(cell), make_planner(planner, workers=1, **overrides), progress=False,
@@ -263,7 +264,7 @@ def merged(rows: list[dict], others: list[list[dict]]) -> list[dict]:
 def _runs(todo: list[Cell], workers: int, out: Path, every_s: float):
     """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt),
     stopped at once on Ctrl-C or SIGTERM (the sweep's pool; those runs resume from their last checkpoint)."""
-    run = partial(run_cell, checkpoints=out / "checkpoints", every_s=every_s)
+    run = partial(run_cell, study=out, every_s=every_s)
     if workers <= 1:
         yield from map(run, todo)
         return
