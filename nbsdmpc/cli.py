@@ -261,8 +261,6 @@ def cmd_run(args) -> int:
         result = simulate(sc, planner, n_steps=args.steps, checkpoint=checkpoint)
     values, report = rundir.write(result, out)
     _print_metrics(values, out)
-    if result.resumed_at:
-        print(f"resumed from {args.checkpoint} at step {result.resumed_at[-1]}", file=sys.stderr)
     if not result.complete:
         kept = f"; {args.checkpoint} resumes it" if checkpoint and args.checkpoint.exists() else ""
         print(f"interrupted after {values['steps']} steps; {out} holds them{kept}", file=sys.stderr)

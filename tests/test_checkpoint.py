@@ -113,7 +113,7 @@ def test_nbsdmpc_run_resumes_its_checkpoint(tmp_path, monkeypatch, capsys):
     assert f"{checkpoint} resumes it" in capsys.readouterr().err
     monkeypatch.undo()
     assert main([*args, "--out", str(tmp_path / "resumed"), "--checkpoint", str(checkpoint)]) == code
-    assert f"resumed from {checkpoint} at step {STOP - 1}" in capsys.readouterr().err and not checkpoint.exists()
+    assert f"{checkpoint}: resuming the run at step {STOP - 1}" in capsys.readouterr().err and not checkpoint.exists()
     assert (tmp_path / "resumed" / "trajectory.csv").read_text() == (tmp_path / "whole" / "trajectory.csv").read_text()
     assert main([*args, "--out", str(tmp_path / "bad"), "--checkpoint", str(tmp_path)]) == 2
     assert "--checkpoint: " in capsys.readouterr().err and not (tmp_path / "bad").exists()

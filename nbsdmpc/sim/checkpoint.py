@@ -95,6 +95,7 @@ def load(path: Path, key: str, packages: tuple[str, ...] = ("nbsdmpc", "baseline
         return _ignored(path, "it was written by other code")
     if saved.get("key") != key:
         return _ignored(path, "it belongs to another scenario or planner setting")
+    print(f"{path}: resuming the run at step {saved['state']['k']}", file=sys.stderr, flush=True)
     return saved["state"]
 
 
