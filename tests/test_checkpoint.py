@@ -1,5 +1,7 @@
 """Checkpoints of closed-loop runs: a run stopped and resumed flies bit for bit what it flies uninterrupted."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -115,6 +117,8 @@ def test_nbsdmpc_run_resumes_its_checkpoint(tmp_path, monkeypatch, capsys):
     assert main([*args, "--out", str(tmp_path / "resumed"), "--checkpoint", str(checkpoint)]) == code
     assert f"{checkpoint}: resuming the run at step {STOP - 1}" in capsys.readouterr().err and not checkpoint.exists()
     assert (tmp_path / "resumed" / "trajectory.csv").read_text() == (tmp_path / "whole" / "trajectory.csv").read_text()
+    runs = [json.loads((tmp_path / d / "run.json").read_text()) for d in ("whole", "resumed")]
+    assert runs[0]["resumed_at"] == [] and runs[1]["resumed_at"] == [STOP - 1]
     assert main([*args, "--out", str(tmp_path / "bad"), "--checkpoint", str(tmp_path)]) == 2
     assert "--checkpoint: " in capsys.readouterr().err and not (tmp_path / "bad").exists()
 

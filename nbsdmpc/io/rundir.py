@@ -78,6 +78,7 @@ def run_info(result: Result) -> dict:
         "d_safe": s.d_safe, "downwash": s.downwash, "n_agents": s.n_agents, "seed": s.seed,
         "versions": versions(), "horizon": s.horizon, "duration": s.duration, "source": s.source,
         "complete": result.complete, "steps": int(len(result.t) - 1),
+        "resumed_at": list(result.resumed_at),  # steps at which the run went on from a checkpoint
         "workspace": {"min": s.workspace_min.tolist(), "max": s.workspace_max.tolist()},
         "obstacles": [o.to_dict() for o in s.obstacles], "limits": dict(s.limits),
         "goal_tolerance": s.goal_tolerance, "assignment": s.assignment,
