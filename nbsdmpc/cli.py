@@ -135,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     compare.add_argument("--workers", type=_integer(0), help="worker processes per planner")
     _executor_arguments(compare)
     compare.add_argument("--animate", action="store_true", help="also write show_<planner>.gif per planner")
+    compare.add_argument("--checkpoint-every", type=_seconds, default=300.0,
+                         help="seconds between checkpoints of each run in OUT/checkpoints/, resumed when the same "
+                              "comparison is started again (default 300; 0 = none)")
 
     anim = sub.add_parser("animate", help="animate a run directory (top or front view and 3-D view) as a GIF or MP4")
     anim.add_argument("run_dir", type=Path)
@@ -286,7 +289,8 @@ def cmd_compare(args) -> int:
     out = args.out or Path("reports") / sc.name
     _require_dir(out)
     with _stoppable(signal.SIGTERM, signal.SIGINT):
-        rows = report.compare(sc, planners, out, animate=args.animate, options=_executor_options(args))
+        rows = report.compare(sc, planners, out, animate=args.animate, options=_executor_options(args),
+                              checkpoint_every_s=args.checkpoint_every)
     print(f"wrote {out}/report.md")
     for name, row in rows.items():
         if "error" in row:

@@ -169,3 +169,22 @@ def test_a_planner_that_cannot_be_pickled_flies_without_checkpoints(tmp_path, mo
     planner.hook = lambda: None  # unpicklable from the start: no checkpoint is even tried
     assert simulate(sc, planner, progress=False, n_steps=STEPS, checkpoint=checkpoint).complete
     assert "checkpoints off: the planner cannot be pickled" in capsys.readouterr().err
+
+
+def test_a_stopped_comparison_resumes_its_runs(tmp_path, monkeypatch):
+    from nbsdmpc.studies.compare import compare
+
+    sc = scenario.load(write(tmp_path, THREE.replace("duration = 12.0", "duration = 2.5").replace("at = 6.0", "at = 2.0")))
+    whole = compare(sc, ["decentral", "nbs"], tmp_path / "whole", workers=1, checkpoint_every_s=0.0)
+    _stop_after(monkeypatch, STOP)  # each planner's run stops after STOP steps
+    compare(sc, ["decentral", "nbs"], tmp_path / "again", workers=1, checkpoint_every_s=1e-9)
+    assert sorted(p.name for p in (tmp_path / "again" / "checkpoints").iterdir()) == ["decentral.pkl", "nbs.pkl"]
+    monkeypatch.undo()
+    resumed = compare(sc, ["decentral", "nbs"], tmp_path / "again", workers=1, checkpoint_every_s=1e-9)
+    assert not any((tmp_path / "again" / "checkpoints").iterdir())
+    for name in ("decentral", "nbs"):
+        run = json.loads((tmp_path / "again" / "runs" / name / "run.json").read_text())
+        assert run["complete"] and run["resumed_at"] == [STOP - 1]
+        assert ((tmp_path / "again" / "runs" / name / "trajectory.csv").read_text()
+                == (tmp_path / "whole" / "runs" / name / "trajectory.csv").read_text())
+        assert resumed[name]["energy_kj"] == whole[name]["energy_kj"]

@@ -17,6 +17,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.io import rundir
 from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem.scenario import Scenario, shown
+from nbsdmpc.sim.checkpoint import Checkpointing
 from nbsdmpc.sim.closed_loop import Result, simulate
 from nbsdmpc.viz import plots
 
@@ -48,9 +49,11 @@ TABLE_COLUMNS = [  # (metrics key, header, format)
 
 
 def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | None = None,
-            animate: bool = False, options: dict | None = None) -> dict:
+            animate: bool = False, options: dict | None = None, checkpoint_every_s: float = 300.0) -> dict:
     """Run the planners, write runs/, metrics.json, metrics.csv, figures and report.md into `out`
-    (with `animate`, also show_<planner>.gif of every run; `options` go to every planner, e.g. executor)."""
+    (with `animate`, also show_<planner>.gif of every run; `options` go to every planner, e.g. executor).
+    Each run keeps a checkpoint in out/checkpoints/ every `checkpoint_every_s` seconds (0: none), which the
+    same comparison started again resumes (sim/checkpoint.py)."""
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
     rows, results = {}, {}
@@ -58,7 +61,9 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     for name in planners:
         try:
-            result = simulate(scenario, make_planner(name, **options))
+            checkpoint = Checkpointing(out / "checkpoints" / f"{name}.pkl", checkpoint_every_s)
+            result = simulate(scenario, make_planner(name, **options),
+                              checkpoint=checkpoint if checkpoint_every_s > 0 else None)
         except InputError as exc:
             rows[name] = {"planner": name, "error": str(exc)}
             continue
