@@ -181,7 +181,7 @@ def test_a_stopped_comparison_resumes_its_runs(tmp_path, monkeypatch):
     assert sorted(p.name for p in (tmp_path / "again" / "checkpoints").iterdir()) == ["decentral.pkl", "nbs.pkl"]
     monkeypatch.undo()
     resumed = compare(sc, ["decentral", "nbs"], tmp_path / "again", workers=1, checkpoint_every_s=1e-9)
-    assert not any((tmp_path / "again" / "checkpoints").iterdir())
+    assert not (tmp_path / "again" / "checkpoints").exists()  # nothing left to resume: no directory either
     for name in ("decentral", "nbs"):
         run = json.loads((tmp_path / "again" / "runs" / name / "run.json").read_text())
         assert run["complete"] and run["resumed_at"] == [STOP - 1]

@@ -104,7 +104,7 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path, monkeypatch):
     assert checkpoint_path(tmp_path, cell) == tmp_path / "checkpoints" / "crossing_flows_10_decentral_seed0.pkl"
     assert checkpoint_path(tmp_path, cell).exists() and not (tmp_path / "runs.csv").exists()
     run(config)
-    assert not checkpoint_path(tmp_path, cell).exists()
+    assert not (tmp_path / "checkpoints").exists()
     resumed, = rows_of(tmp_path / "runs.csv")
     same = [k for k in METRICS if k != "compute_time_per_step_s"]
     assert {k: resumed[k] for k in same} == {k: whole[k] for k in same}

@@ -99,6 +99,12 @@ def load(path: Path, key: str, packages: tuple[str, ...] = ("nbsdmpc", "baseline
     return saved["state"]
 
 
+def tidy(directory: Path) -> None:
+    """Remove a study's checkpoint directory once no run in it is left to resume."""
+    if directory.is_dir() and not any(directory.iterdir()):
+        directory.rmdir()
+
+
 class Saver:
     """Saves a run's loop every `every_s` seconds of wall time; a save that fails (a planner on Ray actors
     cannot be pickled) is said once on stderr, and the run flies on without checkpoints."""

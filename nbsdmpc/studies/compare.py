@@ -17,7 +17,7 @@ from nbsdmpc.errors import InputError
 from nbsdmpc.io import rundir
 from nbsdmpc.planners.base import make_planner
 from nbsdmpc.problem.scenario import Scenario, shown
-from nbsdmpc.sim.checkpoint import Checkpointing
+from nbsdmpc.sim.checkpoint import Checkpointing, tidy
 from nbsdmpc.sim.closed_loop import Result, simulate
 from nbsdmpc.viz import plots
 
@@ -70,6 +70,7 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
         values, _ = rundir.write(result, out / "runs" / name)
         rows[name] = {"planner": name, **values}
         results[name] = result
+    tidy(out / "checkpoints")
     rundir.write_json(out / "metrics.json", list(rows.values()))
     rundir.atomic_write_text(out / "metrics.csv", _csv(list(rows.values())))
     figures = _figures(results, scenario, out)

@@ -186,6 +186,7 @@ def run(config: Table1Config) -> list[dict]:
     """Take the `merge` files' runs the study lacks, fly the cells runs.csv does not hold yet (none unless
     `fly`), then write table.csv, report.md and the figures."""
     from nbsdmpc.io.rundir import load_average
+    from nbsdmpc.sim.checkpoint import tidy
 
     validate(config)
     others = [read_runs(Path(p), must_exist=True) for p in config.merge]  # all read before anything is written
@@ -210,6 +211,7 @@ def run(config: Table1Config) -> list[dict]:
                 if lines:
                     print(f"table1: {done}/{len(todo)} {finished(row)}", file=sys.stderr, flush=True)
     finally:
+        tidy(out / "checkpoints")
         table = aggregate(rows)
         write_rows(out / "table.csv", table, TABLE_COLUMNS)
         (out / "report.md").write_text(report(table, rows, config, load_start, load_average()))
