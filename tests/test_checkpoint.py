@@ -74,7 +74,7 @@ def test_a_stopped_run_resumes_bit_for_bit(tmp_path, monkeypatch, name, options,
     assert not checkpoint.path.exists()  # a complete run leaves none behind
 
 
-def test_periodic_checkpoints_change_nothing_and_resume_from_the_last(tmp_path, monkeypatch):
+def test_periodic_checkpoints_change_nothing_and_log_progress(tmp_path, monkeypatch, capsys):
     sc = scenario.load(write(tmp_path, THREE))
     whole = _fly(sc, "nbs", {})
     checkpoint = Checkpointing(tmp_path / "run.pkl", every_s=0.0)  # after every step
@@ -84,6 +84,7 @@ def test_periodic_checkpoints_change_nothing_and_resume_from_the_last(tmp_path, 
                         lambda path, key, loop: (saved.append(loop["k"]), save(path, key, loop)))
     again = _fly(sc, "nbs", {}, checkpoint)
     assert saved == list(range(1, STEPS))  # none after the last step: the run is complete, the file deleted
+    assert f"{checkpoint.path}: saved at step 3 of {STEPS}, " in capsys.readouterr().err  # a log: progress
     np.testing.assert_array_equal(again.states, whole.states)
     assert not checkpoint.path.exists()
 

@@ -106,11 +106,12 @@ def tidy(directory: Path) -> None:
 
 
 class Saver:
-    """Saves a run's loop every `every_s` seconds of wall time; a save that fails (a planner on Ray actors
+    """Saves a run's loop every `every_s` seconds of wall time, with a line of progress on stderr when that
+    is a log, not a terminal (which has the progress bar); a save that fails (a planner on Ray actors
     cannot be pickled) is said once on stderr, and the run flies on without checkpoints."""
 
-    def __init__(self, checkpointing: Checkpointing, key: str, earlier_wall_s: float):
-        self.path, self.every_s, self.key = checkpointing.path, checkpointing.every_s, key
+    def __init__(self, checkpointing: Checkpointing, key: str, earlier_wall_s: float, n_steps: int):
+        self.path, self.every_s, self.key, self.n_steps = checkpointing.path, checkpointing.every_s, key, n_steps
         self.started = self.last = time.perf_counter()
         self.earlier_wall_s = earlier_wall_s  # wall time of the run's sessions before this one
         self.failed = False
@@ -126,6 +127,10 @@ class Saver:
             self.failed = True
             print(f"{self.path}: checkpoint not written, none will be: {type(exc).__name__}: {exc}",
                   file=sys.stderr, flush=True)
+        else:
+            if not sys.stderr.isatty():
+                print(f"{self.path}: saved at step {loop['k']} of {self.n_steps}, {loop['wall_s']:.0f} s flown",
+                      file=sys.stderr, flush=True)
         self.last = time.perf_counter()
 
 

@@ -104,7 +104,7 @@ def simulate(scenario: Scenario, planner: Planner, *, progress: bool | None = No
     else:
         loop["resumed_at"] = (*loop["resumed_at"], loop["k"])
     planner, earlier = loop["planner"], loop["wall_s"]
-    saver = checkpoint_mod.Saver(checkpoint, key, earlier) if checkpoint else None
+    saver = checkpoint_mod.Saver(checkpoint, key, earlier, n_steps) if checkpoint else None
     show = sys.stderr.isatty() if progress is None else progress
     complete = True
     _stop["requested"] = False
