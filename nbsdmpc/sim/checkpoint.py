@@ -5,7 +5,8 @@ with its solvers and warm starts (CasADi Functions pickle in CasADi's pickle con
 so far. It is written between two steps, never at a stop (which may come mid-step, in the planner's
 update), and atomically (a stop mid-write keeps the previous one). It is valid only for the code, scenario
 and planner options it was made with: anything else is flown from the start, with a warning. Saving never
-changes what the run computes (tests/test_checkpoint.py resumes each planner bit for bit).
+changes what the run computes (tests/test_checkpoint.py resumes each planner bit for bit). A checkpoint is a
+pickle: loading one runs its code, so only a run's own files are meant to be resumed.
 """
 
 from __future__ import annotations
