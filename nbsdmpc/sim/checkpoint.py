@@ -34,9 +34,12 @@ class Checkpointing:
 
 @lru_cache(maxsize=8)
 def code_fingerprint(packages: tuple[str, ...] = ("nbsdmpc", "baselines")) -> str:
-    """sha256 of the Python sources of `packages` (found, not imported): a checkpoint resumes only under its
-    own code."""
+    """sha256 of the Python sources of `packages` (found, not imported) and of the numerical libraries'
+    versions: a checkpoint resumes only under its own code."""
+    from nbsdmpc.io.rundir import versions
     digest = hashlib.sha256()
+    libraries = versions()
+    digest.update(repr([(k, libraries[k]) for k in ("python", "numpy", "scipy", "casadi", "daqp")]).encode())
     for package in packages:
         for name, path in _sources(package):
             digest.update(f"{package}/{name}".encode())
