@@ -34,11 +34,16 @@ def load_scenario(name_or_path: str | os.PathLike, n_agents: int | None = None, 
 
 
 def simulate(scenario: Scenario | str, planner: str | Planner = "nbs", steps: int | None = None,
-             progress: bool = False, **settings) -> Result:
+             progress: bool = False, checkpoint: str | os.PathLike | None = None, checkpoint_every_s: float = 300.0,
+             **settings) -> Result:
     """Fly `planner` (a registered name, with `settings` overriding its [planner.<name>] table, or a
-    Planner object) in closed loop for the scenario's duration or `steps` control steps. The Result holds
-    the trajectories, `metrics` and `safety` (the continuous-time checker) and `write(dir)`."""
+    Planner object) in closed loop for the scenario's duration or `steps` control steps; with `checkpoint`
+    (a file), saved there every `checkpoint_every_s` seconds and resumed from it (docs/usage.md). The Result
+    holds the trajectories, `metrics` and `safety` (the continuous-time checker) and `write(dir)`."""
+    from pathlib import Path
+
     from nbsdmpc.planners.base import make_planner
+    from nbsdmpc.sim.checkpoint import Checkpointing
     from nbsdmpc.sim.closed_loop import simulate as run
     if isinstance(scenario, (str, os.PathLike)):
         scenario = load_scenario(scenario)
@@ -46,7 +51,8 @@ def simulate(scenario: Scenario | str, planner: str | Planner = "nbs", steps: in
         planner = make_planner(planner, **settings)
     elif settings:
         raise TypeError("simulate: settings apply to a planner given by name, not to a Planner object")
-    return run(scenario, planner, progress=progress, n_steps=steps)
+    keep = Checkpointing(Path(checkpoint), checkpoint_every_s) if checkpoint is not None else None
+    return run(scenario, planner, progress=progress, n_steps=steps, checkpoint=keep)
 
 
 def compare(scenario: Scenario | str, planners: tuple[str, ...] = ("nbs", "central", "decentral"),

@@ -189,3 +189,16 @@ def test_a_stopped_comparison_resumes_its_runs(tmp_path, monkeypatch):
         assert ((tmp_path / "again" / "runs" / name / "trajectory.csv").read_text()
                 == (tmp_path / "whole" / "runs" / name / "trajectory.csv").read_text())
         assert resumed[name]["energy_kj"] == whole[name]["energy_kj"]
+
+
+def test_the_python_front_door_takes_a_checkpoint_file(tmp_path, monkeypatch):
+    import nbsdmpc
+
+    sc = scenario.load(write(tmp_path, THREE))
+    whole = nbsdmpc.simulate(sc, "decentral", steps=STEPS, workers=1)
+    _stop_after(monkeypatch, STOP)
+    nbsdmpc.simulate(sc, "decentral", steps=STEPS, workers=1, checkpoint=str(tmp_path / "run.pkl"), checkpoint_every_s=0)
+    monkeypatch.undo()
+    resumed = nbsdmpc.simulate(sc, "decentral", steps=STEPS, workers=1, checkpoint=str(tmp_path / "run.pkl"))
+    assert resumed.resumed_at == (STOP - 1,)
+    np.testing.assert_array_equal(resumed.states, whole.states)
