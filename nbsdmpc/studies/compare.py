@@ -61,9 +61,8 @@ def compare(scenario: Scenario, planners: list[str], out: Path, workers: int | N
     started, load_start = time.strftime("%Y-%m-%d %H:%M:%S %Z"), rundir.load_average()
     for name in planners:
         try:
-            checkpoint = Checkpointing(out / "checkpoints" / f"{name}.pkl", checkpoint_every_s)
-            result = simulate(scenario, make_planner(name, **options),
-                              checkpoint=checkpoint if checkpoint_every_s > 0 else None)
+            keep = Checkpointing(out / "checkpoints" / f"{name}.pkl", checkpoint_every_s) if checkpoint_every_s > 0 else None
+            result = simulate(scenario, make_planner(name, **options), checkpoint=keep)
         except InputError as exc:
             rows[name] = {"planner": name, "error": str(exc)}
             continue

@@ -108,17 +108,15 @@ def run_cell(cell: Cell, study: Path | None = None, every_s: float = 300.0) -> d
     any exception becomes a row carrying the error (the study goes on). A run cut short by Ctrl-C or SIGTERM
     (the closed loop ends it cleanly) is no result: KeyboardInterrupt stops the study, and a restart flies
     the cell again, from its checkpoint."""
-    from nbsdmpc.planners.base import make_planner
-    from nbsdmpc.sim.checkpoint import Checkpointing
-    from nbsdmpc.sim.closed_loop import simulate
+    from nbsdmpc import simulate
 
     start, earlier = time.perf_counter(), 0.0
     row = {"scenario": cell.scenario, "n_agents": cell.n_agents, "variant": cell.variant, "seed": cell.seed}
-    checkpoint = Checkpointing(checkpoint_path(study, cell), every_s) if study and every_s > 0 else None
+    checkpoint = checkpoint_path(study, cell) if study and every_s > 0 else None
     try:
         planner, overrides, _ = VARIANTS[cell.variant]
-        result = simulate(load(cell), make_planner(planner, workers=1, **overrides), progress=False,
-                          n_steps=cell.steps, checkpoint=checkpoint)
+        result = simulate(load(cell), planner, steps=cell.steps, checkpoint=checkpoint, checkpoint_every_s=every_s,
+                          workers=1, **overrides)
         if not result.complete:
             raise KeyboardInterrupt
         earlier = result.earlier_wall_s
