@@ -194,6 +194,23 @@ def test_stall_rule_is_shared_with_ipopt():
     assert sol.success and not gn._stalled(prob, sol) and sol.Jhat < stuck.Jhat
 
 
+def test_pursuit_guess_is_kept_while_start_and_reference_stay():
+    """The stall rule's guess is flown once per agent, start and reference: asked again (the bargaining's
+    solves of one step) it is the same, as copies; another start gives the law flown from there."""
+    model = make_model("unicycle", 0.1, {})
+    gn = GaussNewtonSQP(model, unicycle_shape(solver="gn-sqp"))
+    prob = problem(model, unicycle_shape(), [0.0, 0.0, np.pi / 2], np.tile([60.0, 0.0, 100.0], (H, 1)), [],
+                   u_prev=[0.0, 0.0])
+    first = gn._pursuit_guess(prob)
+    first["x"][:] = np.nan  # a caller writing into its guess leaves the kept one alone
+    again = gn._pursuit_guess(prob)
+    fresh = gn._flown_guess(prob, model.pursuit(prob.x0, prob.u_prev, prob.p_ref))
+    assert again["x"].tobytes() == fresh["x"].tobytes()
+    moved = replace(prob, x0=np.array([1.0, 0.0, np.pi / 2]))
+    other = gn._pursuit_guess(moved)
+    assert other["x"].tobytes() == gn._flown_guess(moved, model.pursuit(moved.x0, moved.u_prev, moved.p_ref))["x"].tobytes()
+    assert other["x"].tobytes() != fresh["x"].tobytes()
+
 @pytest.mark.parametrize("name", ["unicycle", "double_integrator"])
 def test_costs_are_sums_of_squares_of_the_residuals(name):
     """J = ||r_J||^2 and P = ||r_P||^2 at random points (weights |p|), with every optional term on."""
@@ -207,6 +224,21 @@ def test_costs_are_sums_of_squares_of_the_residuals(name):
         w = rng.normal(size=form.w.shape[0]) * 5
         J, P, rJ, rP = (float(v) for v in f(w, np.abs(p)))
         assert rJ == pytest.approx(J, rel=1e-12) and rP == pytest.approx(P, rel=1e-12) and P > 0
+
+
+def test_qp_size_changes_no_bit_of_a_run(tmp_path, monkeypatch):
+    """A QP is built every QP_ROWS_STEP rows and the smallest that holds the working set is solved: the unused
+    rows are unbounded, and DAQP's solution does not depend on them, bit for bit. Flown with every QP at the
+    largest size instead, a head-on swap with hard planes in its working sets has the same trajectory."""
+    import nbsdmpc
+    from nbsdmpc.ocp import gn_sqp
+
+    scenario = write(tmp_path, TINY_UNICYCLE)
+    sized = nbsdmpc.simulate(scenario, "nbs", steps=60, workers=1)
+    monkeypatch.setattr(gn_sqp, "QP_ROWS_STEP", 10**6)  # QPs of 0 and of all rows only
+    largest = nbsdmpc.simulate(scenario, "nbs", steps=60, workers=1)
+    assert sized.states.tobytes() == largest.states.tobytes() and sized.inputs.tobytes() == largest.inputs.tobytes()
+    assert sized.metrics["min_separation_m"] < 7.5  # they met: plane rows were in the working sets
 
 
 @pytest.mark.parametrize("base", [TINY_UNICYCLE, TINY_DI], ids=["unicycle", "double_integrator"])

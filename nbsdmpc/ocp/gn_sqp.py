@@ -56,7 +56,8 @@ MAX_BACKTRACKS = 12
 STEP_TOL = 1e-4  # converged when the full step moves no input by more than this (m/s, rad/s, m/s^2)
 FEASIBILITY_TOL = 1e-6  # largest summed violation of the rate, path and state rows of a success
 QP_SOLVERS = ("daqp", "qpoases")
-WORKING_SETS = (0, 1, 2, 4)  # x H rows: the QP sizes built (DAQP's cost grows with its rows, even unbounded ones)
+PLANE_BUDGET = 4  # x H: the plane rows a QP's working set holds at most (the nearest)
+QP_ROWS_STEP = 10  # a QP is built for every this many rows: DAQP's cost grows with its rows, even unbounded ones
 ACTIVE_TOL = 1e-9  # a rate, path or state row this close to a bound starts in the QP's working set
 COMPILE_FLAGS = ("-O1", "-fno-tree-dominator-opts", "-fPIC", "-shared")  # docstring: 5x faster than -O0
 PLANE_WINDOW = 0.1  # x d_safe: plane rows with less room than this to their bound enter the QP's working set
@@ -230,9 +231,9 @@ class GaussNewtonSQP(WarmStartedOCP):
         if qp_solver == "qpoases":
             opts.update(printLevel="none", sparse=False)
         self.n_fixed = len(self.lbc)
-        self.budget = max(WORKING_SETS) * shape.horizon if shape.hard else 0  # plane rows at most
-        sizes = {min(f * shape.horizon, self.n_fixed + self.budget) for f in WORKING_SETS} | {self.n_fixed + self.budget}
-        self.qps = {k: DenseQP(qp_solver, self.nU, k, opts) for k in sorted(sizes)}
+        self.budget = PLANE_BUDGET * shape.horizon if shape.hard else 0  # plane rows at most
+        self.rows = self.n_fixed + self.budget  # of the largest QP
+        self.qps = {k: DenseQP(qp_solver, self.nU, k, opts) for k in [*range(0, self.rows, QP_ROWS_STEP), self.rows]}
         self.window = PLANE_WINDOW * shape.d_safe
         self.planes = PlaneRows(model, shape.horizon, form.params.Mp, shape.downwash, self.window)  # of this problem
 
@@ -271,7 +272,7 @@ class GaussNewtonSQP(WarmStartedOCP):
                   planes: np.ndarray, room: np.ndarray) -> tuple[np.ndarray, dict, np.ndarray]:
         """The smallest QP that holds the rows `fixed` of c and the plane rows `planes`, solved."""
         nf, c = len(fixed), data["c"]
-        qp = self.qps[min(k for k in self.qps if k >= nf + len(planes))]
+        qp = self.qps[min(-(-(nf + len(planes)) // QP_ROWS_STEP) * QP_ROWS_STEP, self.rows)]
         qp.A[:nf] = C[fixed]
         qp.lba[:nf], qp.uba[:nf] = self.lbc[fixed] - c[fixed], self.ubc[fixed] - c[fixed]
         k = nf + len(planes)

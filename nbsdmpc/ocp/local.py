@@ -293,6 +293,7 @@ class WarmStartedOCP:
         self.lbg, self.ubg, self.lbw, self.ubw = form.lbg, form.ubg, form.lbw, form.ubw
         self.nw = form.w.shape[0]
         self._warm: dict[int, dict[str, np.ndarray]] = {}
+        self._pursuit: dict[int, tuple[tuple, dict[str, np.ndarray]]] = {}  # agent: (its start and reference, guess)
 
     # ---- solving ----
     def solve_batch(self, problems: list[LocalProblem]) -> list[LocalSolution]:
@@ -346,8 +347,16 @@ class WarmStartedOCP:
         return gap > self.shape.d_safe / 2 and moved < 0.05 * gap
 
     def _pursuit_guess(self, prob: LocalProblem) -> dict[str, np.ndarray]:
-        """States and inputs of the model's pursuit law, zero multipliers."""
-        return self._flown_guess(prob, self.model.pursuit(prob.x0, prob.u_prev, prob.p_ref))
+        """States and inputs of the model's pursuit law, zero multipliers. Kept per agent for as long as its
+        start and reference stay the same: the bargaining's solves of one control step ask for it again (in a
+        jam, where many plans stall, flying the law cost 6 % of a run)."""
+        key = tuple(None if a is None else np.asarray(a, float).tobytes()
+                    for a in (prob.x0, prob.u_prev, prob.p_ref, prob.drift))
+        kept = self._pursuit.get(prob.agent)
+        if kept is None or kept[0] != key:
+            kept = (key, self._flown_guess(prob, self.model.pursuit(prob.x0, prob.u_prev, prob.p_ref)))
+            self._pursuit[prob.agent] = kept
+        return {name: value.copy() for name, value in kept[1].items()}
 
     def _flown_guess(self, prob: LocalProblem, inputs: np.ndarray) -> dict[str, np.ndarray]:
         """`inputs` (H, nu) flown from x0 (with the drift carry, as the NLP's dynamics), zero multipliers."""
