@@ -211,6 +211,7 @@ def test_pursuit_guess_is_kept_while_start_and_reference_stay():
     assert other["x"].tobytes() == gn._flown_guess(moved, model.pursuit(moved.x0, moved.u_prev, moved.p_ref))["x"].tobytes()
     assert other["x"].tobytes() != fresh["x"].tobytes()
 
+
 @pytest.mark.parametrize("name", ["unicycle", "double_integrator"])
 def test_costs_are_sums_of_squares_of_the_residuals(name):
     """J = ||r_J||^2 and P = ||r_P||^2 at random points (weights |p|), with every optional term on."""
