@@ -1,6 +1,8 @@
 """nbsdmpc table1 on a tiny grid: runs, aggregation, resume, jitter per seed, bad input."""
 
 import csv
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -191,3 +193,19 @@ def test_a_log_gets_one_line_per_run(tmp_path, capsys):
     assert [line.split(" s, ")[0].rsplit(": ", 1)[0] for line in lines] == [
         "table1: 1/2 line_swap N = 10 decentral seed 0", "table1: 2/2 line_swap N = 10 decentral seed 1"]
     assert all(line.endswith(" m") and "% collided, closest" in line for line in lines)
+
+
+def test_runs_in_this_process_have_one_blas_thread(tmp_path):
+    """With one worker the runs fly in the study's own process, with one BLAS thread as the pool's workers
+    have: two studies side by side do not make each other's centralized MPC wait (a fresh process)."""
+    if not sys.platform.startswith("linux"):
+        pytest.skip("CasADi's bundled OpenBLAS is checked by its Linux soname")
+    code = f"""
+import ctypes
+from pathlib import Path
+from nbsdmpc.studies.table1 import _runs
+list(_runs([], 1, Path({str(tmp_path)!r}), 0.0))
+print(ctypes.CDLL("libcasadi-tp-openblas.so.0").openblas_get_num_threads())
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.split()[-1] == "1"

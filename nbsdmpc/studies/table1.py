@@ -31,6 +31,7 @@ from tqdm import tqdm
 
 from nbsdmpc.errors import InputError, did_you_mean
 from nbsdmpc.io.files import atomic_open
+from nbsdmpc.ocp.parallel import single_threaded_blas
 
 FAMILY = ("crossing_flows", "line_swap", "antipodal_circle", "star_to_spiral_dense")
 VARIANTS: dict[str, tuple[str, dict, str]] = {  # name -> (planner, settings overrides, what it is)
@@ -263,9 +264,12 @@ def merged(rows: list[dict], others: list[list[dict]]) -> list[dict]:
 
 def _runs(todo: list[Cell], workers: int, out: Path, every_s: float):
     """Rows of the cells as they finish: in this process, or in worker processes (never threads: Ipopt),
-    stopped at once on Ctrl-C or SIGTERM (the sweep's pool; those runs resume from their last checkpoint)."""
+    stopped at once on Ctrl-C or SIGTERM (the sweep's pool; those runs resume from their last checkpoint).
+    Every run has one BLAS thread, as the pool's workers do, so that its time per step compares with the
+    other cells' however many studies share the cores (docs/performance.md, "BLAS threads")."""
     run = partial(run_cell, study=out, every_s=every_s)
     if workers <= 1:
+        single_threaded_blas()
         yield from map(run, todo)
         return
     from nbsdmpc.studies.sweep import _process
