@@ -50,13 +50,16 @@ class CentralSettings:
     tol: float = 1e-6  # Ipopt tolerance
     collision: str = "hard"  # "hard": separating planes of the committed plans, plans end at rest; "distance"
     warm_duals: bool = False  # start Ipopt from the last solve's multipliers too (same NLP): fewer iterations
+    pair_penalty: bool = False  # also the local MPC's pair penalty, for both drones of every pair: min sum_i Jhat_i
+    penalty_margin: float = 0.2  # pair_penalty acts below d_safe (1 + penalty_margin), the local MPC's margin
 
     def check(self, where: str) -> None:
         if self.collision not in ("hard", "distance"):
             raise InputError(f'{where}.collision: unknown value "{self.collision}"; expected one of hard, distance')
         if not (self.sigma > 0 and self.margin >= 0 and self.pair_slack >= 1 and self.max_iter >= 1
-                and self.tol > 0):
-            raise InputError(f"{where}: expected sigma > 0, margin >= 0, pair_slack >= 1, max_iter >= 1, tol > 0")
+                and self.tol > 0 and self.penalty_margin >= 0):
+            raise InputError(f"{where}: expected sigma > 0, margin >= 0, pair_slack >= 1, max_iter >= 1, tol > 0, "
+                             "penalty_margin >= 0")
 
 
 class CentralizedMPC:
@@ -163,6 +166,12 @@ class CentralizedMPC:
                 for k in (h - 1, h) if h < H else (h - 1,):  # interval k ends at h; interval h starts at h
                     add(ca.dot(plane_n[3 * k:3 * k + 3, r], rel) - 2 * plane_b[k, r], 0.0, np.inf)
 
+        if self.settings.pair_penalty:  # phi_ij enters P_i and P_j of the local MPC: twice in sum_i Jhat_i
+            d_pen = s.d_safe * (1 + self.settings.penalty_margin)
+            for i, j in order:
+                for h in range(1, H + 1):
+                    dist = ca.sqrt(ca.sumsqr(theta_inv * (pos[i][h] - pos[j][h])) + 1e-9)
+                    P += 2 * ca.fmax(0, d_pen - dist) ** 2
         w = ca.vertcat(*[ca.vertcat(ca.vec(X[i]), ca.vec(U[i])) for i in range(n)])
         params = ca.vertcat(ca.vec(x0), ca.vec(u_prev), alt, ca.vec(p_ref), ca.vec(obs), ca.vec(plane_n),
                             ca.vec(plane_b))

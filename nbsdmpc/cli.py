@@ -214,8 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument("--scenarios", type=_list(str), help="comma-separated scenarios (default the Table 1 family)")
     table1.add_argument("--agents", type=_sizes, default=(50, 100, 200), help="fleet sizes (default 50,100,200)")
     table1.add_argument("--seeds", type=_integer(1), default=10, help="seeds 0..S-1 per cell (default 10)")
-    table1.add_argument("--variants", type=_list(str), help="planner variants (default all: nbs, decentral, central, "
-                                                             "the ablations)")
+    table1.add_argument("--variants", type=_list(str), help="planner variants (default: nbs, decentral, central, the "
+                                                             "ablations but central-hard-only)")
     table1.add_argument("--central-max-agents", type=_integer(1), default=100,
                         help="centralized MPC only up to this N (default 100)")
     table1.add_argument("--jitter", type=float, default=0.1, help="start jitter, fraction of d_safe (default 0.1)")
@@ -344,9 +344,9 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_table1(args) -> int:
-    from nbsdmpc.studies.table1 import FAMILY, VARIANTS, Table1Config, run
+    from nbsdmpc.studies.table1 import FAMILY, GRID, Table1Config, run
 
-    config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or tuple(VARIANTS),
+    config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or GRID,
                           args.central_max_agents, args.jitter, args.steps, args.workers, args.out,
                           merge=args.merge, fly=not args.report_only, checkpoint_every_s=args.checkpoint_every)
     if not _resumable(lambda: run(config), f"{args.out}/runs.csv holds the finished runs"):

@@ -828,3 +828,20 @@ def test_central_warm_duals_fly_the_same_plans_in_fewer_iterations(tmp_path):
         runs[warm], iterations[warm] = simulate(sc, planner, progress=False), sum(counts)
     assert np.max(np.abs(runs[True].positions - runs[False].positions)) < 2e-3  # measured 3.4e-4 m
     assert iterations[True] < 0.9 * iterations[False], iterations  # measured 1046 against 1312
+
+
+def test_central_pair_penalty_keeps_the_local_mpc_comfort_zone(tmp_path):
+    """`pair_penalty` adds the local MPC's pair penalty (below d_safe (1 + penalty_margin)) for every pair:
+    the centralized optimum of the same costs as NBS-DMPC's, sum_i Jhat_i. Four unicycles swapping through
+    one centre then keep farther apart (5.43 m when written) than without it, where they pass at the hard
+    rows' d_safe (5.03 m)."""
+    text = unicycle_swap(n=4, show_at=2.0).replace("duration = 8.0", "duration = 14.0")
+    sc = scenario.load(write(tmp_path, text))
+    closest = {}
+    for penalty in (False, True):
+        result = simulate(sc, make_planner("central", pair_penalty=penalty), progress=False)
+        values, _ = rundir.write(result, tmp_path / f"run{penalty}")
+        report = check_run(tmp_path / f"run{penalty}")
+        assert report.ok and values["solver_failures"] == 0
+        closest[penalty] = report.min_separation_m
+    assert closest[False] < 1.02 * sc.d_safe < 1.05 * sc.d_safe < closest[True], closest

@@ -37,13 +37,19 @@ FAMILY = ("crossing_flows", "line_swap", "antipodal_circle", "star_to_spiral_den
 VARIANTS: dict[str, tuple[str, dict, str]] = {  # name -> (planner, settings overrides, what it is)
     "nbs": ("nbs", {}, "NBS-DMPC (nash rule, hard constraints: the defaults)"),
     "decentral": ("decentral", {}, "decentralized MPC (hard constraints)"),
-    "central": ("central", {"warm_duals": True}, "centralized MPC (Ipopt also started from the last multipliers)"),
+    "central": ("central", {"warm_duals": True, "pair_penalty": True},
+                "centralized MPC of the local MPC's costs, the sum of the Jhat_i (pair penalty included; Ipopt also "
+                "started from the last multipliers)"),
     "nbs-fixed-sigma": ("nbs", {"bargaining": "seed", "sigma_update": "fixed"},
                         "relaxed Jacobi with sigma fixed: iterated best responses, no bargaining update"),
     "nbs-seed-rule": ("nbs", {"bargaining": "seed"}, "NBS-DMPC with seed 003's sigma update"),
     "nbs-penalty": ("nbs", {"collision": "penalty"}, "NBS-DMPC, collisions by penalty only (seed 003)"),
     "decentral-penalty": ("decentral", {"collision": "penalty"}, "decentralized MPC, penalty only"),
+    "central-hard-only": ("central", {"warm_duals": True},
+                          "centralized MPC without the pair penalty, collisions by the hard rows only (the planner's "
+                          "default; this study's `central` until 2026-12-24)"),
 }
+GRID = tuple(v for v in VARIANTS if v != "central-hard-only")  # the default grid: that ablation flew at N = 50 only
 # seed 003, Table 1 (N = 50-200, 10 runs): total energy kJ, tracking error m, collision rate %, s per step
 SEED003 = {"central": (125.3, 0.15, 0.0, 12.5), "decentral": (142.8, 0.32, 2.1, 0.3), "nbs": (128.6, 0.18, 0.0, 1.2)}
 METRICS = ("excess_energy_kj", "accel_sq_per_drone", "accel_mean", "energy_kj", "tracking_error_m",
@@ -73,7 +79,7 @@ class Table1Config:
     scenarios: tuple[str, ...] = FAMILY
     agents: tuple[int, ...] = (50, 100, 200)
     seeds: int = 10  # seeds 0 .. seeds - 1
-    variants: tuple[str, ...] = tuple(VARIANTS)
+    variants: tuple[str, ...] = GRID
     central_max_agents: int = 100  # centralized MPC only up to this N
     jitter: float = 0.1  # x d_safe
     steps: int | None = None
@@ -320,7 +326,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
     return out
 
 
-RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC"}  # NBS-DMPC's rivals in the verdicts
+RIVALS = {"decentral": "decentralized MPC", "central": "centralized MPC",  # NBS-DMPC's rivals in the verdicts
+          "central-hard-only": "centralized MPC without the pair penalty"}
 ABLATIONS = {v: v.split("-")[0] for v in VARIANTS if "-" in v}  # ablation -> the planner it ablates
 
 
@@ -449,7 +456,8 @@ def report(table: list[dict], runs: list[dict], config: Table1Config, load_start
         lines.append(f"| {v} | {e} | {t} | {c} | {s} |")
     lines += ["", "## Where NBS-DMPC wins, ties and loses", ""]
     for rival in RIVALS:
-        lines += [*verdicts(runs, rival), ""]
+        if said := verdicts(runs, rival):
+            lines += [*said, ""]
     lines += [collisions(table), ""]
     lines += ["Hover dominates total energy here (a drone hovering for the run draws most of it), so the",
               "manoeuvre measures are the ones planners can differ on: excess energy (above hover), ∫‖a‖² dt",
