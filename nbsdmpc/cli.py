@@ -87,6 +87,14 @@ def _list(item):
     return parse
 
 
+def _central_cell(text: str) -> tuple[str, int, int]:
+    """An argparse item: SCENARIO:N:SEEDS, one centralized-MPC cell of `table1` above --central-max-agents."""
+    scenario, n, seeds = (text.split(":") + ["", ""])[:3]
+    if not (scenario and n.isdigit() and seeds.isdigit() and int(n) >= 1 and int(seeds) >= 1):
+        raise argparse.ArgumentTypeError(f"expected SCENARIO:N:SEEDS with integers >= 1, got {text!r}")
+    return scenario, int(n), int(seeds)
+
+
 _sizes = _checked(lambda text: tuple(int(part) for part in text.split(",") if part.strip()),
                   lambda sizes: bool(sizes) and min(sizes) >= 1, "comma-separated integers >= 1")
 
@@ -216,8 +224,11 @@ def build_parser() -> argparse.ArgumentParser:
     table1.add_argument("--seeds", type=_integer(1), default=10, help="seeds 0..S-1 per cell (default 10)")
     table1.add_argument("--variants", type=_list(str), help="planner variants (default: nbs, decentral, central, the "
                                                              "ablations but central-hard-only)")
-    table1.add_argument("--central-max-agents", type=_integer(1), default=100,
-                        help="centralized MPC only up to this N (default 100)")
+    table1.add_argument("--central-max-agents", type=_integer(1), default=50,
+                        help="centralized MPC with every seed up to this N (default 50)")
+    table1.add_argument("--central-beyond", type=_list(_central_cell), default=(("line_swap", 100, 3),),
+                        help="comma-separated SCENARIO:N:SEEDS: centralized MPC above --central-max-agents only "
+                             "there, with that many seeds (default line_swap:100:3)")
     table1.add_argument("--jitter", type=float, default=0.1, help="start jitter, fraction of d_safe (default 0.1)")
     table1.add_argument("--steps", type=_integer(1), help="simulate only this many control steps per run")
     table1.add_argument("--workers", type=_integer(0), default=0, help="parallel runs (0 = one per core)")
@@ -347,7 +358,7 @@ def cmd_table1(args) -> int:
     from nbsdmpc.studies.table1 import FAMILY, GRID, Table1Config, run
 
     config = Table1Config(args.scenarios or FAMILY, args.agents, args.seeds, args.variants or GRID,
-                          args.central_max_agents, args.jitter, args.steps, args.workers, args.out,
+                          args.central_max_agents, args.central_beyond, args.jitter, args.steps, args.workers, args.out,
                           merge=args.merge, fly=not args.report_only, checkpoint_every_s=args.checkpoint_every)
     if not _resumable(lambda: run(config), f"{args.out}/runs.csv holds the finished runs"):
         return EXIT_FAILED

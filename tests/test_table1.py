@@ -55,9 +55,23 @@ def test_each_seed_draws_its_own_jitter():
     assert 0 < moved.max() <= 0.1 * a.d_safe + 1e-12 and not np.allclose(a.starts, b.starts)
 
 
+def test_centralized_mpc_beyond_n50_flies_only_its_few_cells():
+    """The default grid: centralized MPC with every seed at N = 50, above it only line_swap N = 100 with 3 seeds
+    (hours a run; the Table 1 issue asks for >= 3 runs in one scenario), every other variant everywhere."""
+    from nbsdmpc.studies.table1 import cells
+    grid = cells(Table1Config(scenarios=("line_swap", "crossing_flows"), agents=(50, 100, 200)))
+    central = sorted({(c.scenario, c.n_agents, c.seed) for c in grid if c.variant == "central"})
+    assert central == sorted([(s, 50, k) for s in ("line_swap", "crossing_flows") for k in range(10)]
+                             + [("line_swap", 100, k) for k in range(3)])
+    assert sum(c.variant == "nbs" for c in grid) == 2 * 3 * 10
+
+
 def test_bad_input_is_exit_2(tmp_path, capsys):
     assert main(["table1", "--variants", "nbz", "--out", str(tmp_path / "x")]) == 2
     assert 'unknown variant "nbz"' in capsys.readouterr().err and not (tmp_path / "x").exists()
+    for beyond, says in (("line_swap:100", "expected SCENARIO:N:SEEDS"), ("line_swp:100:3", "--central-beyond: line_swp")):
+        assert main(["table1", "--central-beyond", beyond, "--out", str(tmp_path / "x")]) == 2
+        assert says in capsys.readouterr().err and not (tmp_path / "x").exists()
     with pytest.raises(InputError, match="--agents"):
         run(Table1Config(agents=(0,), out=tmp_path / "y"))
 

@@ -80,7 +80,8 @@ class Table1Config:
     agents: tuple[int, ...] = (50, 100, 200)
     seeds: int = 10  # seeds 0 .. seeds - 1
     variants: tuple[str, ...] = GRID
-    central_max_agents: int = 100  # centralized MPC only up to this N
+    central_max_agents: int = 50  # centralized MPC with every seed up to this N ...
+    central_beyond: tuple[tuple[str, int, int], ...] = (("line_swap", 100, 3),)  # ... and (scenario, N, seeds) above
     jitter: float = 0.1  # x d_safe
     steps: int | None = None
     workers: int = 0  # parallel runs (0 = one per core)
@@ -136,9 +137,12 @@ def run_cell(cell: Cell, study: Path | None = None, every_s: float = 300.0) -> d
 
 
 def cells(config: Table1Config) -> list[Cell]:
+    """The grid's runs: every scenario x N x seed x variant, but centralized MPC (hours a run above N = 50) only up
+    to `central_max_agents` and in the `central_beyond` cells of the grid, with their fewer seeds."""
+    beyond = {(s, n): seeds for s, n, seeds in config.central_beyond}
     return [Cell(s, n, v, seed, config.jitter, config.steps) for s in config.scenarios for n in config.agents
             for seed in range(config.seeds) for v in config.variants
-            if not (VARIANTS[v][0] == "central" and n > config.central_max_agents)]
+            if VARIANTS[v][0] != "central" or n <= config.central_max_agents or seed < beyond.get((s, n), 0)]
 
 
 def validate(config: Table1Config) -> None:
@@ -156,6 +160,11 @@ def validate(config: Table1Config) -> None:
     for s in config.scenarios:
         for n in config.agents:
             load(Cell(s, n, config.variants[0], 0, config.jitter))
+    for s, n, _ in config.central_beyond:  # a misspelt scenario would silently fly nothing
+        try:
+            load(Cell(s, n, config.variants[0], 0, config.jitter))
+        except InputError as exc:
+            raise InputError(f"--central-beyond: {exc}") from None
 
 
 def read_runs(path: Path, must_exist: bool = False) -> list[dict]:
