@@ -106,28 +106,38 @@ def _gap(value) -> str:
 
 
 def table1_lines() -> list[str]:
-    """Seed 003's Table 1 as far as reports/table1/table.csv has measured it (none: no lines)."""
+    """Seed 003's Table 1 as far as reports/table1/table.csv has measured it (none: no lines): one row per
+    scenario and N, one column per planner, so the comparison reads along a line."""
     path = ROOT / "reports/table1/table.csv"
     if not path.exists():
         return []
-    lines = ["- **Seed 003's Table 1** (`reports/table1/`, `nbsdmpc table1`; mean ± std over the runs of a cell, "
-             "start jitter 0.1 d_safe per seed; the ablations are in its report.md): excess energy above hover, "
-             "∫‖a‖² dt per drone, tracking error, collision rate, s per step", "",
-             "| scenario, N | planner | runs | excess energy (kJ) | ∫‖a‖² dt | tracking error (m) | collisions (%) | s per step |",
-             "|---|---|---|---|---|---|---|---|"]
-    table = rows(path)
-    for r in (r for r in table if r["planner"] in RIVALS or r["planner"] == "nbs"):
-        lines.append(f"| `{r['scenario']}`, {r['n_agents']} | {r['planner']} | {r['runs']} | "
-                     f"{float(r['excess_energy_kj_mean']):.2f} ± {_std(r['excess_energy_kj_std'])} | "
-                     f"{float(r['accel_sq_mean']):.1f} | {float(r['tracking_error_m_mean']):.4f} ± "
-                     f"{_std(r['tracking_error_m_std'], 4)} | {float(r['collision_rate_pct_mean']):.1f} | "
-                     f"{float(r['compute_time_per_step_s_mean']):.3f} |")
+    planners = ("nbs", *RIVALS)
+    cells = defaultdict(dict)
+    for r in rows(path):
+        if r["planner"] in planners:
+            cells[(r["scenario"], int(r["n_agents"]))][r["planner"]] = r
+    shown = [p for p in planners if any(p in c for c in cells.values())]
+    names = {"nbs": "NBS-DMPC", **RIVALS}
+    lines = ["- **Seed 003's Table 1** (`reports/table1/`, `nbsdmpc table1`; start jitter 0.1 d_safe per seed; "
+             "the ablations, ∫‖a‖² dt and collision rates are in its report.md): per cell excess energy above "
+             "hover in kJ (mean ± std over the runs, 10 unless said) / tracking error in m / s per step", "",
+             "| scenario, N | " + " | ".join(names[p] for p in shown) + " |", "|---|" + "---|" * len(shown)]
+    for (scenario, n), cell in sorted(cells.items()):
+        lines.append(f"| `{scenario}`, {n} | " + " | ".join(_cell(cell.get(p)) for p in shown) + " |")
     runs = rows(ROOT / "reports/table1/runs.csv")
-    said = [line for rival in RIVALS for line in verdicts(runs, rival)] + [collisions(table)]
+    said = [line for rival in RIVALS for line in verdicts(runs, rival)] + [collisions(rows(path))]
     return ["", *lines, "", *(f"  {line}" if line.startswith("-") else f"- {line}" for line in said)]
 
 
-def _std(value: str, digits: int = 2) -> str:
+def _cell(r: dict | None) -> str:
+    if r is None:
+        return "–"
+    runs = "" if r["runs"] == "10" else f" ({r['runs']} runs)"
+    return (f"{float(r['excess_energy_kj_mean']):.1f} ± {_std(r['excess_energy_kj_std'], 1)} / "
+            f"{float(r['tracking_error_m_mean']):.3g} / {float(r['compute_time_per_step_s_mean']):.2f}{runs}")
+
+
+def _std(value: str, digits: int) -> str:
     return "–" if value in ("", None) else f"{float(value):.{digits}f}"
 
 
