@@ -111,9 +111,9 @@ def table1_lines() -> list[str]:
     path = ROOT / "reports/table1/table.csv"
     if not path.exists():
         return []
-    planners = ("nbs", *RIVALS)
+    planners, table = ("nbs", *RIVALS), rows(path)
     cells = defaultdict(dict)
-    for r in rows(path):
+    for r in table:
         if r["planner"] in planners:
             cells[(r["scenario"], int(r["n_agents"]))][r["planner"]] = r
     shown = [p for p in planners if any(p in c for c in cells.values())]
@@ -125,7 +125,7 @@ def table1_lines() -> list[str]:
     for (scenario, n), cell in sorted(cells.items()):
         lines.append(f"| `{scenario}`, {n} | " + " | ".join(_cell(cell.get(p)) for p in shown) + " |")
     runs = rows(ROOT / "reports/table1/runs.csv")
-    said = [line for rival in RIVALS for line in verdicts(runs, rival)] + [collisions(rows(path))]
+    said = [line for rival in RIVALS for line in verdicts(runs, rival)] + [collisions(table)]
     return ["", *lines, "", *(f"  {line}" if line.startswith("-") else f"- {line}" for line in said)]
 
 
