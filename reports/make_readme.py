@@ -117,7 +117,7 @@ def table1_lines() -> list[str]:
         if r["planner"] in planners:
             cells[(r["scenario"], int(r["n_agents"]))][r["planner"]] = r
     shown = [p for p in planners if any(p in c for c in cells.values())]
-    names = {"nbs": "NBS-DMPC", **RIVALS}
+    names = {"nbs": NAMES["nbs"], **RIVALS}
     lines = ["- **Seed 003's Table 1** (`reports/table1/`, `nbsdmpc table1`; start jitter 0.1 d_safe per seed; "
              "the ablations, ∫‖a‖² dt and collision rates are in its report.md): per cell excess energy above "
              "hover in kJ (mean ± std over the runs, 10 unless said) / tracking error in m / s per step", "",
@@ -133,12 +133,9 @@ def _cell(r: dict | None) -> str:
     if r is None:
         return "–"
     runs = "" if r["runs"] == "10" else f" ({r['runs']} runs)"
-    return (f"{float(r['excess_energy_kj_mean']):.1f} ± {_std(r['excess_energy_kj_std'], 1)} / "
+    std = r["excess_energy_kj_std"]
+    return (f"{float(r['excess_energy_kj_mean']):.1f} ± {'–' if std == '' else f'{float(std):.1f}'} / "
             f"{float(r['tracking_error_m_mean']):.3g} / {float(r['compute_time_per_step_s_mean']):.2f}{runs}")
-
-
-def _std(value: str, digits: int) -> str:
-    return "–" if value in ("", None) else f"{float(value):.{digits}f}"
 
 
 def block() -> str:
