@@ -92,12 +92,14 @@ def convergence_table() -> list[str]:
     sizes = sorted({s["n_agents"] for summaries in runs.values() for s in summaries})
     lines = ["| scenario, rule | " + " | ".join(f"N = {n}" for n in sizes) + " |", "|---|" + "---|" * len(sizes)]
     for name, summaries in runs.items():
-        for rule in dict.fromkeys(s["bargaining"] for s in summaries):
-            cells = {s["n_agents"]: s for s in summaries if s["bargaining"] == rule}
+        for rule, mode in dict.fromkeys((s["bargaining"], s["mode"]) for s in summaries):
+            cells = {s["n_agents"]: s for s in summaries if (s["bargaining"], s["mode"]) == (rule, mode)}
             out = [f"{_gap(cells[n]['nbs_gap_median'])} ({cells[n]['nbs_steps_compared']} steps), "
-                   f"IR {100 * cells[n]['players_rational_share']:.0f} %"
+                   f"IR {100 * cells[n]['players_rational_share']:.0f} %, "
+                   f"{cells[n]['iterations_median_conflict']:g} iterations"
                    if n in cells else "–" for n in sizes]
-            lines.append(f"| `{name}`, {rule} rule | " + " | ".join(out) + " |")
+            how = ", `schwarz` blocks" if mode == "schwarz" else ""
+            lines.append(f"| `{name}`, {rule} rule{how} | " + " | ".join(out) + " |")
     return lines
 
 
@@ -144,8 +146,9 @@ def block() -> str:
              *bench_lines(), "",
              "- **Bargaining** (`reports/convergence_*/`, `nbsdmpc convergence`): Nash log-product gap to the "
              "centralized NBS (median over the conflict steps compared, evenly spread over each run; 0.1 = 90 % of "
-             "the NBS's product) and the share "
-             "of players no worse off than their disagreement point", "", *convergence_table(), *table1_lines()]
+             "the NBS's product), the share "
+             "of players no worse off than their disagreement point and the median bargaining iterations of a "
+             "conflict step", "", *convergence_table(), *table1_lines()]
     return "\n".join(lines)
 
 

@@ -1,6 +1,7 @@
 """The convergence study end to end on a tiny scenario, and the centralized NBS solver on 3 drones."""
 
 import csv
+from dataclasses import replace
 
 import numpy as np
 
@@ -153,3 +154,16 @@ def test_iterations_per_step_are_counted_from_the_log():
     assert [r["iterations"] for r in out] == [3, 1]
     assert [r["G_increases"] for r in out] == [1, 0] and out[0]["G_final"] == 7.0
     assert [r["compute_time_s"] for r in out] == [0.5, 0.25]
+
+
+def test_scaling_modes_give_a_run_per_rule_and_mode_but_no_seed_rule_schwarz():
+    study = convergence.Study(scenario="antipodal_circle", agents=(3, 6), sigmas=(), tolerances=(), max_iterations=(),
+                              modes=(), steps=20, sensitivity_agents=None, rules=("nash", "seed"),
+                              scaling_modes=("jacobi", "schwarz"))
+    configs = study.scaling_configs()
+    assert [(c.bargaining, c.mode, c.n_agents) for c in configs] == [
+        ("nash", "jacobi", 3), ("nash", "jacobi", 6), ("nash", "schwarz", 3), ("nash", "schwarz", 6),
+        ("seed", "jacobi", 3), ("seed", "jacobi", 6)]
+    assert [study.primary(c) for c in configs] == [True, True, False, False, False, False]
+    assert configs[2].rule == "nash (schwarz blocks)" and len({c.label for c in configs}) == 6
+    assert [c.mode for c in replace(study, scaling_modes=()).scaling_configs()] == ["jacobi"] * 4  # the scenario's

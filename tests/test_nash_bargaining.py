@@ -6,6 +6,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from nbsdmpc.check.safety import check_run
+from nbsdmpc.cli import main
 from nbsdmpc.planners import nash
 from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.planners.nbs import NBSDMPC
@@ -67,6 +69,22 @@ def test_nash_rule_reaches_the_central_nbs_on_three_drones_and_the_seed_rule_doe
     # seed median 8.1 over 26
     assert np.median(gaps["nash"]) <= 0.05, gaps["nash"]
     assert np.median(gaps["seed"]) > 4 * np.median(gaps["nash"]), gaps
+
+
+def test_schwarz_blocks_reach_the_central_nbs_and_stay_safe_and_rational(tmp_path):
+    """mode = "schwarz" on three drones: every block holds all three, so each step's outcome is the NBS."""
+    sc = scenario.load(write(tmp_path, THREE))
+    planner = RecordingNBS(True, workers=1, mode="schwarz")
+    result = simulate(sc, planner, n_steps=60, progress=False)
+    assert len(planner.records) >= 10, "the three drones never came into conflict"
+    gaps = _gaps(planner, sc)
+    # measured: 22 conflict steps, every gap below 1e-13 (Jacobi on the same scenario: median 0.008, max 3.1)
+    assert max(gaps) <= 1e-6, gaps
+    assert sum(i.ir_fallbacks for i in result.infos) == 0
+    assert sum(i.failed_solves for i in result.infos) == 0
+    out = tmp_path / "run"  # the same flight through the CLI, judged by the continuous-time checker
+    main(["run", str(write(tmp_path, THREE + 'mode = "schwarz"\n')), "--planner", "nbs", "--out", str(out)])
+    assert check_run(out).ok
 
 
 def test_fallback_makes_every_outcome_individually_rational(tmp_path):
@@ -197,6 +215,7 @@ def test_rational_best_flies_no_worse_than_the_best_profile_nobody_lost_in():
     ("backtrack", "-1", "planner.nbs.backtrack: expected an integer >= 0"),
     ("relaxation", "1.5", "planner.nbs.relaxation: a value above 1 .* needs"),
     ("relaxation", "2.5", "planner.nbs.relaxation: expected a number > 0 and <= 2"),
+    ("mode", '"schwarz"\nbargaining = "seed"', 'planner.nbs.mode: "schwarz" .* needs bargaining = "nash"'),
 ])
 def test_bad_rule_settings(tmp_path, key, value, fragment):
     from nbsdmpc.errors import InputError

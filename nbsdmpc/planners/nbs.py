@@ -83,12 +83,14 @@ from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
 from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.planners.fleet import Fleet, FleetPlanner, LocalSettings, pair_slots
+from nbsdmpc.planners.neighbourhood import Neighbourhoods
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
 RULES = ("nash", "seed")
 PATTERN_TRIES = 3  # a pattern move tries factors f, 2f + 1, 4f + 3 (the total move doubling)
-MODES = ("jacobi", "gauss-seidel", "colored")
+MODES = ("jacobi", "gauss-seidel", "colored", "schwarz")
+BLOCK_REACH = 1.5  # schwarz: a block holds the drones within this x the penalty's reach of its centre's plan
 SIGMA_UPDATES = ("normalized", "literal", "fixed")
 
 
@@ -115,7 +117,8 @@ class BargainingSettings:
     bargaining: str = "nash"  # the rule: "nash" (toward the NBS) or "seed" (seed 003's sigma update)
     max_iterations: int = 10  # P_max
     tolerance: float = 1e-3  # epsilon, relative
-    mode: str = "jacobi"  # or "gauss-seidel" (one drone at a time), "colored" (non-neighbours together)
+    mode: str = "jacobi"  # or "gauss-seidel" (one drone at a time), "colored" (non-neighbours together),
+    # "schwarz" (nash: each player's neighbourhood bargains jointly, neighbourhood.py)
     relaxation: float = 0.5  # fraction of the way to each new solution (above 1, up to 2: over-relaxation, with ascent)
     sigma_update: str = "normalized"  # or "literal", "fixed"
     gain_floor: float = 1e-3  # gains d_i - Jhat_i below this count as this (logs, weights, sigma updates)
@@ -139,6 +142,9 @@ class BargainingSettings:
         if self.relaxation > 1 and not (self.bargaining == "nash" and self.ascent):
             raise InputError(f"{where}.relaxation: a value above 1 (over-relaxation) needs bargaining = \"nash\" "
                              f"and ascent = true, which refuse the overshoot; got {self.relaxation:g}")
+        if self.mode == "schwarz" and self.bargaining != "nash":
+            raise InputError(f'{where}.mode: "schwarz" solves neighbourhood Nash bargaining problems, so it needs '
+                             f'bargaining = "nash"; got "{self.bargaining}"')
         if self.patience < 0:
             raise InputError(f"{where}.patience: expected an integer >= 0, got {self.patience}")
         if self.solve_iterations < 0:
@@ -178,6 +184,7 @@ class NBSDMPC(FleetPlanner):
         self.last_step: StepProfiles | None = None
         self._gap_memo: tuple[list[LocalSolution], np.ndarray, np.ndarray] | None = None
         self._near_memo: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self.neighbourhoods: Neighbourhoods | None = None  # schwarz: the block NLPs, built at the first step
 
     @staticmethod
     def read_settings(table: dict, where: str) -> tuple[LocalSettings, BargainingSettings]:
@@ -197,6 +204,7 @@ class NBSDMPC(FleetPlanner):
         self.close()
         self.fleet = Fleet(scenario, reference, self.settings)
         self.costs = LocalCosts(self.fleet.model, self.fleet.shape)
+        self.neighbourhoods = None
 
     def step(self, k: int, states: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, StepInfo]:
         fleet, n = self.fleet, self.fleet.n
@@ -227,39 +235,19 @@ class NBSDMPC(FleetPlanner):
         best = Best(rows[-1][0, -1], 0, proposals, list(current))
         best_rational = best  # the same, among the profiles in which no drone loses against d
         before = list(current)  # the joint profile at the start of the iteration
+        schwarz = self.bargain.mode == "schwarz"
+        if schwarz and self.bargain.max_iterations:
+            self._begin_neighbourhoods(k, states, u_prev, proposals, neighbors, sigma, d, disagreement)
         for p in range(1, self.bargain.max_iterations + 1):
             iterations = p
-            weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
-            for agents in self._order(neighbors, proposals):  # Jacobi: all against p - 1; else batch after batch
-                agents = self._affected(agents, current, proposals, neighbors)
-                if not len(agents):
-                    continue
-                problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
-                                          biased=not nash)
-                if self.bargain.solve_iterations:
-                    problems = [replace(prob, max_iter=self.bargain.solve_iterations) for prob in problems]
-                solved = fleet.solve(problems)
-                for sol in solved:
-                    solve_s[sol.agent] += sol.solve_time_s
-                    failed += not sol.success
-                if nash:  # the plans' own costs, not the weighted objective they minimized
-                    problems = [self._unweighted(prob) for prob in problems]
-                    solved = [self._evaluated(prob, sol) for prob, sol in zip(problems, solved)]
-                relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
-                if nash and self.bargain.ascent:
-                    relaxed, last = self._ascent(k, states, u_prev, proposals, neighbors, sigma, current, last,
-                                                 problems, relaxed, d)
-                for prob, sol in zip(problems, relaxed):
-                    current[prob.agent] = sol
-                if self.bargain.mode != "jacobi":
-                    proposals = self._proposals(proposals, [current[i] for i in agents])
-            proposals = self._proposals(proposals, current)
-            if nash:
-                evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
-                last, current = (proposals, evaluated), list(evaluated)
-                if self.bargain.pattern > 0:
-                    last = self._pattern_move(k, states, u_prev, neighbors, sigma, before, last, d)
-                    proposals, current = last[0], list(last[1])
+            if schwarz:
+                proposals, current, bad = self._schwarz_iteration(k, states, u_prev, proposals, neighbors, sigma,
+                                                                  current, d, solve_s)
+                last = (proposals, current)
+            else:
+                proposals, current, last, bad = self._best_responses(k, states, u_prev, proposals, neighbors, sigma,
+                                                                     current, last, before, d, jhat_prev, solve_s)
+            failed += bad
             before = list(current)
             jhat = np.array([s.Jhat for s in current])
             rows.append(self._log(k, p, current, sigma, d))
@@ -396,6 +384,102 @@ class NBSDMPC(FleetPlanner):
         for prob in joint:
             out[prob.agent] = self._evaluated(prob, plans[prob.agent])
         return out
+
+    def _best_responses(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                        neighbors: list[np.ndarray], sigma: np.ndarray, current: list[LocalSolution],
+                        last: tuple, before: list[LocalSolution], d: np.ndarray, jhat_prev: np.ndarray,
+                        solve_s: np.ndarray) -> tuple[np.ndarray, list[LocalSolution], tuple, int]:
+        """One bargaining iteration of the modes jacobi, gauss-seidel and colored (module docstring, step 2):
+        the new proposals and plans, the cache of the last joint evaluation and the failed solves."""
+        fleet, nash, failed, current = self.fleet, self.bargain.bargaining == "nash", 0, list(current)
+        weight = self._pair_weights(d, jhat_prev, neighbors) if nash else None
+        for agents in self._order(neighbors, proposals):  # Jacobi: all against p - 1; else batch after batch
+            agents = self._affected(agents, current, proposals, neighbors)
+            if not len(agents):
+                continue
+            problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, agents, weight,
+                                      biased=not nash)
+            if self.bargain.solve_iterations:
+                problems = [replace(prob, max_iter=self.bargain.solve_iterations) for prob in problems]
+            solved = fleet.solve(problems)
+            for sol in solved:
+                solve_s[sol.agent] += sol.solve_time_s
+                failed += not sol.success
+            if nash:  # the plans' own costs, not the weighted objective they minimized
+                problems = [self._unweighted(prob) for prob in problems]
+                solved = [self._evaluated(prob, sol) for prob, sol in zip(problems, solved)]
+            relaxed = self._relaxed(problems, [current[p.agent] for p in problems], solved)
+            if nash and self.bargain.ascent:
+                relaxed, last = self._ascent(k, states, u_prev, proposals, neighbors, sigma, current, last,
+                                             problems, relaxed, d)
+            for prob, sol in zip(problems, relaxed):
+                current[prob.agent] = sol
+            if self.bargain.mode != "jacobi":
+                proposals = self._proposals(proposals, [current[i] for i in agents])
+        proposals = self._proposals(proposals, current)
+        if nash:
+            evaluated = self._joint(k, states, u_prev, proposals, neighbors, sigma, current, last)
+            last, current = (proposals, evaluated), list(evaluated)
+            if self.bargain.pattern > 0:
+                last = self._pattern_move(k, states, u_prev, neighbors, sigma, before, last, d)
+                proposals, current = last[0], list(last[1])
+        return proposals, current, last, failed
+
+    def _begin_neighbourhoods(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                              neighbors: list[np.ndarray], sigma: np.ndarray, d: np.ndarray,
+                              disagreement: list[LocalSolution]) -> None:
+        """schwarz: the step's game for the block NLPs (every drone's problem, unweighted, unshifted)."""
+        fleet = self.fleet
+        if self.neighbourhoods is None:
+            self.neighbourhoods = Neighbourhoods(fleet.model, fleet.shape)
+        problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, biased=False)
+        penalty = np.array([s.P for s in disagreement]) / sigma
+        self.neighbourhoods.begin(problems, neighbors, d, penalty)
+
+    def _schwarz_iteration(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+                           neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
+                           d: np.ndarray, solve_s: np.ndarray) -> tuple[np.ndarray, list[LocalSolution], int]:
+        """One bargaining iteration of mode schwarz: every player's block, in index order, solved jointly from
+        the profile the last block left (neighbourhood.py); its plans are kept where every member's plan is
+        safe and the fleet's Nash log-product does not fall. The new proposals and plans, the failed solves."""
+        hoods, fleet, failed = self.neighbourhoods, self.fleet, 0
+        usable = np.array([s.success for s in plans], bool) & ~fleet.dropped
+        for c in np.flatnonzero(hoods.player & usable):
+            block = self._block(c, proposals, usable)
+            if not usable[hoods.affected(block)].all():
+                continue
+            sol = hoods.solve(block, np.array([s.states for s in plans]), np.array([s.inputs for s in plans]),
+                              proposals[:, 1:], np.array([s.Jhat for s in plans]))
+            solve_s[c] += sol.solve_time_s
+            if not sol.success:
+                failed += 1
+                continue
+            altitude = np.repeat(fleet.altitude[block], fleet.H + 1)
+            positions = fleet.model.positions(sol.states.reshape(-1, fleet.model.nx), altitude)
+            positions = positions.reshape(len(block), fleet.H + 1, 3)
+            if fleet.hard and not fleet.safe(block, positions).all():
+                continue
+            moved = [replace(plans[j], status="schwarz", states=sol.states[r], inputs=sol.inputs[r],
+                             positions=positions[r], J=np.nan, P=np.nan, Jhat=np.nan)  # costs: _joint's
+                     for r, j in enumerate(block)]
+            trial = list(plans)
+            for s in moved:
+                trial[s.agent] = s
+            new = self._proposals(proposals, moved)
+            trial = self._joint(k, states, u_prev, new, neighbors, sigma, trial, (proposals, plans))
+            if self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
+                proposals, plans = new, trial
+        return proposals, plans, failed
+
+    def _block(self, c: int, proposals: np.ndarray, usable: np.ndarray) -> np.ndarray:
+        """schwarz: drone c and the usable drones whose proposals come within BLOCK_REACH x the penalty's reach
+        of c's over t = 1..H, at most the M nearest, in index order."""
+        gap = (proposals[:, 1:] - proposals[c, 1:]) * self.fleet.scale
+        distance = np.sqrt(np.einsum("nhk,nhk->nh", gap, gap).min(axis=1))
+        distance[~usable] = np.inf
+        distance[c] = -1.0
+        near = np.flatnonzero(distance <= BLOCK_REACH * self._reach())
+        return np.sort(near[np.argsort(distance[near], kind="stable")][: self.fleet.M + 1])
 
     def _rational(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                   neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],

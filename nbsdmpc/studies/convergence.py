@@ -74,7 +74,8 @@ class Config:
     @property
     def rule(self) -> str:
         """The bargaining as the report names it."""
-        return self.bargaining + (f" ({self.sigma_update} σ)" if self.bargaining == "seed" else "")
+        return (self.bargaining + (f" ({self.sigma_update} σ)" if self.bargaining == "seed" else "")
+                + (" (schwarz blocks)" if self.mode == "schwarz" else ""))
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,7 @@ class Study:
     optimality_max_agents: int = 10
     optimality_samples: int = 20  # sampled conflict steps compared with the centralized NBS (5 are one draw)
     rules: tuple[str, ...] = ("nash", "seed")  # bargaining rules of the scaling runs
+    scaling_modes: tuple[str, ...] = ()  # modes of the scaling runs (empty: the scenario's); schwarz: nash only
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
     command: str = ""
@@ -112,8 +114,19 @@ class Study:
                       planner.bargain.sigma_update)
 
     def scaling_configs(self) -> list[Config]:
-        """The scenario's own settings at every N of `agents`, once per rule of `rules`."""
-        return [replace(self.baseline(n), bargaining=rule) for rule in self.rules for n in self.agents]
+        """The scenario's own settings at every N of `agents`, once per rule of `rules` and mode of
+        `scaling_modes` (the seed rule has no schwarz mode)."""
+        out = []
+        for rule in self.rules:
+            for mode in self.scaling_modes or (None,):
+                out += [replace(self.baseline(n), bargaining=rule, **({} if mode is None else {"mode": mode}))
+                        for n in self.agents if not (mode == "schwarz" and rule != "nash")]
+        return out
+
+    def primary(self, config: Config) -> bool:
+        """Whether `config` is a scaling run of the first rule and mode (the figures' and sensitivity's base)."""
+        return (config.group == "scaling" and config.bargaining == self.rules[0]
+                and (not self.scaling_modes or config.mode == self.scaling_modes[0]))
 
     def sensitivity_configs(self, n: int) -> list[Config]:
         """The one-at-a-time sensitivity runs at N = n (the baseline only if no scaling run has it)."""
@@ -512,8 +525,7 @@ def write_tables(runs: list[RunOutput], out: Path) -> None:
 def make_figures(runs: list[RunOutput], study: Study, out: Path) -> dict[str, str]:
     """The PNG figures; returns name -> file."""
     from nbsdmpc.viz import convergence_plots as plots
-    scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents
-               and r.config.bargaining == study.rules[0]]
+    scaling = [r for r in runs if study.primary(r.config) and r.config.n_agents in study.agents]
     sens = sensitivity_runs(runs, study)
     made = {
         "iterations_histogram": plots.iterations_histogram({r.config.n_agents: r.steps for r in scaling},
@@ -533,8 +545,8 @@ def make_figures(runs: list[RunOutput], study: Study, out: Path) -> dict[str, st
 def sensitivity_runs(runs: list[RunOutput], study: Study) -> list[RunOutput]:
     """The baseline at N = sensitivity_agents, then the one-at-a-time changes."""
     n = study.sensitivity_agents
-    return ([r for r in runs if r.config.group == "scaling" and r.config.n_agents == n
-             and r.config.bargaining == study.rules[0]] + [r for r in runs if r.config.group != "scaling"])
+    return ([r for r in runs if study.primary(r.config) and r.config.n_agents == n]
+            + [r for r in runs if r.config.group != "scaling"])
 
 
 def setting(config: Config, study: Study) -> str:
