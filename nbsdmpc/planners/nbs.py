@@ -83,7 +83,7 @@ from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.ocp.local import LocalCosts, LocalProblem, LocalSolution
 from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.planners.fleet import Fleet, FleetPlanner, LocalSettings, pair_slots
-from nbsdmpc.planners.neighbourhood import Neighbourhoods
+from nbsdmpc.planners.neighbourhood import BlockSolution, Neighbourhoods
 from nbsdmpc.problem.reference import Reference
 from nbsdmpc.problem.scenario import Scenario
 
@@ -117,8 +117,7 @@ class BargainingSettings:
     bargaining: str = "nash"  # the rule: "nash" (toward the NBS) or "seed" (seed 003's sigma update)
     max_iterations: int = 10  # P_max
     tolerance: float = 1e-3  # epsilon, relative
-    mode: str = "jacobi"  # or "gauss-seidel" (one drone at a time), "colored" (non-neighbours together),
-    # "schwarz" (nash: each player's neighbourhood bargains jointly, neighbourhood.py)
+    mode: str = "jacobi"  # or "gauss-seidel" (one at a time), "colored" (non-neighbours together), "schwarz" (neighbourhoods jointly)
     relaxation: float = 0.5  # fraction of the way to each new solution (above 1, up to 2: over-relaxation, with ascent)
     sigma_update: str = "normalized"  # or "literal", "fixed"
     gain_floor: float = 1e-3  # gains d_i - Jhat_i below this count as this (logs, weights, sigma updates)
@@ -435,41 +434,55 @@ class NBSDMPC(FleetPlanner):
         problems = fleet.problems(k, states, u_prev, proposals, neighbors, 1 / sigma, False, biased=False)
         penalty = np.array([s.P for s in disagreement]) / sigma
         self.neighbourhoods.begin(problems, neighbors, d, penalty)
+        self._blocks_solved: dict[tuple, dict[int, LocalSolution]] = {}  # block -> the plans it was solved from
 
     def _schwarz_iteration(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                            neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution],
                            d: np.ndarray, solve_s: np.ndarray) -> tuple[np.ndarray, list[LocalSolution], int]:
         """One bargaining iteration of mode schwarz: every player's block, in index order, solved jointly from
-        the profile the last block left (neighbourhood.py); its plans are kept where every member's plan is
-        safe and the fleet's Nash log-product does not fall. The new proposals and plans, the failed solves."""
-        hoods, fleet, failed = self.neighbourhoods, self.fleet, 0
-        usable = np.array([s.success for s in plans], bool) & ~fleet.dropped
+        the profile the last block left (neighbourhood.py). A block none of whose inputs (the plans of A_c and
+        of their neighbours) changed since it was last solved is not solved again. The new proposals and
+        plans, the failed solves."""
+        hoods, failed = self.neighbourhoods, 0
+        usable = np.array([s.success for s in plans], bool) & ~self.fleet.dropped
         for c in np.flatnonzero(hoods.player & usable):
             block = self._block(c, proposals, usable)
-            if not usable[hoods.affected(block)].all():
+            affected = hoods.affected(block)
+            inputs = np.unique(np.concatenate([affected, *(neighbors[j] for j in affected)]))
+            seen = self._blocks_solved.get(tuple(block.tolist()))
+            if not usable[affected].all() or (seen is not None and all(plans[j] is seen[j] for j in inputs)):
                 continue
             sol = hoods.solve(block, np.array([s.states for s in plans]), np.array([s.inputs for s in plans]),
                               proposals[:, 1:], np.array([s.Jhat for s in plans]))
             solve_s[c] += sol.solve_time_s
-            if not sol.success:
-                failed += 1
-                continue
-            altitude = np.repeat(fleet.altitude[block], fleet.H + 1)
-            positions = fleet.model.positions(sol.states.reshape(-1, fleet.model.nx), altitude)
-            positions = positions.reshape(len(block), fleet.H + 1, 3)
-            if fleet.hard and not fleet.safe(block, positions).all():
-                continue
-            moved = [replace(plans[j], status="schwarz", states=sol.states[r], inputs=sol.inputs[r],
-                             positions=positions[r], J=np.nan, P=np.nan, Jhat=np.nan)  # costs: _joint's
-                     for r, j in enumerate(block)]
-            trial = list(plans)
-            for s in moved:
-                trial[s.agent] = s
-            new = self._proposals(proposals, moved)
-            trial = self._joint(k, states, u_prev, new, neighbors, sigma, trial, (proposals, plans))
-            if self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
-                proposals, plans = new, trial
+            failed += not sol.success
+            if sol.success:
+                proposals, plans = self._adopt(k, states, u_prev, proposals, neighbors, sigma, plans, d, block, sol)
+            self._blocks_solved[tuple(block.tolist())] = {j: plans[j] for j in inputs}
         return proposals, plans, failed
+
+    def _adopt(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
+               neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution], d: np.ndarray,
+               block: np.ndarray, sol: BlockSolution) -> tuple[np.ndarray, list[LocalSolution]]:
+        """The profile with the block's plans where every member's plan is safe and the fleet's Nash
+        log-product does not fall by them, else the profile as it was."""
+        fleet = self.fleet
+        altitude = np.repeat(fleet.altitude[block], fleet.H + 1)
+        positions = fleet.model.positions(sol.states.reshape(-1, fleet.model.nx), altitude)
+        positions = positions.reshape(len(block), fleet.H + 1, 3)
+        if fleet.hard and not fleet.safe(block, positions).all():
+            return proposals, plans
+        moved = [replace(plans[j], status="schwarz", states=sol.states[r], inputs=sol.inputs[r],
+                         positions=positions[r], J=np.nan, P=np.nan, Jhat=np.nan)  # costs: _joint's
+                 for r, j in enumerate(block)]
+        trial = list(plans)
+        for s in moved:
+            trial[s.agent] = s
+        new = self._proposals(proposals, moved)
+        trial = self._joint(k, states, u_prev, new, neighbors, sigma, trial, (proposals, plans))
+        if self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
+            return new, trial
+        return proposals, plans
 
     def _block(self, c: int, proposals: np.ndarray, usable: np.ndarray) -> np.ndarray:
         """schwarz: drone c and the usable drones whose proposals come within BLOCK_REACH x the penalty's reach
