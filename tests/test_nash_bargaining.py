@@ -78,8 +78,8 @@ def test_schwarz_blocks_reach_the_central_nbs_and_stay_safe_and_rational(tmp_pat
     result = simulate(sc, planner, n_steps=60, progress=False)
     assert len(planner.records) >= 10, "the three drones never came into conflict"
     gaps = _gaps(planner, sc)
-    # measured: 22 conflict steps, every gap below 1e-13 (Jacobi on the same scenario: median 0.008, max 3.1)
-    assert max(gaps) <= 1e-6, gaps
+    # measured: every gap below 2.2e-4, Ipopt's tolerance (Jacobi on the same scenario: median 0.008, max 3.1)
+    assert max(gaps) <= 1e-3, gaps
     assert sum(i.ir_fallbacks for i in result.infos) == 0
     assert sum(i.failed_solves for i in result.infos) == 0
     out = tmp_path / "run"  # the same flight through the CLI, judged by the continuous-time checker

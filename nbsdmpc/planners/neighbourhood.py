@@ -9,15 +9,18 @@ log-product after 10 iterations, docs/planners.md). Here the drones near drone c
          Jhat_j <= d_j for the drones of A_c that are not players,
 
 with A_c the drones whose costs the block's plans enter (the members and every drone with a member among
-its neighbours); every other plan is a parameter. One bargaining iteration solves the block of every
+its neighbours) and the players the drones whose penalty P_j / sigma at d is more than MEANINGFUL of d_j;
+every other plan is a parameter. The log is written with slacks s_j <= d_j - Jhat_j, s_j >= GAIN_FLOOR,
+started nearly feasible where d_j - Jhat_j is still 0 (at d). One bargaining iteration solves the block of every
 player in turn, each from the profile the last one left: a multiplicative overlapping Schwarz method
 (block Gauss-Seidel with overlapping blocks, Lions 1988) on the Nash log-product. Each block is the NBS
 of a neighbourhood game in which nobody is worse off than at d, and every member keeps its own planes, so
 the profile stays individually rational and safe by the same construction as a single drone's plan.
 
-The block NLP is an MX graph over the one drone's SX cost, constraint and track Functions (built once per
-planner), so building one costs a few tenths of a second; it is built once per step and solved again in
-later iterations with the rest of the fleet's plans and tracks as parameters.
+Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the plans of the
+drones of A_c outside the block, the tracks of their other neighbours), so one solver serves every block
+of the same structure (sizes, who is whose neighbour, who is a player) in every step of a run; in a ring
+or a knot the structures repeat, and a build (about 0.7 s expanded to SX) is paid once.
 """
 
 from __future__ import annotations
@@ -35,9 +38,12 @@ GAIN_FLOOR = 1e-9  # the slack s_j <= d_j - Jhat_j stays above this (as in nash.
 START_GAIN = 1e-6  # a player without gain starts its slack at this x max(1, |d_j|): nearly feasible
 MEANINGFUL = 1e-6  # a player's penalty P_j / sigma at d above this x max(1, |d_j|): else it can gain next to
 # nothing, and requiring it to gain makes the NLP hang on round-off; it may not lose either
-MAX_ITER = 200
-OPTIONS = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": MAX_ITER,
-           "ipopt.tol": 1e-8, "ipopt.mu_strategy": "adaptive"}
+LOSS_TOL = 1e-6  # a non-player's Jhat_j may exceed d_j by this x max(1, |d_j|) (as in nash.py)
+# Ipopt from a warm start: a small monotone barrier keeps it near the start (measured on the knot of
+# antipodal_circle N = 20, step 104, 80 block solves: 50 iterations a solve with the adaptive barrier and
+# tol 1e-8, 24 with these; the step 116 s -> 43 s, the gap to the NBS 2e-6 -> 5e-5); expanded to SX
+OPTIONS = {"print_time": False, "expand": True, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
+           "ipopt.tol": 1e-6, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-5}
 
 
 @dataclass(frozen=True)
@@ -66,18 +72,17 @@ class Neighbourhoods:
         self.track = ca.Function("track", [w, altitude],
                                  [ca.vertcat(*[model.sym_position(X[:, h], altitude) for h in range(1, self.H + 1)])])
         sizes = form.params.sizes
-        self.slots = sum(sizes[k] for k in ("x0", "u_prev", "altitude", "p_ref"))  # where the neighbour tracks start
+        self.offset = dict(zip(sizes, np.cumsum([0, *sizes.values()])))  # where each part of p starts
+        self.slots = self.offset["nbr"]  # the neighbour tracks
+        self._solvers: dict[tuple, ca.Function] = {}  # one per block structure (`_structure`), for the whole run
 
     def begin(self, problems: list[LocalProblem], neighbors: list[np.ndarray], d: np.ndarray,
               penalty: np.ndarray) -> None:
         """A step's game: every drone's problem (its parameters: references, masks, planes, box), its neighbour
         slots, the disagreement costs d and penalties P_j / sigma at d, which make the players."""
-        self.numeric = [ca.DM(self.form.params.pack(p)) for p in problems]
-        self.altitude = np.array([p.altitude for p in problems])
-        self.sigma_inv = np.array([p.sigma_inv for p in problems])
+        self.numeric = np.array([self.form.params.pack(p) for p in problems])
         self.neighbors, self.d = neighbors, d
         self.player = penalty > MEANINGFUL * np.maximum(1.0, np.abs(d))
-        self._built: dict[tuple, tuple] = {}
 
     def affected(self, block: np.ndarray) -> np.ndarray:
         """A_c: the members and every drone that has a member among its neighbours."""
@@ -89,59 +94,68 @@ class Neighbourhoods:
               jhat: np.ndarray) -> BlockSolution:
         """The block's NBS from the profile (N, H+1, nx) states, (N, H, nu) inputs whose (N, H, 3) positions
         at h = 1..H are `tracks` and costs `jhat`."""
-        key = tuple(block.tolist())
-        if key not in self._built:
-            self._built[key] = self._build(block)
-        solver, outside, only_tracks, players, bounds = self._built[key]
+        key, (order, only_tracks) = self._structure(block)
+        if key not in self._solvers:
+            self._solvers[key] = self._build(key)
+        solver, b = self._solvers[key], len(block)
+        players = order[np.array(key[4], bool)]
+        others = order[~np.array(key[4], bool)]
         w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
-        gain = self.d[players] - jhat[players]
-        s0 = np.maximum(gain, START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
-        p = np.concatenate([w[outside].ravel(), tracks[only_tracks].ravel(), np.zeros(1)])
+        s0 = np.maximum(self.d[players] - jhat[players], START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
+        p = np.concatenate([self.numeric[order].ravel(), self.d[order], w[order[b:]].ravel(),
+                            tracks[only_tracks].ravel()])
         start = time.perf_counter()
-        sol = solver(x0=np.concatenate([w[block].ravel(), s0]), p=p, **bounds)
+        sol = solver(x0=np.concatenate([w[block].ravel(), s0]), p=p,
+                     lbx=np.concatenate([np.tile(self.form.lbw, b), np.full(len(players), GAIN_FLOOR)]),
+                     ubx=np.concatenate([np.tile(self.form.ubw, b), np.full(len(players), np.inf)]),
+                     lbg=np.concatenate([np.tile(self.form.lbg, b), np.full(len(order), -np.inf)]),
+                     ubg=np.concatenate([np.tile(self.form.ubg, b), np.zeros(len(players)),
+                                         LOSS_TOL * np.maximum(1.0, np.abs(self.d[others]))]))
         elapsed = time.perf_counter() - start
         status = str(solver.stats().get("return_status", "unknown"))
-        x = np.asarray(sol["x"]).ravel()[: len(block) * self.nw].reshape(len(block), self.nw)
+        x = np.asarray(sol["x"]).ravel()[: b * self.nw].reshape(b, self.nw)
         cut = self.nx * (self.H + 1)
         success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
-        return BlockSolution(success, status, x[:, :cut].reshape(len(block), self.H + 1, self.nx),
-                             x[:, cut:].reshape(len(block), self.H, self.nu), elapsed)
+        return BlockSolution(success, status, x[:, :cut].reshape(b, self.H + 1, self.nx),
+                             x[:, cut:].reshape(b, self.H, self.nu), elapsed)
 
-    def _build(self, block: np.ndarray) -> tuple:
-        """The block NLP (module docstring): its solver, the drones whose plans (outside A_c's members) and
-        tracks (neighbours of A_c only) are parameters, its players and its bounds."""
+    def _structure(self, block: np.ndarray) -> tuple[tuple, tuple[np.ndarray, list[int]]]:
+        """What the block NLP depends on beyond numbers, as a key of solvers shared by all blocks and steps
+        alike: the members, the other drones of A_c, the drones whose tracks only enter, whom each slot of
+        each drone of A_c refers to, who is a player. Also A_c in the NLP's order and the track-only drones."""
         members = block.tolist()
-        affected = self.affected(block).tolist()
-        outside = [j for j in affected if j not in members]
-        only_tracks = sorted({m for j in affected for m in self.neighbors[j].tolist()} - set(affected))
-        W = [ca.MX.sym(f"w{j}", self.nw) for j in members]
-        Wo = ca.MX.sym("w_outside", self.nw * len(outside))
-        T = ca.MX.sym("tracks", 3 * self.H * len(only_tracks))
-        pad = ca.MX.sym("pad")  # keeps p non-empty
-        own = dict(zip(members, W))
-        own.update({j: Wo[r * self.nw:(r + 1) * self.nw] for r, j in enumerate(outside)})
-        track = {j: self.track(own[j], self.altitude[j]) for j in own}
-        track.update({j: T[r * 3 * self.H:(r + 1) * 3 * self.H] for r, j in enumerate(only_tracks)})
-        width = 3 * self.H
-        jhat = {}
-        for j in affected:
-            num = self.numeric[j]
-            slots = [track[m] for m in self.neighbors[j].tolist()]
-            slots += [ca.MX.zeros(width)] * (self.M - len(slots))
-            p = ca.vertcat(num[: self.slots], *slots, num[self.slots + width * self.M:])
-            J, P = self.costs(own[j], p)
-            jhat[j] = J + self.sigma_inv[j] * P
-        players = [j for j in affected if self.player[j]]
-        others = [j for j in affected if not self.player[j]]
-        s = ca.MX.sym("s", len(players))
-        g = [self.path(W[r], self.numeric[j]) for r, j in enumerate(members)]
-        g.append(s - ca.vertcat(*[self.d[j] - jhat[j] for j in players]))  # s_j <= d_j - Jhat_j
-        g += [jhat[j] - self.d[j] for j in others]
-        nlp = {"x": ca.vertcat(*W, s), "p": ca.vertcat(Wo, T, pad), "f": -ca.sum1(ca.log(s)), "g": ca.vertcat(*g)}
-        solver = ca.nlpsol("neighbourhood_nbs", "ipopt", nlp, OPTIONS)
-        b, tol = len(members), 1e-6 * np.maximum(1.0, np.abs(self.d[others]))
-        bounds = dict(lbx=np.concatenate([np.tile(self.form.lbw, b), np.full(len(players), GAIN_FLOOR)]),
-                      ubx=np.concatenate([np.tile(self.form.ubw, b), np.full(len(players), np.inf)]),
-                      lbg=np.concatenate([np.tile(self.form.lbg, b), np.full(len(players) + len(others), -np.inf)]),
-                      ubg=np.concatenate([np.tile(self.form.ubg, b), np.zeros(len(players)), tol]))
-        return solver, outside, only_tracks, np.array(players, int), bounds
+        outside = [j for j in self.affected(block).tolist() if j not in members]
+        order = members + outside
+        only_tracks = sorted({m for j in order for m in self.neighbors[j].tolist()} - set(order))
+        local = {j: r for r, j in enumerate(order + only_tracks)}
+        slots = tuple(tuple(local[m] for m in self.neighbors[j].tolist()) for j in order)
+        players = tuple(bool(self.player[j]) for j in order)
+        return (len(members), len(outside), len(only_tracks), slots, players), (np.array(order), only_tracks)
+
+    def _build(self, key: tuple) -> ca.Function:
+        """The block NLP (module docstring) of a structure: decision the members' plans and the players'
+        slacks; parameters the problems' numbers and d of A_c, the other drones of A_c's plans and the
+        track-only drones' tracks."""
+        b, n_out, n_tracks, slots, player = key
+        n, size, width = b + n_out, self.form.params.vector.shape[0], 3 * self.H
+        W = ca.SX.sym("w", self.nw, b)
+        numbers, d = ca.SX.sym("p", size, n), ca.SX.sym("d", n)
+        Wo, T = ca.SX.sym("w_outside", self.nw, n_out), ca.SX.sym("tracks", width, n_tracks)
+        own = [W[:, r] for r in range(b)] + [Wo[:, r] for r in range(n_out)]
+        track = [self.track(own[q], numbers[self.offset["altitude"], q]) for q in range(n)]
+        track += [T[:, r] for r in range(n_tracks)]
+        jhat = []
+        for q in range(n):
+            p = numbers[:, q]
+            nbr = [track[r] for r in slots[q]] + [ca.SX.zeros(width)] * (self.M - len(slots[q]))
+            p = ca.vertcat(p[: self.slots], *nbr, p[self.slots + width * self.M:])
+            J, P = self.costs(own[q], p)
+            jhat.append(J + numbers[self.offset["sigma_inv"], q] * P)
+        players = [q for q in range(n) if player[q]]
+        s = ca.SX.sym("s", len(players))
+        g = [self.path(W[:, r], numbers[:, r]) for r in range(b)]
+        g.append(s - ca.vertcat(*[d[q] - jhat[q] for q in players]))  # s_j <= d_j - Jhat_j
+        g += [jhat[q] - d[q] for q in range(n) if not player[q]]
+        nlp = {"x": ca.vertcat(ca.vec(W), s), "p": ca.vertcat(ca.vec(numbers), d, ca.vec(Wo), ca.vec(T)),
+               "f": -ca.sum1(ca.log(s)), "g": ca.vertcat(*g)}
+        return ca.nlpsol("neighbourhood_nbs", "ipopt", nlp, OPTIONS)
