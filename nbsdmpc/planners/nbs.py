@@ -22,7 +22,9 @@ Per control step k:
      Both rules: every drone solves against its neighbours' proposals of iteration p - 1 (Jacobi;
      Gauss-Seidel: in index order, each against the latest proposals; colored: Gauss-Seidel over the
      classes of a greedy colouring of the graph of neighbours whose proposals come within the penalty's
-     reach, the drones of a class, no two of them adjacent, at once). Each proposal moves `relaxation`
+     reach, the drones of a class, no two of them adjacent, at once; nash rule, schwarz: instead of best
+     responses, the block of every player, the drones near it, bargains jointly, neighbourhood.py, block after
+     block, each kept where the fleet's Nash product does not fall). Each proposal moves `relaxation`
      of the way from the previous one to the new solution (inputs blended, flown through the model):
      plain Jacobi (relaxation = 1) oscillates with period 2 when drones dodge each other; with `ascent`,
      relaxation in (1, 2] over-relaxes (successive over-relaxation: past the new solution, each extrapolated
