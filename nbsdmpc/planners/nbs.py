@@ -466,8 +466,9 @@ class NBSDMPC(FleetPlanner):
     def _adopt(self, k: int, states: np.ndarray, u_prev: np.ndarray, proposals: np.ndarray,
                neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution], d: np.ndarray,
                block: np.ndarray, sol: BlockSolution) -> tuple[np.ndarray, list[LocalSolution]]:
-        """The profile with the block's plans where every member's plan is safe and the fleet's Nash
-        log-product does not fall by them, else the profile as it was."""
+        """The profile with the block's plans where every member's plan is safe, nobody is newly worse off than
+        d (beyond round-off, as `_rational` judges: the NLP holds that within Ipopt's tolerance) and the
+        fleet's Nash log-product does not fall by them, else the profile as it was."""
         fleet = self.fleet
         altitude = np.repeat(fleet.altitude[block], fleet.H + 1)
         positions = fleet.model.positions(sol.states.reshape(-1, fleet.model.nx), altitude)
@@ -482,7 +483,10 @@ class NBSDMPC(FleetPlanner):
             trial[s.agent] = s
         new = self._proposals(proposals, moved)
         trial = self._joint(k, states, u_prev, new, neighbors, sigma, trial, (proposals, plans))
-        if self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
+        slack = IR_TOL * np.maximum(1.0, np.abs(d))
+        loses = np.array([s.Jhat for s in trial]) > d + slack
+        lost = np.array([s.Jhat for s in plans]) > d + slack
+        if not (loses & ~lost).any() and self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
             return new, trial
         return proposals, plans
 

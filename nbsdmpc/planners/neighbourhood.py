@@ -38,7 +38,6 @@ GAIN_FLOOR = 1e-9  # the slack s_j <= d_j - Jhat_j stays above this (as in nash.
 START_GAIN = 1e-6  # a player without gain starts its slack at this x max(1, |d_j|): nearly feasible
 MEANINGFUL = 1e-6  # a player's penalty P_j / sigma at d above this x max(1, |d_j|): else it can gain next to
 # nothing, and requiring it to gain makes the NLP hang on round-off; it may not lose either
-LOSS_TOL = 1e-6  # a non-player's Jhat_j may exceed d_j by this x max(1, |d_j|) (as in nash.py)
 # Ipopt from a warm start: a small monotone barrier keeps it near the start (measured on the knot of
 # antipodal_circle N = 20, step 104, 80 block solves: 50 iterations a solve with the adaptive barrier and
 # tol 1e-8, 24 with these; the step 116 s -> 43 s, the gap to the NBS 2e-6 -> 5e-5); expanded to SX
@@ -99,7 +98,6 @@ class Neighbourhoods:
             self._solvers[key] = self._build(key)
         solver, b = self._solvers[key], len(block)
         players = order[np.array(key[4], bool)]
-        others = order[~np.array(key[4], bool)]
         w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
         s0 = np.maximum(self.d[players] - jhat[players], START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
         p = np.concatenate([self.numeric[order].ravel(), self.d[order], w[order[b:]].ravel(),
@@ -109,8 +107,7 @@ class Neighbourhoods:
                      lbx=np.concatenate([np.tile(self.form.lbw, b), np.full(len(players), GAIN_FLOOR)]),
                      ubx=np.concatenate([np.tile(self.form.ubw, b), np.full(len(players), np.inf)]),
                      lbg=np.concatenate([np.tile(self.form.lbg, b), np.full(len(order), -np.inf)]),
-                     ubg=np.concatenate([np.tile(self.form.ubg, b), np.zeros(len(players)),
-                                         LOSS_TOL * np.maximum(1.0, np.abs(self.d[others]))]))
+                     ubg=np.concatenate([np.tile(self.form.ubg, b), np.zeros(len(order))]))
         elapsed = time.perf_counter() - start
         status = str(solver.stats().get("return_status", "unknown"))
         x = np.asarray(sol["x"]).ravel()[: b * self.nw].reshape(b, self.nw)
