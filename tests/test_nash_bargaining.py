@@ -15,7 +15,7 @@ from nbsdmpc.problem import reference, scenario
 from nbsdmpc.sim.closed_loop import simulate
 from nbsdmpc.studies.convergence import RecordingNBS
 
-from .conftest import write
+from .conftest import double_integrator_header, write
 from .test_bargaining import CROSSING
 from .test_convergence import THREE
 
@@ -85,6 +85,38 @@ def test_schwarz_blocks_reach_the_central_nbs_and_stay_safe_and_rational(tmp_pat
     out = tmp_path / "run"  # the same flight through the CLI, judged by the continuous-time checker
     main(["run", str(write(tmp_path, THREE + 'mode = "schwarz"\n')), "--planner", "nbs", "--out", str(out)])
     assert check_run(out).ok
+
+
+DI3 = double_integrator_header("di3", 8.0) + """\
+[agents]
+count = 3
+start = { pattern = "points", positions = [[-1.5, 0.0, 1.5], [0.75, 1.3, 1.5], [0.75, -1.3, 1.5]] }
+
+[[show]]
+at = 0.0
+formation = { pattern = "points", positions = [[1.5, 0.0, 1.5], [-0.75, -1.3, 1.5], [-0.75, 1.3, 1.5]] }
+profile = "step"
+
+[assignment]
+method = "fixed"
+
+[planner.nbs]
+workers = 1
+"""  # three double integrators swap places through the middle of a 4 m box
+
+
+def test_schwarz_blocks_reach_the_central_nbs_on_the_double_integrator(tmp_path):
+    """The block NLP is model-agnostic: on three swapping double integrators it also lands on the NBS."""
+    sc = scenario.load(write(tmp_path, DI3, "di3.toml"))
+    planner = RecordingNBS(True, workers=1, mode="schwarz")
+    result = simulate(sc, planner, n_steps=40, progress=False)
+    gaps = _gaps(planner, sc)
+    assert len(gaps) >= 3, "the three drones had nothing to bargain for"
+    # measured: median 1.6e-4, max 0.052 over 4 steps (Jacobi on the same flight: median 0.117, max 0.49)
+    assert np.median(gaps) <= 0.01 and max(gaps) <= 0.1, gaps
+    assert sum(i.ir_fallbacks for i in result.infos) == 0
+    assert sum(i.failed_solves for i in result.infos) == 0
+    assert result.safety.ok  # the continuous-time checker
 
 
 def test_fallback_makes_every_outcome_individually_rational(tmp_path):
