@@ -119,6 +119,21 @@ def test_schwarz_blocks_reach_the_central_nbs_on_the_double_integrator(tmp_path)
     assert result.safety.ok  # the continuous-time checker
 
 
+def test_dropping_block_solvers_changes_nothing_but_memory(monkeypatch):
+    """The block solvers are a cache: keeping only the last one used flies the same trajectory bit for bit
+    (crossing_flows N = 6 meets two block structures in 120 steps)."""
+    from nbsdmpc.planners import neighbourhood
+    sc = scenario.load("crossing_flows", n_agents=6)
+    planner = NBSDMPC(workers=1, mode="schwarz")
+    kept = simulate(sc, planner, n_steps=120, progress=False)
+    assert len(planner.neighbourhoods._solvers) >= 2, "one structure: nothing would be dropped"
+    monkeypatch.setattr(neighbourhood, "SOLVERS_KEPT", 1)
+    planner = NBSDMPC(workers=1, mode="schwarz")
+    dropped = simulate(sc, planner, n_steps=120, progress=False)
+    assert len(planner.neighbourhoods._solvers) == 1
+    np.testing.assert_array_equal(kept.inputs, dropped.inputs)
+
+
 def test_fallback_makes_every_outcome_individually_rational(tmp_path):
     """Plain Jacobi (relaxation 1) overshoots where four drones cross: players that would lose fly their
     disagreement plans (and pull their neighbours back while they still lose), so none loses."""

@@ -26,6 +26,7 @@ or a knot the structures repeat, and a build (about 0.7 s expanded to SX) is pai
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import casadi as ca
@@ -41,6 +42,9 @@ MEANINGFUL = 1e-6  # a player's penalty P_j / sigma at d above this x max(1, |d_
 # Ipopt from a warm start: a small monotone barrier keeps it near the start (measured on the knot of
 # antipodal_circle N = 20, step 104, 80 block solves: 50 iterations a solve with the adaptive barrier and
 # tol 1e-8, 24 with these; the step 116 s -> 43 s, the gap to the NBS 2e-6 -> 5e-5); expanded to SX
+# block solvers kept (least recently used dropped): a run meets thousands of structures (crossing_flows
+# N = 20, 200 steps, all kept: killed for memory at 17 GB), a step reuses a few dozen
+SOLVERS_KEPT = 64
 OPTIONS = {"print_time": False, "expand": True, "ipopt.print_level": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
            "ipopt.tol": 1e-6, "ipopt.mu_strategy": "monotone", "ipopt.mu_init": 1e-5}
 
@@ -73,7 +77,7 @@ class Neighbourhoods:
         sizes = form.params.sizes
         self.offset = dict(zip(sizes, np.cumsum([0, *sizes.values()])))  # where each part of p starts
         self.slots = self.offset["nbr"]  # the neighbour tracks
-        self._solvers: dict[tuple, ca.Function] = {}  # one per block structure (`_structure`), for the whole run
+        self._solvers: OrderedDict[tuple, ca.Function] = OrderedDict()  # per block structure, least recently used last
 
     def begin(self, problems: list[LocalProblem], neighbors: list[np.ndarray], d: np.ndarray,
               penalty: np.ndarray) -> None:
@@ -94,9 +98,7 @@ class Neighbourhoods:
         """The block's NBS from the profile (N, H+1, nx) states, (N, H, nu) inputs whose (N, H, 3) positions
         at h = 1..H are `tracks` and costs `jhat`."""
         key, (order, only_tracks) = self._structure(block)
-        if key not in self._solvers:
-            self._solvers[key] = self._build(key)
-        solver, b = self._solvers[key], len(block)
+        solver, b = self._solver(key), len(block)
         players = order[np.array(key[4], bool)]
         w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
         s0 = np.maximum(self.d[players] - jhat[players], START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
@@ -115,6 +117,16 @@ class Neighbourhoods:
         success = status in SUCCESS_STATUSES and bool(np.all(np.isfinite(x)))
         return BlockSolution(success, status, x[:, :cut].reshape(b, self.H + 1, self.nx),
                              x[:, cut:].reshape(b, self.H, self.nu), elapsed)
+
+    def _solver(self, key: tuple) -> ca.Function:
+        """The block solver of a structure: built on first use, kept while among the SOLVERS_KEPT last used."""
+        if key in self._solvers:
+            self._solvers.move_to_end(key)
+        else:
+            self._solvers[key] = self._build(key)
+            if len(self._solvers) > SOLVERS_KEPT:
+                self._solvers.popitem(last=False)
+        return self._solvers[key]
 
     def _structure(self, block: np.ndarray) -> tuple[tuple, tuple[np.ndarray, list[int]]]:
         """What the block NLP depends on beyond numbers, as a key of solvers shared by all blocks and steps
