@@ -180,6 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--rules", type=_list(_rule), default="nash,seed", help="bargaining rules of the scaling runs")
     conv.add_argument("--scaling-modes", type=_list(_mode), default=(),
                       help="modes of the scaling runs, e.g. jacobi,schwarz (default: the scenario's; schwarz: nash rule only)")
+    conv.add_argument("--modes-max-agents", type=_integer(2),
+                      help="largest N of the scaling runs in the modes after the first of --scaling-modes (default: every N)")
     conv.add_argument("--scaled", action="store_true",
                       help="grow the show with N at constant slot spacing (N-scaling at constant density)")
     conv.add_argument("--optimality-max-agents", type=_integer(2), default=10,
@@ -327,7 +329,7 @@ def cmd_convergence(args) -> int:
         scenario=args.scenario, agents=agents, sigmas=args.sigma, tolerances=args.tolerance,
         max_iterations=args.max_iterations, modes=args.mode, steps=min(args.steps, sc.n_steps),
         sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed, rules=args.rules,
-        scaling_modes=args.scaling_modes,
+        scaling_modes=args.scaling_modes, modes_max_agents=args.modes_max_agents,
         optimality_max_agents=args.optimality_max_agents, optimality_samples=args.optimality_samples,
         scaled=args.scaled, workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
     with _stoppable(signal.SIGTERM):

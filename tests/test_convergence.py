@@ -167,3 +167,6 @@ def test_scaling_modes_give_a_run_per_rule_and_mode_but_no_seed_rule_schwarz():
     assert [study.primary(c) for c in configs] == [True, True, False, False, False, False]
     assert configs[2].rule == "nash (schwarz blocks)" and len({c.label for c in configs}) == 6
     assert [c.mode for c in replace(study, scaling_modes=()).scaling_configs()] == ["jacobi"] * 4  # the scenario's
+    capped = replace(study, modes_max_agents=3).scaling_configs()  # the second mode up to N = 3, the first at all N
+    assert [(c.bargaining, c.mode, c.n_agents) for c in capped] == [
+        ("nash", "jacobi", 3), ("nash", "jacobi", 6), ("nash", "schwarz", 3), ("seed", "jacobi", 3), ("seed", "jacobi", 6)]

@@ -95,6 +95,7 @@ class Study:
     optimality_samples: int = 20  # sampled conflict steps compared with the centralized NBS (5 are one draw)
     rules: tuple[str, ...] = ("nash", "seed")  # bargaining rules of the scaling runs
     scaling_modes: tuple[str, ...] = ()  # modes of the scaling runs (empty: the scenario's); schwarz: nash only
+    modes_max_agents: int | None = None  # largest N of the scaling runs in the modes after the first (None: all)
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
     command: str = ""
@@ -115,12 +116,13 @@ class Study:
 
     def scaling_configs(self) -> list[Config]:
         """The scenario's own settings at every N of `agents`, once per rule of `rules` and mode of
-        `scaling_modes` (the seed rule has no schwarz mode)."""
+        `scaling_modes` (the seed rule has no schwarz mode; the modes after the first up to `modes_max_agents`)."""
         out = []
         for rule in self.rules:
-            for mode in self.scaling_modes or (None,):
+            for i, mode in enumerate(self.scaling_modes or (None,)):
+                sizes = [n for n in self.agents if i == 0 or self.modes_max_agents is None or n <= self.modes_max_agents]
                 out += [replace(self.baseline(n), bargaining=rule, **({} if mode is None else {"mode": mode}))
-                        for n in self.agents if not (mode == "schwarz" and rule != "nash")]
+                        for n in sizes if not (mode == "schwarz" and rule != "nash")]
         return out
 
     def primary(self, config: Config) -> bool:
