@@ -111,21 +111,23 @@ class Forking(NBSDMPC):
         for name, out in outs.items():
             self.rows.append(dict(step=k, variant=name, players=len(B), gap=reference - mine[name],
                                   iterations=out["iterations"], fallbacks=out["fallbacks"], time_s=out["time"]))
-        print(k, len(B), {n: (round(reference - v, 3), outs[n]["iterations"], outs[n]["fallbacks"])
-                          for n, v in mine.items()}, flush=True)
+        print(k, len(B), {n: (round(reference - v, 3), outs[n]["iterations"], outs[n]["fallbacks"],
+                              f"{outs[n]['time']:.1f} s") for n, v in mine.items()}, flush=True)
 
 
 def summary(rows: list[dict], names: list[str]) -> list[str]:
-    """Per variant: steps compared, gap median / p90, steps within 0.1, infinite gaps, iterations median."""
+    """Per variant: steps compared, gap median / p90, steps within 0.1, infinite gaps, iterations and step
+    time median."""
     out = []
     for name in names:
         gap = np.array([r["gap"] for r in rows if r["variant"] == name])
         if not len(gap):
             continue
         its = [r["iterations"] for r in rows if r["variant"] == name]
+        times = [r["time_s"] for r in rows if r["variant"] == name]
         out.append(f"{name}: {len(gap)} steps, gap median {np.median(gap):.3g}, p90 {np.percentile(gap, 90):.3g}, "
                    f"<= 0.1 in {int((gap <= 0.1).sum())}, infinite in {int(np.isinf(gap).sum())}, "
-                   f"iterations median {np.median(its):g}")
+                   f"iterations median {np.median(its):g}, step time median {np.median(times):.3g} s")
     return out
 
 
