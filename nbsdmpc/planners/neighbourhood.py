@@ -20,7 +20,8 @@ the profile stays individually rational and safe by the same construction as a s
 Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the plans of the
 drones of A_c outside the block, the tracks of their other neighbours), so one solver serves every block
 of the same structure (sizes, who is whose neighbour, who is a player) in every step of a run; in a ring
-or a knot the structures repeat, and a build (about 0.7 s expanded to SX) is paid once.
+or a knot the structures repeat, and a build (about 0.7 s expanded to SX) is paid once while the solver is
+among the SOLVERS_KEPT last used.
 """
 
 from __future__ import annotations
