@@ -467,7 +467,7 @@ class NBSDMPC(FleetPlanner):
                neighbors: list[np.ndarray], sigma: np.ndarray, plans: list[LocalSolution], d: np.ndarray,
                block: np.ndarray, sol: BlockSolution) -> tuple[np.ndarray, list[LocalSolution]]:
         """The profile with the block's plans where every member's plan is safe, nobody is newly worse off than
-        d (beyond round-off, as `_rational` judges: the NLP holds that within Ipopt's tolerance) and the
+        d (`_losers`: the NLP holds Jhat <= d only within Ipopt's tolerance) and the
         fleet's Nash log-product does not fall by them, else the profile as it was."""
         fleet = self.fleet
         altitude = np.repeat(fleet.altitude[block], fleet.H + 1)
@@ -483,10 +483,8 @@ class NBSDMPC(FleetPlanner):
             trial[s.agent] = s
         new = self._proposals(proposals, moved)
         trial = self._joint(k, states, u_prev, new, neighbors, sigma, trial, (proposals, plans))
-        slack = IR_TOL * np.maximum(1.0, np.abs(d))
-        loses = np.array([s.Jhat for s in trial]) > d + slack
-        lost = np.array([s.Jhat for s in plans]) > d + slack
-        if not (loses & ~lost).any() and self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
+        newly = self._losers(np.array([s.Jhat for s in trial]), d) & ~self._losers(np.array([s.Jhat for s in plans]), d)
+        if not newly.any() and self._log_gains(d, trial).sum() >= self._log_gains(d, plans).sum():
             return new, trial
         return proposals, plans
 
@@ -508,9 +506,8 @@ class NBSDMPC(FleetPlanner):
         changed) takes its neighbours back too, until nobody loses (at worst everyone flies the
         disagreement profile, where Jhat = d exactly). The plans and who fell back."""
         evaluated, plans, back = list(plans), list(plans), np.zeros(len(plans), bool)
-        slack = IR_TOL * np.maximum(1.0, np.abs(d))
         while True:
-            lose = np.array([s.Jhat for s in plans]) > d + slack
+            lose = self._losers(np.array([s.Jhat for s in plans]), d)
             new = lose & ~back
             for i in np.flatnonzero(lose & back):
                 new[neighbors[i]] = True
@@ -637,6 +634,11 @@ class NBSDMPC(FleetPlanner):
     def _rational_profile(jhat: np.ndarray, d: np.ndarray) -> bool:
         """Whether no drone's Jhat_i exceeds d_i (by more than round-off, as `_rational` judges)."""
         return bool(np.all(jhat <= d + IR_TOL * np.maximum(1.0, np.abs(d))))
+
+    @staticmethod
+    def _losers(jhat: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Who is worse off than its disagreement point: Jhat_i > d_i beyond round-off (IR_TOL relative)."""
+        return jhat > d + IR_TOL * np.maximum(1.0, np.abs(d))
 
     def _converged(self, jhat: np.ndarray, previous: np.ndarray, d: np.ndarray | None) -> bool:
         """max_i |Jhat_i^p - Jhat_i^(p-1)| <= tolerance x scale_i: the seed rule's scale is max(1, |Jhat_i^(p-1)|);
