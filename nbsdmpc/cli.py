@@ -191,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     conv.add_argument("--out", type=Path, help="report directory (default reports/convergence_<scenario>)")
     conv.add_argument("--seed", type=_seed, help="override the scenario's seed")
     conv.add_argument("--workers", type=_integer(0), default=0, help="runs at once (0 = one per core)")
+    conv.add_argument("--checkpoint-every", type=_seconds, default=300.0,
+                      help="seconds between checkpoints of each flight in OUT/checkpoints/, where finished runs wait "
+                           "too: the same study started again resumes them (default 300; 0: none)")
 
     check = sub.add_parser("check", help="independent continuous-time safety check of a run directory")
     check.add_argument("run_dir", type=Path)
@@ -331,7 +334,8 @@ def cmd_convergence(args) -> int:
         sensitivity_agents=args.sensitivity_agents, samples=args.samples, seed=args.seed, rules=args.rules,
         scaling_modes=args.scaling_modes, modes_max_agents=args.modes_max_agents,
         optimality_max_agents=args.optimality_max_agents, optimality_samples=args.optimality_samples,
-        scaled=args.scaled, workers=args.workers, command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
+        scaled=args.scaled, workers=args.workers, checkpoint_every_s=args.checkpoint_every,
+        command="nbsdmpc " + " ".join(sys.argv[1:]) if sys.argv[1:2] == ["convergence"] else "")
     with _stoppable(signal.SIGTERM):
         result = convergence.run(study, out)
     print(f"wrote {out}/convergence.md ({result['wall_s'] / 60:.1f} min)")

@@ -20,7 +20,7 @@ DROPOUT = SHOW + "\n[faults]\nreassign = true\ndropout = [{ agent = 1, at = 0.3 
 CASES = [  # (planner, options, scenario text)
     ("nbs", {}, THREE), ("nbs", {"bargaining": "seed", "sigma_update": "fixed"}, THREE),
     ("nbs", {"solver": "ipopt"}, THREE), ("nbs", {"codegen": "on"}, THREE), ("nbs", {"workers": 2}, THREE),
-    ("nbs", {"collision": "penalty"}, WINDY), ("nbs", {}, DROPOUT),
+    ("nbs", {"collision": "penalty"}, WINDY), ("nbs", {}, DROPOUT), ("nbs", {"mode": "schwarz"}, THREE),
     ("decentral", {}, THREE), ("central", {"warm_duals": True}, THREE),
     ("qp-dmpc", {}, TINY_DI), ("qp-dmpc-hard", {}, TINY_DI), ("bvc", {}, TINY_DI), ("scp", {}, TINY_DI),
     ("dec-scp", {}, TINY_DI),

@@ -4,13 +4,14 @@ import csv
 from dataclasses import replace
 
 import numpy as np
+import pytest
 
 from nbsdmpc.cli import main
 from nbsdmpc.planners import nash
 from nbsdmpc.problem import scenario
 from nbsdmpc.sim.closed_loop import simulate
 from nbsdmpc.studies import convergence
-from nbsdmpc.studies.convergence import RecordingNBS, pick_sensitivity_agents
+from nbsdmpc.studies.convergence import RecordingNBS, pick_sensitivity_agents, records
 
 from .conftest import TINY_UNICYCLE, write
 
@@ -73,11 +74,11 @@ def test_study_end_to_end_on_tiny_scenario(tmp_path):
 def test_central_nbs_is_individually_rational_on_three_drones(tmp_path):
     sc = scenario.load(write(tmp_path, THREE))
     planner = RecordingNBS(True, workers=1)
-    simulate(sc, planner, n_steps=40, progress=False)
-    assert planner.records, "the three drones never came into conflict"
-    rec = planner.records[len(planner.records) // 2]
+    recorded = records(simulate(sc, planner, n_steps=40, progress=False))
+    assert recorded, "the three drones never came into conflict"
+    rec = recorded[len(recorded) // 2]
     model, sigma_inv = sc.make_model(), 1 / planner.settings.sigma
-    costs = nash.JointCosts(model, planner.shape, rec.problems, rec.profiles.neighbors)
+    costs = nash.JointCosts(model, rec.shape, rec.problems, rec.profiles.neighbors)
     dis = rec.profiles.disagreement
     Jd, Pd = costs(np.array([s.states for s in dis]), np.array([s.inputs for s in dis]))
     d = Jd + sigma_inv * Pd
@@ -170,3 +171,35 @@ def test_scaling_modes_give_a_run_per_rule_and_mode_but_no_seed_rule_schwarz():
     capped = replace(study, modes_max_agents=3).scaling_configs()  # the second mode up to N = 3, the first at all N
     assert [(c.bargaining, c.mode, c.n_agents) for c in capped] == [
         ("nash", "jacobi", 3), ("nash", "jacobi", 6), ("nash", "schwarz", 3), ("seed", "jacobi", 3), ("seed", "jacobi", 6)]
+
+
+def test_a_stopped_study_resumes_its_flight_and_keeps_its_finished_runs(tmp_path, monkeypatch):
+    from .test_checkpoint import _stop_after
+
+    path = write(tmp_path, THREE)
+    study = convergence.Study(scenario=str(path), agents=(3,), sigmas=(), tolerances=(), max_iterations=(),
+                              modes=(), steps=40, sensitivity_agents=3, optimality_max_agents=3,
+                              optimality_samples=3, checkpoint_every_s=1e-9)
+    config = study.baseline(3)
+    whole = convergence.run_config(replace(study, checkpoint_every_s=0.0), config, tmp_path / "whole")
+    _stop_after(monkeypatch, 25)
+    with pytest.raises(RuntimeError, match="stopped at step 25"):
+        convergence.run_config(study, config, tmp_path / "again")
+    assert (tmp_path / "again" / "checkpoints" / f"{config.label}.pkl").exists()
+    monkeypatch.undo()
+    resumed = convergence.run_config(study, config, tmp_path / "again")
+    for name in ("trajectory.csv", "bargaining.csv"):
+        assert ((tmp_path / "again" / "runs" / config.label / name).read_text()
+                == (tmp_path / "whole" / "runs" / config.label / name).read_text())
+    # the conflict steps recorded before the stop came back with the checkpoint
+    assert len(resumed.optimality) == len(whole.optimality) == 3
+    assert [o["step"] for o in resumed.optimality] == [o["step"] for o in whole.optimality]
+    np.testing.assert_array_equal([o["gap"] for o in resumed.optimality], [o["gap"] for o in whole.optimality])
+    # a finished run's output waits in checkpoints/ for the report: the same study started again takes it
+    job = (study, config, tmp_path / "third")
+    _, first, kept = convergence._run_one(job)
+    assert not kept
+    _, again, kept = convergence._run_one(job)
+    assert kept and again.wall_s == first.wall_s
+    done = tmp_path / "third" / "checkpoints" / f"{config.label}.done.pkl"
+    assert convergence._finished(done, convergence._finished_key(replace(study, samples=2), config)) is None

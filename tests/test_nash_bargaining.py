@@ -13,20 +13,20 @@ from nbsdmpc.io.bargaining_log import IR_TOL
 from nbsdmpc.planners.nbs import NBSDMPC
 from nbsdmpc.problem import reference, scenario
 from nbsdmpc.sim.closed_loop import simulate
-from nbsdmpc.studies.convergence import RecordingNBS
+from nbsdmpc.studies.convergence import RecordingNBS, records
 
 from .conftest import double_integrator_header, write
 from .test_bargaining import CROSSING
 from .test_convergence import THREE
 
 
-def _gaps(planner: RecordingNBS, sc) -> list[float]:
+def _gaps(planner: RecordingNBS, recorded: list, sc) -> list[float]:
     """Nash log-product gap (centralized NBS - distributed) at every recorded conflict step with something to
     bargain for (some player's gain at the centralized NBS above 1e-3 of its disagreement cost)."""
     model, sigma_inv = sc.make_model(), 1 / planner.settings.sigma
     out = []
-    for rec in planner.records:
-        costs = nash.JointCosts(model, planner.shape, rec.problems, rec.profiles.neighbors)
+    for rec in recorded:
+        costs = nash.JointCosts(model, rec.shape, rec.problems, rec.profiles.neighbors)
         dis, fin = rec.profiles.disagreement, rec.profiles.final
         Jd, Pd = costs(np.array([s.states for s in dis]), np.array([s.inputs for s in dis]))
         d = Jd + sigma_inv * Pd
@@ -61,8 +61,8 @@ def test_nash_rule_reaches_the_central_nbs_on_three_drones_and_the_seed_rule_doe
     for rule in ("nash", "seed"):
         planner = RecordingNBS(True, workers=1, bargaining=rule)
         result = simulate(sc, planner, n_steps=60, progress=False)
-        assert len(planner.records) >= 10, "the three drones never came into conflict"
-        gaps[rule] = _gaps(planner, sc)
+        assert len(records(result)) >= 10, "the three drones never came into conflict"
+        gaps[rule] = _gaps(planner, records(result), sc)
         if rule == "nash":
             assert sum(i.ir_fallbacks for i in result.infos) == 0
     # measured: nash median 0.008 over 28 steps (the distributed product within 0.8 % of the NBS's), p90 0.74;
@@ -76,8 +76,8 @@ def test_schwarz_blocks_reach_the_central_nbs_and_stay_safe_and_rational(tmp_pat
     sc = scenario.load(write(tmp_path, THREE))
     planner = RecordingNBS(True, workers=1, mode="schwarz")
     result = simulate(sc, planner, n_steps=60, progress=False)
-    assert len(planner.records) >= 10, "the three drones never came into conflict"
-    gaps = _gaps(planner, sc)
+    assert len(records(result)) >= 10, "the three drones never came into conflict"
+    gaps = _gaps(planner, records(result), sc)
     # measured: every gap below 2.2e-4, Ipopt's tolerance (Jacobi on the same scenario: median 0.008, max 3.1)
     assert max(gaps) <= 1e-3, gaps
     assert sum(i.ir_fallbacks for i in result.infos) == 0
@@ -110,7 +110,7 @@ def test_schwarz_blocks_reach_the_central_nbs_on_the_double_integrator(tmp_path)
     sc = scenario.load(write(tmp_path, DI3, "di3.toml"))
     planner = RecordingNBS(True, workers=1, mode="schwarz")
     result = simulate(sc, planner, n_steps=40, progress=False)
-    gaps = _gaps(planner, sc)
+    gaps = _gaps(planner, records(result), sc)
     assert len(gaps) >= 3, "the three drones had nothing to bargain for"
     # measured: median 1.6e-4, max 0.052 over 4 steps (Jacobi on the same flight: median 0.117, max 0.49)
     assert np.median(gaps) <= 0.01 and max(gaps) <= 0.1, gaps

@@ -24,13 +24,15 @@ bargaining stops after one iteration).
 from __future__ import annotations
 
 import csv
+import hashlib
 import io
 import multiprocessing as mp
 import os
+import pickle
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,12 +40,15 @@ from tqdm import tqdm
 
 from nbsdmpc.io import rundir
 from nbsdmpc.io.files import atomic_open
+from nbsdmpc.ocp.local import OCPShape
 from nbsdmpc.ocp.parallel import single_threaded_blas
 from nbsdmpc.planners import nash
 from nbsdmpc.io.bargaining_log import COLUMNS
+from nbsdmpc.planners.base import StepInfo
 from nbsdmpc.planners.nbs import NBSDMPC, StepProfiles
 from nbsdmpc.problem import scenario as scenario_mod
 from nbsdmpc.problem.reference import build as build_reference
+from nbsdmpc.sim.checkpoint import Checkpointing, code_fingerprint, tidy
 from nbsdmpc.sim.closed_loop import simulate
 
 C = {name: i for i, name in enumerate(COLUMNS)}
@@ -98,6 +103,7 @@ class Study:
     modes_max_agents: int | None = None  # largest N of the scaling runs in the modes after the first (None: all)
     seed: int | None = None
     workers: int = 0  # configurations run at once; 0 = one per core
+    checkpoint_every_s: float = 300.0  # each flight saves itself to out/checkpoints/ this often (0: never)
     command: str = ""
     scaled: bool = False  # the show grown with N at constant slot spacing (scenario.scaled_table)
 
@@ -155,16 +161,28 @@ class StepRecord:
     u_prev: np.ndarray
     problems: list  # LocalProblem per drone (references, obstacles, limits of the step)
     profiles: StepProfiles
+    shape: OCPShape  # the fleet's problem structure (what the joint costs are built on)
+
+
+@dataclass(frozen=True)
+class RecordedInfo(StepInfo):
+    """A conflict step's StepInfo with its StepRecord: kept with the run's steps, so a run resumed from its
+    checkpoint still holds the records of the steps flown before the stop."""
+
+    record: StepRecord | None = None
+
+
+def records(result) -> list[StepRecord]:
+    """The conflict steps a RecordingNBS run recorded, in order."""
+    return [i.record for i in result.infos if getattr(i, "record", None) is not None]
 
 
 class RecordingNBS(NBSDMPC):
-    """NBS-DMPC that keeps the joint profiles of its conflict steps (for N <= optimality_max_agents)."""
+    """NBS-DMPC that records the joint profiles of its conflict steps in their StepInfo (`records`)."""
 
     def __init__(self, record: bool, **overrides):
         super().__init__(**overrides)
         self.record = record
-        self.records: list[StepRecord] = []
-        self.shape = None
 
     def step(self, k, states, u_prev):
         inputs, info = super().step(k, states, u_prev)
@@ -175,8 +193,8 @@ class RecordingNBS(NBSDMPC):
             sigma_inv = np.full(fleet.n, 1 / self.settings.sigma)
             positions = np.array([s.positions for s in last.final])
             problems = fleet.problems(k, states, u_prev, positions, last.neighbors, sigma_inv, False)
-            self.records.append(StepRecord(k, states.copy(), u_prev.copy(), problems, last))
-            self.shape = fleet.shape
+            record = StepRecord(k, states.copy(), u_prev.copy(), problems, last, fleet.shape)
+            info = RecordedInfo(**{f.name: getattr(info, f.name) for f in fields(StepInfo)}, record=record)
         return inputs, info
 
 
@@ -194,24 +212,37 @@ class RunOutput:
 
 
 def run_config(study: Study, config: Config, out: Path) -> RunOutput:
-    """One closed-loop run (its run directory goes to out/runs/<label>/) and what it measured."""
+    """One closed-loop run (its run directory goes to out/runs/<label>/) and what it measured; the flight
+    keeps a checkpoint in out/checkpoints/ every `checkpoint_every_s` seconds and resumes one it finds."""
     start = time.perf_counter()
     sc = study.load(config.n_agents)
     record = config.group == "scaling" and config.n_agents <= study.optimality_max_agents
     planner = RecordingNBS(record, sigma=config.sigma, tolerance=config.tolerance,
                            max_iterations=config.max_iterations, mode=config.mode, bargaining=config.bargaining,
                            sigma_update=config.sigma_update, workers=1)
-    result = simulate(sc, planner, n_steps=study.steps, progress=False)
+    keep = (Checkpointing(checkpoints(out) / f"{config.label}.pkl", study.checkpoint_every_s)
+            if study.checkpoint_every_s > 0 else None)
+    result = simulate(sc, planner, n_steps=study.steps, progress=False, checkpoint=keep)
+    if not result.complete:  # a stop asked in this process: nothing of the flight is reported, its checkpoint resumes it
+        raise RuntimeError(f"{config.label}: stopped at step {len(result.infos)} of {study.steps}")
+    planner.configure(sc)  # its settings (a resumed flight stepped the checkpoint's copy, not this one)
     values, _ = rundir.write(result, out / "runs" / config.label)
     log = np.vstack([i.log for i in result.infos])
     times = np.array([i.compute_time_s for i in result.infos])
     steps = step_rows(log, times, config, planner.bargain.gain_floor)
     sampled = sample_steps(steps, study.samples)
-    optimality = compare_optimality(sc, planner, study.optimality_samples, config.label) if planner.records else []
+    recorded = records(result)
+    optimality = (compare_optimality(sc, recorded, 1 / planner.settings.sigma, study.optimality_samples,
+                                     config.label) if recorded else [])
     summary = summarize(steps, values, config, len(result.infos), optimality,
                         sigma_floor_share(log, planner.bargain.sigma_min))
     return RunOutput(config, steps, iteration_rows(log, sampled, config), sigma_rows(log, sampled, config),
-                     optimality, summary, time.perf_counter() - start)
+                     optimality, summary, result.earlier_wall_s + time.perf_counter() - start)
+
+
+def checkpoints(out: Path) -> Path:
+    """Where a study keeps its runs' checkpoints and its finished runs' outputs until the report is written."""
+    return Path(out) / "checkpoints"
 
 
 def _step_series(log: np.ndarray, k: int) -> np.ndarray:
@@ -307,19 +338,17 @@ def sigma_rows(log: np.ndarray, sampled: list[int], config: Config) -> list[dict
     return out
 
 
-def compare_optimality(sc, planner: RecordingNBS, samples: int, label: str) -> list[dict]:
+def compare_optimality(sc, recorded: list[StepRecord], sigma_inv: float, samples: int, label: str) -> list[dict]:
     """At sampled conflict steps: the distributed result against the centralized NBS and centralized MPC."""
     from nbsdmpc.planners.base import planner_class
     CentralizedMPC = planner_class("central")  # by name: the core does not import baselines
     model = sc.make_model()
     reference = build_reference(sc)
-    picks = [planner.records[int(i)] for i in
-             np.unique(np.linspace(0, len(planner.records) - 1, min(samples, len(planner.records))).round())]
-    sigma_inv = 1 / planner.settings.sigma
+    picks = [recorded[int(i)] for i in np.unique(np.linspace(0, len(recorded) - 1, min(samples, len(recorded))).round())]
     out = []
     for rec in picks:
         prof = rec.profiles
-        costs = nash.JointCosts(model, planner.shape, rec.problems, prof.neighbors)
+        costs = nash.JointCosts(model, rec.shape, rec.problems, prof.neighbors)
         Jd, Pd = costs(np.array([s.states for s in prof.disagreement]), np.array([s.inputs for s in prof.disagreement]))
         d = Jd + sigma_inv * Pd
         fs, fi = np.array([s.states for s in prof.final]), np.array([s.inputs for s in prof.final])
@@ -441,7 +470,9 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
     """Run every configuration in parallel processes; write the CSVs, figures and convergence.md.
 
     Two phases of one pool: the scaling runs (and, with an explicit `sensitivity_agents`, the sensitivity
-    runs), then, without one, the sensitivity runs at the N that `pick_sensitivity_agents` chooses.
+    runs), then, without one, the sensitivity runs at the N that `pick_sensitivity_agents` chooses. A study
+    started again after a stop takes the runs it had finished from out/checkpoints/ and resumes the flights
+    it was in from their checkpoints; the directory goes once the report is written.
     """
     out = Path(out)
     (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -456,7 +487,8 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
     # a Pool, not a ProcessPoolExecutor: leaving the block (also on Ctrl-C / SIGTERM) terminates the workers
     with ctx.Pool(workers, initializer=_ignore_signals) as pool, \
             tqdm(total=len(first), desc="convergence", unit="run", disable=not show) as bar:
-        results = _run_all(pool, study, first, out, bar)
+        kept = set()
+        results = _run_all(pool, study, first, out, bar, kept)
         configs = first
         if study.sensitivity_agents is None:
             n, why = pick_sensitivity_agents([results[c].summary for c in first])
@@ -464,15 +496,18 @@ def run(study: Study, out: Path, progress: bool | None = None) -> dict:
             second = study.sensitivity_configs(n)
             bar.total += len(second)
             bar.refresh()
-            results |= _run_all(pool, study, second, out, bar)
+            results |= _run_all(pool, study, second, out, bar, kept)
             configs = first + second
     runs = [results[c] for c in configs]
     wall = time.perf_counter() - t0
     write_tables(runs, out)
     figures = make_figures(runs, study, out)
-    text = markdown(study, runs, figures, started, wall, why)
+    text = markdown(study, runs, figures, started, wall, why, len(kept))
     with atomic_open(out / "convergence.md") as fh:
         fh.write(text)
+    for config in configs:
+        (checkpoints(out) / f"{config.label}.done.pkl").unlink(missing_ok=True)
+    tidy(checkpoints(out))
     return {"wall_s": wall, "runs": [r.summary for r in runs]}
 
 
@@ -484,19 +519,46 @@ def _ignore_signals() -> None:
     single_threaded_blas()
 
 
-def _run_all(pool, study: Study, configs: list[Config], out: Path, bar) -> dict[Config, RunOutput]:
-    """Run configs in the pool, the longest (largest N) first."""
+def _run_all(pool, study: Study, configs: list[Config], out: Path, bar, kept: set) -> dict[Config, RunOutput]:
+    """Run configs in the pool, the longest (largest N) first; those an earlier start finished go to `kept`."""
     results = {}
     order = sorted(configs, key=lambda c: -c.n_agents)
-    for config, output in pool.imap_unordered(_run_one, [(study, c, out) for c in order]):
+    for config, output, earlier in pool.imap_unordered(_run_one, [(study, c, out) for c in order]):
         results[config] = output
+        if earlier:
+            kept.add(config)
         bar.update()
     return results
 
 
-def _run_one(job: tuple) -> tuple[Config, RunOutput]:
+def _run_one(job: tuple) -> tuple[Config, RunOutput, bool]:
+    """A configuration's output: the one an earlier start of the same study finished (True), or flown now."""
     study, config, out = job
-    return config, run_config(study, config, out)
+    path, key = checkpoints(out) / f"{config.label}.done.pkl", _finished_key(study, config)
+    kept = _finished(path, key)
+    if kept is not None:
+        return config, kept, True
+    output = run_config(study, config, out)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_open(path, "wb") as fh:
+        pickle.dump({"key": key, "output": output}, fh)
+    return config, output, False
+
+
+def _finished_key(study: Study, config: Config) -> str:
+    """What a finished run's output depends on: the code, the scenario and steps, and the configuration."""
+    what = (code_fingerprint(), study.scenario, study.seed, study.scaled, study.steps, study.samples,
+            study.optimality_max_agents, study.optimality_samples, config)
+    return hashlib.sha256(pickle.dumps(what)).hexdigest()
+
+
+def _finished(path: Path, key: str) -> RunOutput | None:
+    """The output kept at `path` for `key`, or None (none, unreadable, or of other code or settings)."""
+    try:
+        saved = pickle.loads(path.read_bytes())
+    except (OSError, pickle.UnpicklingError, EOFError, AttributeError, TypeError):
+        return None
+    return saved["output"] if isinstance(saved, dict) and saved.get("key") == key else None
 
 
 def _csv_text(rows: list[dict]) -> str:
@@ -569,7 +631,7 @@ def _f(value, pattern: str = "{:.3g}") -> str:
 
 
 def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, wall: float,
-             why: str = "") -> str:
+             why: str = "", kept: int = 0) -> str:
     """convergence.md: what was run, then one section per question of issue 7, every number measured."""
     info = rundir.versions()
     scaling = [r for r in runs if r.config.group == "scaling" and r.config.n_agents in study.agents]
@@ -588,7 +650,8 @@ def markdown(study: Study, runs: list[RunOutput], figures: dict, started: str, w
         f"P_max = {base.max_iterations}, mode {base.mode}; other settings from [planner.nbs] "
         f"{sc.planner_settings('nbs') or '(defaults)'}",
         f"- {len(runs)} runs, {min(study.workers or os.cpu_count() or 1, len(runs))} at a time in worker "
-        f"processes (each run serial inside), wall time {wall / 60:.1f} min; started {started}",
+        f"processes (each run serial inside), wall time {wall / 60:.1f} min; started {started}"
+        + (f"; {kept} of them finished by earlier, stopped starts of the same study (checkpoints/)" if kept else ""),
         f"- sensitivity runs at {why or f'N = {study.sensitivity_agents}'}",
         f"- machine: {info['platform']}, {info['cpu_count']} cores, shared with other jobs: compute times "
         "are indicative only; versions: nbsdmpc {nbsdmpc}, CasADi {casadi}, NumPy {numpy}".format(**info),
