@@ -80,6 +80,11 @@ class Neighbourhoods:
         self.slots = self.offset["nbr"]  # the neighbour tracks
         self._solvers: OrderedDict[tuple, ca.Function] = OrderedDict()  # per block structure, least recently used last
 
+    def __getstate__(self) -> dict:
+        """A checkpoint leaves the block solvers out: a cache (each solve starts from its own x0), rebuilt on
+        first use after the resume, the same flight (tests/test_checkpoint.py); tens of MB each otherwise."""
+        return {**self.__dict__, "_solvers": OrderedDict()}
+
     def begin(self, problems: list[LocalProblem], neighbors: list[np.ndarray], d: np.ndarray,
               penalty: np.ndarray) -> None:
         """A step's game: every drone's problem (its parameters: references, masks, planes, box), its neighbour
