@@ -532,8 +532,11 @@ def _run_all(pool, study: Study, configs: list[Config], out: Path, bar, kept: se
 
 
 def _run_one(job: tuple) -> tuple[Config, RunOutput, bool]:
-    """A configuration's output: the one an earlier start of the same study finished (True), or flown now."""
+    """A configuration's output: the one an earlier start of the same study finished (True), or flown now
+    (and kept for a later start until the report is written, unless checkpoints are off)."""
     study, config, out = job
+    if study.checkpoint_every_s <= 0:
+        return config, run_config(study, config, out), False
     path, key = checkpoints(out) / f"{config.label}.done.pkl", _finished_key(study, config)
     kept = _finished(path, key)
     if kept is not None:
