@@ -134,6 +134,40 @@ def test_dropping_block_solvers_changes_nothing_but_memory(monkeypatch):
     np.testing.assert_array_equal(kept.inputs, dropped.inputs)
 
 
+def test_a_block_nlp_prices_every_drone_of_its_game_by_its_whole_costs(monkeypatch):
+    """The other drones of A_c enter a block NLP by their Jhat in the profile and the change the members'
+    new tracks make in their slots: at moved member plans the NLP's rows hold each drone's whole Jhat."""
+    from nbsdmpc.planners import neighbourhood
+    solve, checked = neighbourhood.Neighbourhoods.solve, []
+
+    def check(self, block, states, inputs, tracks, jhat):
+        key, (order, only_tracks) = self._structure(block)
+        if not checked and len(order) > len(block):
+            b, n = len(block), len(order)
+            w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
+            p = self.parameters(order, b, only_tracks, w, tracks)
+            moved, new = w.copy(), tracks.copy()  # each member onto the plan of one of the others: they meet
+            moved[block] = w[order[b + np.arange(b) % (n - b)]] + np.random.default_rng(0).normal(scale=0.1, size=moved[block].shape)
+            for j in block:
+                new[j] = np.asarray(self.track(moved[j], self.numeric[j][self.offset["altitude"]])).reshape(-1, 3)
+            players = np.array(key[-1], bool)
+            s = np.ones(players.sum())
+            g = np.asarray(self._solver(key).get_function("nlp_g")(np.concatenate([moved[block].ravel(), s]), p)).ravel()
+            rows = g[-n:]
+            d = self.d[order]
+            found = np.concatenate([rows[: players.sum()] - s + d[players], rows[players.sum():] + d[~players]])
+            expected = self._profile_costs(order, moved, new)
+            assert np.max(np.abs(expected[b:] - self._profile_costs(order[b:], w, tracks))) > 1.0  # they pay for it
+            np.testing.assert_allclose(found, np.concatenate([expected[players], expected[~players]]), rtol=1e-9, atol=1e-9)
+            checked.append(n - b)
+        return solve(self, block, states, inputs, tracks, jhat)
+
+    monkeypatch.setattr(neighbourhood.Neighbourhoods, "solve", check)
+    simulate(scenario.load("crossing_flows", n_agents=10), NBSDMPC(workers=1, mode="schwarz"), n_steps=60,
+             progress=False)
+    assert checked, "no block with other drones in its game"
+
+
 def test_fallback_makes_every_outcome_individually_rational(tmp_path):
     """Plain Jacobi (relaxation 1) overshoots where four drones cross: players that would lose fly their
     disagreement plans (and pull their neighbours back while they still lose), so none loses."""

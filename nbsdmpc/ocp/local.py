@@ -225,14 +225,8 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
                     ubg.append(np.full(2, np.inf))
         J.add(p["p_ref"][:, h] - pos, weight=s.q)
         for j in range(M):
-            rel = theta_inv * (pos - p["nbr"][j][:, h])
-            dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
-            P.add_square(ca.fmax(0, d_plan * p["nbr_scale"][j] - dist), p["nbr_mask"][j])
-            if s.keep_connected:
-                gap = ca.sqrt(ca.sumsqr(pos - p["nbr"][j][:, h]) + 1e-9) - s.d_com
-                P.add_square(ca.fmax(0, gap), p["conn_mask"][j])
-            if s.q_formation > 0:
-                J.add(pos - p["nbr"][j][:, h] - p["nbr_off"][j][:, h], weight=s.q_formation * p["nbr_mask"][j])
+            _slot_terms(J, P, s, pos, p["nbr"][j][:, h], p["nbr_scale"][j], p["nbr_mask"][j], p["conn_mask"][j],
+                        p["nbr_off"][j][:, h])
         if s.beta > 0:
             t_i = ca.sqrt(ca.sumsqr(pos - p["waypoint"][:, h]) + 1e-9) / s.v_ref
             t_ref = ca.sqrt(ca.sumsqr(p["p_ref"][:, h] - p["waypoint"][:, h]) + 1e-9) / s.v_ref
@@ -260,6 +254,34 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
         plane_rows=np.concatenate(plane_rows) if plane_rows else np.zeros(0, int),
         r_J=J.stacked(), r_P=P.stacked(),
     )
+
+
+def _slot_terms(J: _SumOfSquares, P: _SumOfSquares, s: OCPShape, pos: ca.SX, nbr: ca.SX, scale: ca.SX, mask: ca.SX,
+                connect: ca.SX, offset: ca.SX) -> None:
+    """What one neighbour slot adds to J and P at one sample: the pair penalty (ellipsoidal, inflated radius
+    scaled by `scale`), the communication range and the formation term where they are on."""
+    rel = ca.DM([1.0, 1.0, 1.0 / s.downwash]) * (pos - nbr)
+    dist = ca.sqrt(ca.sumsqr(rel) + 1e-9)
+    P.add_square(ca.fmax(0, s.d_safe * (1.0 + s.margin) * scale - dist), mask)
+    if s.keep_connected:
+        gap = ca.sqrt(ca.sumsqr(pos - nbr) + 1e-9) - s.d_com
+        P.add_square(ca.fmax(0, gap), connect)
+    if s.q_formation > 0:
+        J.add(pos - nbr - offset, weight=s.q_formation * mask)
+
+
+def slot_costs(shape: OCPShape) -> ca.Function:
+    """(J, P) that one neighbour slot adds over h = 1..H, from the drone's and the neighbour's tracks (3H,
+    h-major like LocalProblem.neighbors), the slot's scale, masks and formation offset (3H): the part of a
+    drone's costs another drone's plan enters (neighbourhood.py)."""
+    H = shape.horizon
+    own, nbr, offset = ca.SX.sym("own", 3 * H), ca.SX.sym("nbr", 3 * H), ca.SX.sym("offset", 3 * H)
+    scale, mask, connect = ca.SX.sym("scale"), ca.SX.sym("mask"), ca.SX.sym("connect")
+    J, P = _SumOfSquares(), _SumOfSquares()
+    for h in range(H):
+        rows = slice(3 * h, 3 * h + 3)
+        _slot_terms(J, P, shape, own[rows], nbr[rows], scale, mask, connect, offset[rows])
+    return ca.Function("slot_costs", [own, nbr, scale, mask, connect, offset], [J.value, P.value])
 
 
 class LocalCosts:

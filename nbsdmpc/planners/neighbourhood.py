@@ -17,11 +17,15 @@ player in turn, each from the profile the last one left: a multiplicative overla
 of a neighbourhood game in which nobody is worse off than at d, and every member keeps its own planes, so
 the profile stays individually rational and safe by the same construction as a single drone's plan.
 
-Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the plans of the
-drones of A_c outside the block, the tracks of their other neighbours), so one solver serves every block
-of the same structure (sizes, who is whose neighbour, who is a player) in every step of a run; in a ring
-or a knot the structures repeat, and a build (about 0.7 s expanded to SX) is paid once while the solver is
-among the SOLVERS_KEPT last used.
+A member's Jhat is its whole cost; a drone of A_c outside the block keeps its Jhat of the profile plus
+the change the members' new tracks make in its slots that hold them (`local.slot_costs`): the same costs
+as writing out its whole cost, on a graph that grows with the members' neighbourhoods only (at N = 100 on
+the bench's star -> spiral a fourth less compute than the whole costs, in the same Ipopt iterations).
+Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the tracks of A_c in
+the profile, the other drones' Jhat there, the tracks of the members' other neighbours), so one solver
+serves every block of the same structure (sizes, who is whose neighbour, who is a player) in every step of
+a run; a build (0.5-1 s, most of it CasADi's Jacobian of the members' constraints) is paid once while the
+solver is among the SOLVERS_KEPT last used.
 """
 
 from __future__ import annotations
@@ -34,7 +38,7 @@ import casadi as ca
 import numpy as np
 
 from nbsdmpc.models import Model
-from nbsdmpc.ocp.local import SUCCESS_STATUSES, LocalProblem, OCPShape, formulate
+from nbsdmpc.ocp.local import SUCCESS_STATUSES, LocalProblem, OCPShape, formulate, slot_costs
 
 GAIN_FLOOR = 1e-9  # the slack s_j <= d_j - Jhat_j stays above this (as in nash.py)
 START_GAIN = 1e-6  # a player without gain starts its slack at this x max(1, |d_j|): nearly feasible
@@ -70,6 +74,7 @@ class Neighbourhoods:
         self.nx, self.nu, self.H, self.M = model.nx, model.nu, shape.horizon, shape.max_neighbors
         self.nw = form.w.shape[0]
         self.costs = ca.Function("costs", [form.w, form.p], [form.J, form.P])
+        self.slot = slot_costs(shape)
         self.path = ca.Function("path", [form.w, form.p], [form.g])
         w, altitude = ca.SX.sym("w", self.nw), ca.SX.sym("altitude")
         X = ca.reshape(w[: self.nx * (self.H + 1)], self.nx, self.H + 1)
@@ -105,11 +110,10 @@ class Neighbourhoods:
         at h = 1..H are `tracks` and costs `jhat`."""
         key, (order, only_tracks) = self._structure(block)
         solver, b = self._solver(key), len(block)
-        players = order[np.array(key[4], bool)]
+        players = order[np.array(key[-1], bool)]
         w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
         s0 = np.maximum(self.d[players] - jhat[players], START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
-        p = np.concatenate([self.numeric[order].ravel(), self.d[order], w[order[b:]].ravel(),
-                            tracks[only_tracks].ravel()])
+        p = self.parameters(order, b, only_tracks, w, tracks)
         start = time.perf_counter()
         sol = solver(x0=np.concatenate([w[block].ravel(), s0]), p=p,
                      lbx=np.concatenate([np.tile(self.form.lbw, b), np.full(len(players), GAIN_FLOOR)]),
@@ -134,43 +138,80 @@ class Neighbourhoods:
                 self._solvers.popitem(last=False)
         return self._solvers[key]
 
+    def parameters(self, order: np.ndarray, b: int, only_tracks: list[int], w: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+        """The block NLP's p (`_build`) for A_c in `order` (the b members first) in the profile: plans `w`
+        (N, nw), tracks (N, H, 3)."""
+        outside = order[b:]
+        return np.concatenate([self.numeric[order].ravel(), self.d[order], tracks[outside].ravel(),
+                               tracks[order[:b]].ravel(), self._profile_costs(outside, w, tracks),
+                               tracks[only_tracks].ravel()])
+
+    def _profile_costs(self, drones: np.ndarray, w: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+        """Jhat of `drones` in the profile (plans `w`, everyone's tracks `tracks`)."""
+        out = np.zeros(len(drones))
+        for r, q in enumerate(drones):
+            nbr = np.zeros((self.M, 3 * self.H))
+            nbr[: len(self.neighbors[q])] = tracks[self.neighbors[q]].reshape(len(self.neighbors[q]), -1)
+            p = self.numeric[q].copy()
+            p[self.slots: self.slots + nbr.size] = nbr.ravel()
+            J, P = self.costs(w[q], p)
+            out[r] = float(J) + p[self.offset["sigma_inv"]] * float(P)
+        return out
+
     def _structure(self, block: np.ndarray) -> tuple[tuple, tuple[np.ndarray, list[int]]]:
         """What the block NLP depends on beyond numbers, as a key of solvers shared by all blocks and steps
-        alike: the members, the other drones of A_c, the drones whose tracks only enter, whom each slot of
-        each drone of A_c refers to, who is a player. Also A_c in the NLP's order and the track-only drones."""
+        alike: the members, the other drones of A_c, the drones whose tracks only the members' costs take,
+        whom each slot of each member refers to, which slots of the other drones of A_c hold a member, who
+        is a player. Also A_c in the NLP's order and the track-only drones."""
         members = block.tolist()
         outside = [j for j in self.affected(block).tolist() if j not in members]
         order = members + outside
-        only_tracks = sorted({m for j in order for m in self.neighbors[j].tolist()} - set(order))
+        only_tracks = sorted({m for j in members for m in self.neighbors[j].tolist()} - set(order))
         local = {j: r for r, j in enumerate(order + only_tracks)}
-        slots = tuple(tuple(local[m] for m in self.neighbors[j].tolist()) for j in order)
+        member_slots = tuple(tuple(local[m] for m in self.neighbors[j].tolist()) for j in members)
+        rank = {j: r for r, j in enumerate(members)}
+        outside_slots = tuple(tuple((i, rank[m]) for i, m in enumerate(self.neighbors[j].tolist()) if m in rank)
+                              for j in outside)
         players = tuple(bool(self.player[j]) for j in order)
-        return (len(members), len(outside), len(only_tracks), slots, players), (np.array(order), only_tracks)
+        key = (len(members), len(outside), len(only_tracks), member_slots, outside_slots, players)
+        return key, (np.array(order), only_tracks)
 
     def _build(self, key: tuple) -> ca.Function:
         """The block NLP (module docstring) of a structure: decision the members' plans and the players'
-        slacks; parameters the problems' numbers and d of A_c, the other drones of A_c's plans and the
-        track-only drones' tracks."""
-        b, n_out, n_tracks, slots, player = key
+        slacks; parameters the problems' numbers and d of A_c, the tracks of A_c in the profile, the other
+        drones' Jhat there and the track-only drones' tracks. A member's Jhat is its whole cost; another
+        drone of A_c keeps its Jhat of the profile but for the slots that hold a member (slot_costs): the
+        same costs as the full NLP, on a graph that grows with the members' neighbourhoods only."""
+        b, n_out, n_tracks, member_slots, outside_slots, player = key
         n, size, width = b + n_out, self.form.params.vector.shape[0], 3 * self.H
         W = ca.SX.sym("w", self.nw, b)
         numbers, d = ca.SX.sym("p", size, n), ca.SX.sym("d", n)
-        Wo, T = ca.SX.sym("w_outside", self.nw, n_out), ca.SX.sym("tracks", width, n_tracks)
-        own = [W[:, r] for r in range(b)] + [Wo[:, r] for r in range(n_out)]
-        track = [self.track(own[q], numbers[self.offset["altitude"], q]) for q in range(n)]
-        track += [T[:, r] for r in range(n_tracks)]
+        To, Tm = ca.SX.sym("tracks_outside", width, n_out), ca.SX.sym("tracks_members", width, b)
+        jhat_profile, T = ca.SX.sym("jhat_outside", n_out), ca.SX.sym("tracks", width, n_tracks)
+        track = [self.track(W[:, r], numbers[self.offset["altitude"], r]) for r in range(b)]
+        track += [To[:, q] for q in range(n_out)] + [T[:, r] for r in range(n_tracks)]
+        sigma_inv = numbers[self.offset["sigma_inv"], :]
         jhat = []
-        for q in range(n):
-            p = numbers[:, q]
-            nbr = [track[r] for r in slots[q]] + [ca.SX.zeros(width)] * (self.M - len(slots[q]))
-            p = ca.vertcat(p[: self.slots], *nbr, p[self.slots + width * self.M:])
-            J, P = self.costs(own[q], p)
-            jhat.append(J + numbers[self.offset["sigma_inv"], q] * P)
+        for r in range(b):
+            nbr = [track[t] for t in member_slots[r]] + [ca.SX.zeros(width)] * (self.M - len(member_slots[r]))
+            p = numbers[:, r]
+            J, P = self.costs(W[:, r], ca.vertcat(p[: self.slots], *nbr, p[self.slots + width * self.M:]))
+            jhat.append(J + sigma_inv[r] * P)
+        for q in range(n_out):
+            p, change = numbers[:, b + q], 0
+            for i, r in outside_slots[q]:
+                slot = (p[self.offset["nbr_scale"] + i], p[self.offset["nbr_mask"] + i], p[self.offset["conn_mask"] + i],
+                        p[self.offset["nbr_off"] + width * i: self.offset["nbr_off"] + width * (i + 1)])
+                J1, P1 = self.slot(To[:, q], track[r], *slot)
+                J0, P0 = self.slot(To[:, q], Tm[:, r], *slot)
+                change += J1 - J0 + sigma_inv[b + q] * (P1 - P0)
+            jhat.append(jhat_profile[q] + change)
         players = [q for q in range(n) if player[q]]
         s = ca.SX.sym("s", len(players))
         g = [self.path(W[:, r], numbers[:, r]) for r in range(b)]
         g.append(s - ca.vertcat(*[d[q] - jhat[q] for q in players]))  # s_j <= d_j - Jhat_j
         g += [jhat[q] - d[q] for q in range(n) if not player[q]]
-        nlp = {"x": ca.vertcat(ca.vec(W), s), "p": ca.vertcat(ca.vec(numbers), d, ca.vec(Wo), ca.vec(T)),
+        nlp = {"x": ca.vertcat(ca.vec(W), s),
+               "p": ca.vertcat(ca.vec(numbers), d, ca.vec(To), ca.vec(Tm), jhat_profile, ca.vec(T)),
                "f": -ca.sum1(ca.log(s)), "g": ca.vertcat(*g)}
         return ca.nlpsol("neighbourhood_nbs", "ipopt", nlp, OPTIONS)
