@@ -104,7 +104,7 @@ def test_central_nbs_is_individually_rational_on_three_drones(tmp_path):
 def test_bad_options_exit_2_and_write_nothing(tmp_path, capsys):
     path = write(tmp_path, TINY_UNICYCLE)
     out = tmp_path / "study"
-    for bad in (["--mode", "jacobi,newton"], ["--sigma", "0.01,-1"], ["--agents", "3,3"]):
+    for bad in (["--mode", "jacobi,newton"], ["--sigma", "0.01,-1"], ["--agents", "3,3"], ["--checkpoint-every", "-5"]):
         assert main(["convergence", str(path), "--out", str(out), *bad]) == 2
         assert len(capsys.readouterr().err.strip().splitlines()) == 1
     assert not out.exists()
