@@ -24,8 +24,8 @@ the bench's star -> spiral a fourth less compute than the whole costs, in the sa
 Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the tracks of A_c in
 the profile, the other drones' Jhat there, the tracks of the members' other neighbours), so one solver
 serves every block of the same structure (sizes, who is whose neighbour, who is a player) in every step of
-a run; a build (0.5-1 s, most of it CasADi's Jacobian of the members' constraints) is paid once while the
-solver is among the SOLVERS_KEPT last used.
+a run; a build (0.5-1 s, most of it CasADi's Jacobian of the constraints: the dense Jhat rows spoil the
+colouring of the members' banded rows) is paid once while the solver is among the SOLVERS_KEPT last used.
 """
 
 from __future__ import annotations
