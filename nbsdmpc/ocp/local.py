@@ -175,7 +175,6 @@ def formulate(model: Model, shape: OCPShape) -> Formulation:
     p = par.symbols
 
     theta_inv = ca.DM([1.0, 1.0, 1.0 / s.downwash])
-    d_plan = s.d_safe * (1.0 + s.margin)
     lo, hi = ca.DM(s.workspace_min), ca.DM(s.workspace_max)
     R = ca.DM(s.r)
 
