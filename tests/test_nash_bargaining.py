@@ -145,7 +145,7 @@ def test_a_block_nlp_prices_every_drone_of_its_game_by_its_whole_costs(monkeypat
         if not checked and len(order) > len(block):
             b, n = len(block), len(order)
             w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
-            p = self.parameters(order, b, only_tracks, w, tracks)
+            p = self.parameters(key, order, only_tracks, w, tracks)
             moved, new = w.copy(), tracks.copy()  # each member onto the plan of one of the others: they meet
             moved[block] = w[order[b + np.arange(b) % (n - b)]] + np.random.default_rng(0).normal(scale=0.1, size=moved[block].shape)
             for j in block:

@@ -17,12 +17,13 @@ player in turn, each from the profile the last one left: a multiplicative overla
 of a neighbourhood game in which nobody is worse off than at d, and every member keeps its own planes, so
 the profile stays individually rational and safe by the same construction as a single drone's plan.
 
-A member's Jhat is its whole cost; a drone of A_c outside the block keeps its Jhat of the profile plus
-the change the members' new tracks make in its slots that hold them (`local.slot_costs`): the same costs
+A member's Jhat is its whole cost; a drone of A_c outside the block keeps the part of its Jhat in the
+profile that the members do not enter, plus its slots that hold them at their new tracks
+(`local.slot_costs`): the same costs
 as writing out its whole cost, on a graph that grows with the members' neighbourhoods only (at N = 100 on
 the bench's star -> spiral a fourth less compute than the whole costs, in the same Ipopt iterations).
 Every number of a block NLP is a parameter (the problems' parameters and d of A_c, the tracks of A_c in
-the profile, the other drones' Jhat there, the tracks of the members' other neighbours), so one solver
+the profile, the other drones' fixed part of Jhat, the tracks of the members' other neighbours), so one solver
 serves every block of the same structure (sizes, who is whose neighbour, who is a player) in every step of
 a run; a build (0.5-1 s, most of it CasADi's Jacobian of the constraints: the dense Jhat rows spoil the
 colouring of the members' banded rows) is paid once while the solver is among the SOLVERS_KEPT last used.
@@ -113,7 +114,7 @@ class Neighbourhoods:
         players = order[np.array(key[-1], bool)]
         w = np.concatenate([states.reshape(len(states), -1), inputs.reshape(len(inputs), -1)], axis=1)
         s0 = np.maximum(self.d[players] - jhat[players], START_GAIN * np.maximum(1.0, np.abs(self.d[players])))
-        p = self.parameters(order, b, only_tracks, w, tracks)
+        p = self.parameters(key, order, only_tracks, w, tracks)
         start = time.perf_counter()
         sol = solver(x0=np.concatenate([w[block].ravel(), s0]), p=p,
                      lbx=np.concatenate([np.tile(self.form.lbw, b), np.full(len(players), GAIN_FLOOR)]),
@@ -138,13 +139,31 @@ class Neighbourhoods:
                 self._solvers.popitem(last=False)
         return self._solvers[key]
 
-    def parameters(self, order: np.ndarray, b: int, only_tracks: list[int], w: np.ndarray, tracks: np.ndarray) -> np.ndarray:
-        """The block NLP's p (`_build`) for A_c in `order` (the b members first) in the profile: plans `w`
-        (N, nw), tracks (N, H, 3)."""
-        outside = order[b:]
+    def parameters(self, key: tuple, order: np.ndarray, only_tracks: list[int], w: np.ndarray,
+                   tracks: np.ndarray) -> np.ndarray:
+        """The block NLP's p (`_build`) for the structure `key` with A_c in `order` (the members first) in the
+        profile: plans `w` (N, nw), tracks (N, H, 3)."""
+        outside = order[key[0]:]
         return np.concatenate([self.numeric[order].ravel(), self.d[order], tracks[outside].ravel(),
-                               tracks[order[:b]].ravel(), self._profile_costs(outside, w, tracks),
-                               tracks[only_tracks].ravel()])
+                               self._fixed_costs(key, order, w, tracks), tracks[only_tracks].ravel()])
+
+    def _fixed_costs(self, key: tuple, order: np.ndarray, w: np.ndarray, tracks: np.ndarray) -> np.ndarray:
+        """Per drone of A_c outside the block: its Jhat in the profile less what its slots that hold members
+        add there, the part of its costs the block's plans do not move."""
+        b, outside_slots = key[0], key[4]
+        out = self._profile_costs(order[b:], w, tracks)
+        for q, slots in enumerate(outside_slots):
+            j = order[b + q]
+            for i, r in slots:
+                J, P = self.slot(tracks[j].ravel(), tracks[order[r]].ravel(), *self._slot_numbers(self.numeric[j], i))
+                out[q] -= float(J) + self.numeric[j][self.offset["sigma_inv"]] * float(P)
+        return out
+
+    def _slot_numbers(self, p, i: int) -> tuple:
+        """Slot i's scale, masks and formation offset in a drone's problem parameters p (numbers or symbols)."""
+        width, at = 3 * self.H, self.offset
+        return (p[at["nbr_scale"] + i], p[at["nbr_mask"] + i], p[at["conn_mask"] + i],
+                p[at["nbr_off"] + width * i: at["nbr_off"] + width * (i + 1)])
 
     def _profile_costs(self, drones: np.ndarray, w: np.ndarray, tracks: np.ndarray) -> np.ndarray:
         """Jhat of `drones` in the profile (plans `w`, everyone's tracks `tracks`)."""
@@ -178,16 +197,16 @@ class Neighbourhoods:
 
     def _build(self, key: tuple) -> ca.Function:
         """The block NLP (module docstring) of a structure: decision the members' plans and the players'
-        slacks; parameters the problems' numbers and d of A_c, the tracks of A_c in the profile, the other
-        drones' Jhat there and the track-only drones' tracks. A member's Jhat is its whole cost; another
-        drone of A_c keeps its Jhat of the profile but for the slots that hold a member (slot_costs): the
+        slacks; parameters the problems' numbers and d of A_c, the tracks of the other drones of A_c in the
+        profile, their fixed costs (`_fixed_costs`) and the track-only drones' tracks. A member's Jhat is its
+        whole cost; another drone's is its fixed cost plus its slots that hold a member (slot_costs): the
         same costs as the full NLP, on a graph that grows with the members' neighbourhoods only."""
         b, n_out, n_tracks, member_slots, outside_slots, player = key
         n, size, width = b + n_out, self.form.params.vector.shape[0], 3 * self.H
         W = ca.SX.sym("w", self.nw, b)
         numbers, d = ca.SX.sym("p", size, n), ca.SX.sym("d", n)
-        To, Tm = ca.SX.sym("tracks_outside", width, n_out), ca.SX.sym("tracks_members", width, b)
-        jhat_profile, T = ca.SX.sym("jhat_outside", n_out), ca.SX.sym("tracks", width, n_tracks)
+        To, fixed = ca.SX.sym("tracks_outside", width, n_out), ca.SX.sym("fixed_costs", n_out)
+        T = ca.SX.sym("tracks", width, n_tracks)
         track = [self.track(W[:, r], numbers[self.offset["altitude"], r]) for r in range(b)]
         track += [To[:, q] for q in range(n_out)] + [T[:, r] for r in range(n_tracks)]
         sigma_inv = numbers[self.offset["sigma_inv"], :]
@@ -198,20 +217,17 @@ class Neighbourhoods:
             J, P = self.costs(W[:, r], ca.vertcat(p[: self.slots], *nbr, p[self.slots + width * self.M:]))
             jhat.append(J + sigma_inv[r] * P)
         for q in range(n_out):
-            p, change = numbers[:, b + q], 0
+            moved = fixed[q]
             for i, r in outside_slots[q]:
-                slot = (p[self.offset["nbr_scale"] + i], p[self.offset["nbr_mask"] + i], p[self.offset["conn_mask"] + i],
-                        p[self.offset["nbr_off"] + width * i: self.offset["nbr_off"] + width * (i + 1)])
-                J1, P1 = self.slot(To[:, q], track[r], *slot)
-                J0, P0 = self.slot(To[:, q], Tm[:, r], *slot)
-                change += J1 - J0 + sigma_inv[b + q] * (P1 - P0)
-            jhat.append(jhat_profile[q] + change)
+                J, P = self.slot(To[:, q], track[r], *self._slot_numbers(numbers[:, b + q], i))
+                moved += J + sigma_inv[b + q] * P
+            jhat.append(moved)
         players = [q for q in range(n) if player[q]]
         s = ca.SX.sym("s", len(players))
         g = [self.path(W[:, r], numbers[:, r]) for r in range(b)]
         g.append(s - ca.vertcat(*[d[q] - jhat[q] for q in players]))  # s_j <= d_j - Jhat_j
         g += [jhat[q] - d[q] for q in range(n) if not player[q]]
         nlp = {"x": ca.vertcat(ca.vec(W), s),
-               "p": ca.vertcat(ca.vec(numbers), d, ca.vec(To), ca.vec(Tm), jhat_profile, ca.vec(T)),
+               "p": ca.vertcat(ca.vec(numbers), d, ca.vec(To), fixed, ca.vec(T)),
                "f": -ca.sum1(ca.log(s)), "g": ca.vertcat(*g)}
         return ca.nlpsol("neighbourhood_nbs", "ipopt", nlp, OPTIONS)

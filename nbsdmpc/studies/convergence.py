@@ -32,7 +32,7 @@ import pickle
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -194,7 +194,7 @@ class RecordingNBS(NBSDMPC):
             positions = np.array([s.positions for s in last.final])
             problems = fleet.problems(k, states, u_prev, positions, last.neighbors, sigma_inv, False)
             record = StepRecord(k, states.copy(), u_prev.copy(), problems, last, fleet.shape)
-            info = RecordedInfo(**{f.name: getattr(info, f.name) for f in fields(StepInfo)}, record=record)
+            info = RecordedInfo(**vars(info), record=record)
         return inputs, info
 
 
